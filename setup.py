@@ -1,0 +1,55 @@
+"""ament_python setup for space_robot_control (both Python packages ship in it)."""
+
+from glob import glob
+from pathlib import Path
+
+from setuptools import setup
+
+PACKAGE = "space_robot_control"
+
+
+def _config_files() -> list[tuple[str, list[str]]]:
+    """Every file under config/, installed under share/<package>/config keeping the sub-folders."""
+    out: dict[str, list[str]] = {}
+    for path in sorted(glob("config/**/*", recursive=True)):
+        if Path(path).is_file():
+            out.setdefault(str(Path("share") / PACKAGE / Path(path).parent), []).append(path)
+    return sorted(out.items())
+
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=["space_robot_control", "satellite_sim"],
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        *_config_files(),
+    ],
+    python_requires=">=3.11",
+    install_requires=[
+        "ros-jazzy-rclpy==7.1.6",
+        "ros-jazzy-common-interfaces==5.3.6",
+        "ros-jazzy-rmw-fastrtps-cpp",
+        "pin",
+        "numpy",
+        "mcap",
+        "mcap-ros2-support",
+        "PyYAML",
+        "matplotlib",
+    ],
+    extras_require={
+        "test": ["pytest", "rosbags", "ruff", "colcon-core", "colcon-ros", "colcon-python-setup-py",
+                 "ros-ament-package"],
+    },
+    zip_safe=True,
+    maintainer="space_robot_control team",
+    maintainer_email="team@space-robot-control.invalid",
+    description="Space-robot facility emulator and workspace-fixation controller (ROS 2 Jazzy).",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "space-robot = satellite_sim.cli:main",
+        ],
+    },
+)

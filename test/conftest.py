@@ -1,0 +1,42 @@
+"""Test-session isolation for ROS traffic and shared fixtures.
+
+Every pytest session gets its own ``ROS_DOMAIN_ID`` (derived from the process id, so two sessions on one
+machine do not hear each other), discovery is limited to this host, and rclpy checks message field types
+(``ROS_PYTHON_CHECK_FIELDS=1``). These are set before any test imports rclpy; child processes started by tests
+inherit them.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+# Domain ids 1..101 are safe for Fast DDS on Linux (port ranges); avoid 0, the default of other programs.
+os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ["ROS_PYTHON_CHECK_FIELDS"] = "1"
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+
+HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
+
+
+@pytest.fixture(scope="session")
+def robot():  # noqa: ANN201
+    """The packaged satellite + LWR 4+ model (one per session; it is stateless apart from scratch data)."""
+    from space_robot_control.model import SpaceRobotModel
+
+    return SpaceRobotModel.default()
+
+
+@pytest.fixture()
+def rng() -> np.random.Generator:
+    """A seeded generator, so a failing random test can be reproduced."""
+    return np.random.default_rng(20261213)
+
+
+@pytest.fixture(scope="session")
+def home() -> np.ndarray:
+    """A 3-D home pose of the arm joints (rad)."""
+    return HOME.copy()
