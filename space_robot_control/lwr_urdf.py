@@ -80,7 +80,7 @@ def dh_link_frames_at_zero() -> list[tuple[np.ndarray, np.ndarray]]:
     rot = np.eye(3)
     pos = np.array([0.0, 0.0, DH_BASE_HEIGHT])
     frames = []
-    for d, alpha in zip(DH_D, DH_ALPHA):
+    for d, alpha in zip(DH_D, DH_ALPHA, strict=False):
         # T_i = T_{i-1} Rz(theta=0) Tz(d) Tx(a=0) Rx(alpha)
         pos = pos + rot @ np.array([0.0, 0.0, d])
         rot = rot @ _rx(alpha)

@@ -20,6 +20,7 @@ assembled from them. The closed forms of the appendix (34)-(38) are checked agai
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import xml.etree.ElementTree as ET
@@ -152,7 +153,7 @@ class SpaceRobotModel:
             )
         try:
             model = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer())
-        except Exception as exc:  # noqa: BLE001 - Pinocchio raises a bare RuntimeError/ValueError
+        except Exception as exc:
             raise ValueError(f"{path}: Pinocchio could not build the model: {exc}") from exc
         for name, value in armature.items():
             if model.existJointName(name):
@@ -197,9 +198,10 @@ class SpaceRobotModel:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.nq,):
             raise ValueError(f"configuration q must have shape ({self.nq},), got {q.shape}")
-        if not np.all(np.isfinite(q)):
+        if not math.isfinite(q.sum()):  # NaN and inf propagate into the sum (one C pass, no temporaries)
             raise ValueError(f"configuration q has non-finite entries at indices {np.flatnonzero(~np.isfinite(q))}")
-        norm = float(np.linalg.norm(q[3:7]))
+        quat = q[3:7]
+        norm = math.sqrt(quat @ quat)
         if abs(norm - 1.0) > QUAT_NORM_TOL:
             raise ValueError(f"base quaternion q[3:7] must be unit (x, y, z, w), its norm is {norm:.9g}")
         return q
@@ -209,7 +211,7 @@ class SpaceRobotModel:
         v = np.asarray(v, dtype=float)
         if v.shape != (self.nv,):
             raise ValueError(f"velocity v must have shape ({self.nv},), got {v.shape}")
-        if not np.all(np.isfinite(v)):
+        if not math.isfinite(v.sum()):
             raise ValueError(f"velocity v has non-finite entries at indices {np.flatnonzero(~np.isfinite(v))}")
         return v
 
@@ -256,9 +258,14 @@ class SpaceRobotModel:
 class SpaceRobotState:
     """The paper's quantities at one ``(q, v)``.
 
-    Pinocchio's algorithms (``crba``, ``ccrba``, the end-effector frame Jacobian and placement) run eagerly in
-    the constructor; everything derived from them is computed lazily on first access and cached, so a caller
-    pays only for what it reads. The object keeps its own copies and is not affected by later evaluations.
+    Computed eagerly in the constructor (one Pinocchio pass each for ``ccrba``, the end-effector frame Jacobian
+    and placement, and ``computeMinverse``; a few fused numpy products), because the controller reads all of
+    them every step and plain attributes are the cheapest to read: ``Ag``, ``momentum``, ``com_position``,
+    ``com_velocity``, ``I_C``, ``I_C_inv``, ``R_cb``, ``J_e``, ``ee_position``, ``ee_rotation``, ``ee_twist``,
+    ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``, ``M_e_star``, ``manipulability``.
+    Everything else (``M``, ``M_b``, ``M_bm``, ``p_bc``, ``J_v_bar``, ``J_w_bar``, ``G_c``, ``G_r``, ``Gamma``, ...) is
+    computed lazily on first access and cached. The object keeps its own copies: later evaluations of the same
+    model do not change it.
     """
 
     def __init__(self, robot: SpaceRobotModel, q: np.ndarray, v: np.ndarray) -> None:
@@ -267,34 +274,75 @@ class SpaceRobotState:
         self.robot = robot
         self.q = q
         self.v = v
-        self.M = pin.crba(model, data, q)
-        self.Ag = pin.ccrba(model, data, q, v).copy()
+        ag = pin.ccrba(model, data, q, v).copy()
+        self.Ag = ag
+        """Centroidal momentum matrix ``A_g`` (6 x (6+n)): ``h = A_g v``, eq. (5) as one matrix."""
         self.momentum = data.hg.vector.copy()
         """Total momentum ``h = [h_t; h_r]`` about the system CoM C, world axes (eq. 5/37); N s, N m s."""
         self.com_position = data.com[0].copy()
         """System CoM ``p_c`` in ``world`` (m)."""
+        self.com_velocity = self.momentum[:3] / robot.mass
+        """CoM velocity ``v_c = h_t / m`` in ``world`` (m/s), eq. (9)."""
         self.I_C = data.Ig.inertia.copy()
         """Centroidal rotational inertia ``I_C`` of the whole system about C, world axes (kg m^2), eq. (5)."""
-        self.R_cb = data.oMi[1].rotation.copy()
+        r_cb = data.oMi[1].rotation
+        self.R_cb = r_cb
         """Base attitude ``R_cb``: maps ``base_link`` coordinates to world (= C) axes."""
         self.base_position = q[:3]
-        self.J_e = pin.computeFrameJacobian(model, data, q, robot.ee_frame_id, pin.LOCAL)
+        """Base (satellite CoM) position in ``world`` (m)."""
+        j_e = pin.computeFrameJacobian(model, data, q, robot.ee_frame_id, pin.LOCAL)
+        self.J_e = j_e
+        """End-effector body Jacobian (6 x (6+n), ``ee_link``): ``nu_e = J_e v = [A_eb, J_m] v``, eq. (3)."""
         placement = pin.updateFramePlacement(model, data, robot.ee_frame_id)
-        self.ee_rotation = placement.rotation.copy()
+        self.ee_rotation = placement.rotation
         """End-effector attitude ``R_we`` (maps ``ee_link`` coordinates to world)."""
-        self.ee_position = placement.translation.copy()
+        self.ee_position = placement.translation
         """End-effector origin in ``world`` (m)."""
+        self.ee_twist = j_e @ v
+        """End-effector body twist ``nu_e`` in ``ee_link`` (linear first; m/s, rad/s), eq. (3)."""
+        # A_gb = [[m R, -m R [p_bc]^], [0, I_C R]] (eq. 5): its inverse gives M_b^-1 M_bm and I_C^-1 at once.
+        ag_b_inv = np.linalg.inv(ag[:, :6])
+        self._Mb_inv_Mbm = ag_b_inv @ ag[:, 6:]
+        """``M_b^-1 M_bm`` (6 x n): ``-M_b^-1 M_bm qdot`` is the base twist that keeps the momentum zero.
+
+        Eq. (5) reads ``h = A_gb nu_b + A_gm qdot``, so that twist is also ``-A_gb^-1 A_gm qdot``. (From (5) too:
+        ``[J_v_bar + [p_bc]^ J_w_bar; J_w_bar]``, which the tests check against ``M_b^-1 M_bm`` from ``crba``.)
+        """
+        self.I_C_inv = r_cb @ ag_b_inv[3:, 3:]
+        """Inverse of the centroidal inertia ``I_C^-1`` (world axes, 1/(kg m^2))."""
+        jm = j_e[:, 6:] - j_e[:, :6] @ self._Mb_inv_Mbm
+        self.generalized_jacobian = jm
+        """Generalized Jacobian ``J_m* = J_m - A_eb M_b^-1 M_bm`` (6 x n), eq. (6).
+
+        Maps ``qdot`` to the end-effector *internal* twist ``nu_e,int`` (``ee_link``, linear first, m/s, rad/s).
+        """
+        self.M_m_star_inv = pin.computeMinverse(model, data, q)[6:, 6:]
+        """``M_m*^-1`` (n x n): the joint block of ``M^-1``, since ``M_m*`` (eq. 8b) is the Schur complement of
+        ``M_b`` in ``M``. From Pinocchio's ``computeMinverse`` (an O(n) pass), not by inverting ``M_m*``."""
+        self.M_e_star_inv = jm @ self.M_m_star_inv @ jm.T
+        """``J_m* M_m*^-1 J_m*^T`` (6 x 6), the inverse of eq. (8b)'s ``M_e*``; finite even at singularities."""
+        try:
+            self.M_e_star = np.linalg.inv(self.M_e_star_inv)
+            """End-effector inertia in internal coordinates ``M_e* = (J_m* M_m*^-1 J_m*^T)^-1`` (6 x 6), eq. (8b).
+
+            Unbounded at a singularity of ``J_m*``; exactly there the pseudo-inverse is used (finite, rank
+            deficient)."""
+        except np.linalg.LinAlgError:
+            self.M_e_star = np.linalg.pinv(self.M_e_star_inv)
+        self.manipulability = math.sqrt(max(float(np.linalg.det(jm @ jm.T)), 0.0))
+        """Manipulability ``sqrt(det(J_m* J_m*^T))``, eq. (29) (units of ``J_m*``; 0 at a singularity)."""
 
     # ------------------------------------------------------------------ whole system
+    @cached_property
+    def M(self) -> np.ndarray:
+        """Joint-space inertia matrix ``M(q)`` of eq. (2) (6+n square, armature included), from ``crba``."""
+        robot = self.robot
+        return pin.crba(robot.model, robot.data, self.q)
+
     @property
     def mass(self) -> float:
         """Total mass ``m`` (kg)."""
         return self.robot.mass
-
-    @cached_property
-    def com_velocity(self) -> np.ndarray:
-        """CoM velocity ``v_c = h_t / m`` in ``world`` (m/s), eq. (9)."""
-        return self.momentum[:3] / self.robot.mass
 
     @cached_property
     def p_bc(self) -> np.ndarray:
@@ -306,15 +354,10 @@ class SpaceRobotState:
         """``J_v_bar`` (3 x n, m/rad), eq. (36): ``qdot`` to CoM velocity relative to B, in ``base_link``."""
         return self.R_cb.T @ self.Ag[:3, 6:] / self.robot.mass
 
-    @cached_property
-    def I_C_inv(self) -> np.ndarray:
-        """Inverse of the centroidal inertia ``I_C^-1`` (world axes, 1/(kg m^2))."""
-        return np.linalg.inv(self.I_C)
-
-    @cached_property
+    @property
     def J_w_bar(self) -> np.ndarray:
         """``J_w_bar`` (3 x n), eq. (38): ``h_r = I_C R_cb (w_b + J_w_bar qdot)``, in ``base_link``."""
-        return self.R_cb.T @ (self.I_C_inv @ self.Ag[3:, 6:])
+        return self._Mb_inv_Mbm[3:]
 
     @cached_property
     def M_b(self) -> np.ndarray:
@@ -352,18 +395,6 @@ class SpaceRobotState:
         """Manipulator Jacobian ``J_m`` (6 x n), eq. (3): ``qdot`` to end-effector body twist, base fixed."""
         return self.J_e[:, 6:]
 
-    @cached_property
-    def _Mb_inv_Mbm(self) -> np.ndarray:
-        return np.linalg.solve(self.M_b, self.M_bm)
-
-    @cached_property
-    def generalized_jacobian(self) -> np.ndarray:
-        """Generalized Jacobian ``J_m* = J_m - A_eb M_b^-1 M_bm`` (6 x n), eq. (6).
-
-        Maps ``qdot`` to the end-effector *internal* twist ``nu_e,int`` (``ee_link``, linear first, m/s, rad/s).
-        """
-        return self.J_m - self.A_eb @ self._Mb_inv_Mbm
-
     @property
     def J_m_star(self) -> np.ndarray:
         """Alias of :attr:`generalized_jacobian` (eq. 6)."""
@@ -373,29 +404,6 @@ class SpaceRobotState:
     def M_m_star(self) -> np.ndarray:
         """Free-floating arm inertia ``M_m* = M_m - M_bm^T M_b^-1 M_bm`` (n x n), eq. (8b)."""
         return self.M_m - self.M_bm.T @ self._Mb_inv_Mbm
-
-    @cached_property
-    def M_e_star_inv(self) -> np.ndarray:
-        """``J_m* M_m*^-1 J_m*^T`` (6 x 6), the inverse of eq. (8b)'s ``M_e*``; finite even at singularities."""
-        jm = self.generalized_jacobian
-        return jm @ np.linalg.solve(self.M_m_star, jm.T)
-
-    @cached_property
-    def M_e_star(self) -> np.ndarray:
-        """End-effector inertia in internal coordinates ``M_e* = (J_m* M_m*^-1 J_m*^T)^-1`` (6 x 6), eq. (8b).
-
-        Unbounded at a singularity of ``J_m*``; there the pseudo-inverse is returned (finite, rank deficient).
-        """
-        try:
-            inv = np.linalg.inv(self.M_e_star_inv)
-        except np.linalg.LinAlgError:
-            inv = np.linalg.pinv(self.M_e_star_inv)
-        return inv
-
-    @cached_property
-    def ee_twist(self) -> np.ndarray:
-        """End-effector body twist ``nu_e`` in ``ee_link`` (linear first; m/s, rad/s), eq. (3)."""
-        return self.J_e @ self.v
 
     @cached_property
     def ee_twist_internal(self) -> np.ndarray:
@@ -453,12 +461,6 @@ class SpaceRobotState:
         g[3:6, 6:] = ir @ self.J_w_bar
         g[6:, 6:] = self.generalized_jacobian
         return g
-
-    @cached_property
-    def manipulability(self) -> float:
-        """Manipulability ``sqrt(det(J_m* J_m*^T))``, eq. (29) (units of ``J_m*``; 0 at a singularity)."""
-        jm = self.generalized_jacobian
-        return float(np.sqrt(max(np.linalg.det(jm @ jm.T), 0.0)))
 
     def kinetic_energy(self) -> float:
         """Kinetic energy ``v^T M v / 2`` (J), armature included."""

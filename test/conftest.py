@@ -23,7 +23,7 @@ HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
 
 
 @pytest.fixture(scope="session")
-def robot():  # noqa: ANN201
+def robot():
     """The packaged satellite + LWR 4+ model (one per session; it is stateless apart from scratch data)."""
     from space_robot_control.model import SpaceRobotModel
 
