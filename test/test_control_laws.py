@@ -1,0 +1,258 @@
+"""Control laws of paper Sec. IV (eqs. 15-28) on single states: structure, damping design, error, gains."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from space_robot_control.control import (
+    ControllerGains,
+    WorkspaceFixationController,
+    quaternion_error,
+    representation_jacobian,
+    triangular_map,
+)
+from space_robot_control.damping import design_damping
+
+HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
+
+
+def zero_momentum_velocity(robot, q, rng):
+    """A velocity with random joint rates and the base twist that makes h = 0 (to round-off)."""
+    qdot = rng.normal(scale=0.3, size=robot.n)
+    ag = pin.computeCentroidalMap(robot.model, robot.model.createData(), q)
+    v = np.zeros(robot.nv)
+    v[6:] = qdot
+    v[:6] = -np.linalg.solve(ag[:, :6], ag[:, 6:] @ qdot)
+    return v
+
+
+def offset_target(state, dp, axis, angle):
+    rot = state.ee_rotation @ pin.exp3(np.asarray(axis, dtype=float) * angle)
+    return state.ee_position + dp, pin.Quaternion(rot).coeffs().copy()
+
+
+def test_nominal_no_base_actuation_and_tau_is_28c(robot):
+    rng = np.random.default_rng(1)
+    quat = np.array([0.1, 0.2, -0.1, 0.97])
+    q = robot.configuration(HOME + rng.normal(scale=0.1, size=7), [0.1, -0.2, 0.3], quat / np.linalg.norm(quat))
+    v = zero_momentum_velocity(robot, q, rng)
+    s = robot.state(q, v)
+    ctl = WorkspaceFixationController(robot)
+    ctl.set_gains(k_null=0.0)
+    p_t, q_t = offset_target(s, np.array([0.03, -0.02, 0.05]), [0.3, 0.5, 0.8], 0.4)
+    ctl.set_target(p_t, q_t)
+    ctl.set_com_setpoint(s.com_position)
+    out = ctl.compute(s)
+    # h is zero to round-off (~1e-15 N s), so f_b = d_c h_t / m ~ 1e-14 N: bound 1e-9 N, N m
+    assert np.abs(s.momentum).max() < 1e-12
+    assert np.abs(out.f_b).max() < 1e-9 and np.abs(out.tau_b).max() < 1e-9
+    # eq. (28c), computed independently: D_e by the generalized eigenproblem, J from (17)
+    k = np.array([1000.0] * 3 + [70.0] * 3)
+    m_e = s.M_e_star
+    evals, vecs = np.linalg.eig(np.linalg.solve(m_e, np.diag(k)))  # K v = lambda M v
+    vecs = np.real(vecs)
+    evals = np.real(evals)
+    vecs = vecs / np.sqrt(np.einsum("ij,ik,kj->j", vecs, m_e, vecs))  # V^T M V = I
+    qinv = vecs  # Q = V^-1, so D = 2 Q^T diag(zeta sqrt(k0)) Q = 2 V^-T diag V^-1
+    d_e = 2.0 * np.linalg.inv(qinv).T @ np.diag(0.7 * np.sqrt(evals)) @ np.linalg.inv(qinv)
+    x_e = out.x_e
+    eps = x_e[3:] / 2.0
+    eta = math.sqrt(max(0.0, 1.0 - eps @ eps))
+    jx = representation_jacobian(eps, eta)
+    tau_28c = -s.generalized_jacobian.T @ (jx.T @ np.diag(k) @ x_e + d_e @ s.ee_twist)
+    assert np.allclose(out.tau, tau_28c, rtol=1e-9, atol=1e-9 * np.abs(tau_28c).max())
+    assert np.allclose(out.damping, d_e, rtol=1e-8, atol=1e-8 * np.abs(d_e).max())
+    # "exactly zero": with the momentum of the state exactly zero the base commands are bitwise zero
+    s.momentum = np.zeros(6)
+    out0 = ctl.compute(s)
+    assert not np.any(out0.f_b) and not np.any(out0.tau_b)
+
+
+def test_null_space_term_does_not_reach_the_task_or_the_base(robot):
+    rng = np.random.default_rng(2)
+    q = robot.configuration(HOME)
+    v = np.concatenate((rng.normal(scale=0.05, size=6), rng.normal(scale=0.3, size=7)))
+    s = robot.state(q, v)
+    ctl0 = WorkspaceFixationController(robot)
+    ctl0.set_gains(k_null=0.0)
+    ctl1 = WorkspaceFixationController(robot)
+    ctl1.set_gains(k_null=20.0)
+    for c in (ctl0, ctl1):
+        c.set_target(s.ee_position + 0.02, s.ee_quaternion)
+        c.set_com_setpoint(s.com_position - 0.01)
+    o0, o1 = ctl0.compute(s), ctl1.compute(s)
+    assert np.array_equal(o0.f_b, o1.f_b) and np.array_equal(o0.tau_b, o1.tau_b)
+    dtau = o1.tau - o0.tau
+    assert np.abs(dtau).max() > 1e-3  # it does act (nonzero self-motion)
+    # internal end-effector acceleration from dtau: J_m* M_m*^-1 dtau = 0 (relative to the torque scale)
+    acc = s.generalized_jacobian @ np.linalg.solve(s.M_m_star, dtau)
+    full = s.generalized_jacobian @ np.linalg.solve(s.M_m_star, dtau * 0 + np.abs(dtau).max())
+    assert np.abs(acc).max() < 1e-9 * np.abs(full).max()
+    assert float(s.v[6:] @ o1.tau_null) <= 0.0  # dissipative
+
+
+def test_triangle_of_27(robot):
+    rng = np.random.default_rng(3)
+    s = robot.state(robot.random_configuration(rng), rng.normal(size=robot.nv))
+    f_c, tau_c, w = rng.normal(size=3), rng.normal(size=3), rng.normal(size=6)
+    fb, tb, tau = triangular_map(s, f_c, tau_c, w)
+    fb2, tb2, _tau2 = triangular_map(s, f_c, tau_c + rng.normal(size=3), w + rng.normal(size=6))
+    assert np.array_equal(fb, fb2)  # f_b depends on f_c only
+    fb3, tb3, _ = triangular_map(s, f_c, tau_c, w + rng.normal(size=6))
+    assert np.array_equal(fb, fb3) and np.array_equal(tb, tb3)  # tau_b on f_c and tau_c only
+    fb4, tb4, _ = triangular_map(s, f_c + 1.0, tau_c, w)
+    assert not np.allclose(fb, fb4) and not np.allclose(tb, tb4)
+    assert not np.allclose(tb, tb2)
+    # (27) is Gamma^T of eq. (10)
+    ar = np.linalg.solve(s.I_C, tau_c)
+    assert np.allclose(np.concatenate((fb, tb, tau)), s.Gamma.T @ np.concatenate((f_c, ar, w)), atol=1e-10)
+    # and realises the centroidal wrench: net force f_c, net torque about C tau_c (13a, 13b)
+    r = s.R_cb
+    assert np.allclose(r @ fb, f_c, atol=1e-12)
+    assert np.allclose(np.cross(-r @ s.p_bc, r @ fb) + r @ tb, tau_c, atol=1e-12)
+
+
+@pytest.mark.parametrize("zeta", [0.7, 1.0, 0.3])
+def test_damping_design_gives_the_ratio_on_decoupled_modes(robot, zeta):
+    s = robot.state(robot.configuration(HOME))
+    k = np.array([1000.0] * 3 + [70.0] * 3)
+    d = design_damping(s.M_e_star_inv, k, zeta, 1.0)
+    m = s.M_e_star
+    _evals, vecs = np.linalg.eig(np.linalg.solve(m, np.diag(k)))
+    vecs = np.real(vecs)
+    for i in range(6):
+        x = vecs[:, i]
+        mi, ki, di = x @ m @ x, x @ (k * x), x @ d @ x
+        assert di / (2.0 * math.sqrt(ki * mi)) == pytest.approx(zeta, rel=1e-8)
+        # decoupled: D is diagonal in the modal basis
+        for j in range(i + 1, 6):
+            assert abs(vecs[:, j] @ d @ x) < 1e-8 * di
+    assert np.allclose(d, d.T, atol=1e-9 * np.abs(d).max())
+
+
+def test_damping_is_bounded_near_a_singularity(robot):
+    # joint 4 near zero: the arm is nearly stretched, M_e* has a mode of ~0.2 rad/s (huge modal mass)
+    q = HOME.copy()
+    q[3] = 0.05
+    s = robot.state(robot.configuration(q))
+    k = np.array([1000.0] * 3 + [70.0] * 3)
+    assert np.linalg.cond(s.M_e_star_inv) > 1e5
+    d = design_damping(s.M_e_star_inv, k, 0.7, 1.0)
+    assert np.all(np.isfinite(d))
+    assert np.linalg.eigvalsh(d).max() <= 2 * 0.7 * 1000.0 / 1.0 * (1 + 1e-9)  # the cap 2 zeta k_max / omega_min
+    assert np.linalg.eigvalsh(d).min() > 0.0
+
+
+def test_error_takes_the_shorter_rotation(robot):
+    s = robot.state(robot.configuration(HOME))
+    axis = np.array([0.0, 0.6, 0.8])
+    ctl = WorkspaceFixationController(robot)
+    for angle in (0.5, 2.0, math.pi - 0.1, math.pi + 0.3, 2 * math.pi - 0.5):
+        # target = E rotated by +angle about axis (ee_link), so E relative to T is -angle about axis
+        p_t, q_t = offset_target(s, np.zeros(3), axis, angle)
+        ctl.set_target(p_t, q_t)
+        x = ctl.compute(s).x_e
+        short = (angle + math.pi) % (2 * math.pi) - math.pi  # in (-pi, pi]
+        assert np.allclose(x[3:], -2.0 * math.sin(short / 2.0) * axis, atol=1e-12)
+        assert np.linalg.norm(x[3:]) <= 2.0 * math.sin(math.pi / 2) + 1e-12
+    # the quaternion sign does not matter
+    q_we = s.ee_quaternion
+    e1, n1 = quaternion_error(q_t, q_we)
+    e2, n2 = quaternion_error(-q_t, q_we)
+    assert np.array_equal(e1, e2) and n1 == n2 >= 0.0
+    # position part: E relative to T in ee_link coordinates
+    ctl.set_target(s.ee_position - np.array([0.1, 0.0, 0.0]), s.ee_quaternion)
+    x = ctl.compute(s).x_e
+    assert np.allclose(x[:3], s.ee_rotation.T @ np.array([0.1, 0.0, 0.0]), atol=1e-15)
+
+
+def test_error_derivative_is_the_representation_jacobian(robot):
+    # eq. (16): d x_e / dt = J nu_e, checked by finite differences on a moving state
+    rng = np.random.default_rng(4)
+    q = robot.configuration(HOME)
+    v = rng.normal(scale=0.3, size=robot.nv)
+    s0 = robot.state(q, v)
+    ctl = WorkspaceFixationController(robot)
+    _p_t, q_t = offset_target(s0, np.zeros(3), [1.0, 0.0, 0.0], 0.7)
+    ctl.set_target(s0.ee_position, q_t)
+    dt = 1e-6
+    s1 = robot.state(pin.integrate(robot.model, q, v * dt), v)
+    sm = robot.state(pin.integrate(robot.model, q, -v * dt), v)
+    x1, xm, x0 = ctl.compute(s1).x_e, ctl.compute(sm).x_e, ctl.compute(s0).x_e
+    eps = x0[3:] / 2
+    eta = math.sqrt(1 - eps @ eps)
+    xdot = (x1 - xm) / (2 * dt)
+    pred = representation_jacobian(eps, eta) @ s0.ee_twist
+    assert np.allclose(xdot[3:], pred[3:], atol=1e-8)  # rotational part exact
+    assert np.allclose(xdot[:3], pred[:3], atol=1e-8)  # p_e = 0 here, so -w x p_e vanishes
+
+
+def test_strategies(robot):
+    rng = np.random.default_rng(5)
+    s = robot.state(robot.configuration(HOME), rng.normal(scale=0.1, size=robot.nv))
+    ctl = WorkspaceFixationController(robot)
+    ctl.set_com_setpoint(s.com_position + np.array([0.01, 0.0, 0.0]))
+    ctl.set_target(s.ee_position, s.ee_quaternion)
+    o_com = ctl.compute(s)
+    ctl.set_strategy("momentum_dumping")
+    o_md = ctl.compute(s)
+    ctl.set_strategy("free_floating")
+    o_ff = ctl.compute(s)
+    v_c = s.momentum[:3] / robot.mass
+    assert np.allclose(o_com.f_c, -700.0 * np.array([-0.01, 0, 0]) - 1080.0 * v_c)
+    assert np.allclose(o_md.f_c, -1080.0 * v_c)
+    assert np.allclose(o_md.tau_c, -16.0 * s.momentum[3:])
+    assert not np.any(o_ff.f_b) and not np.any(o_ff.tau_b)
+    assert np.allclose(o_ff.tau, o_ff.w_e_int @ s.generalized_jacobian + o_ff.tau_null)
+    with pytest.raises(ValueError, match="unknown strategy"):
+        ctl.set_strategy("rigid_base")
+    assert ctl.strategy == "free_floating"
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"k_c": -1.0}, {"d_hr": float("nan")}, {"k_e_trans": float("inf")}, {"k_e_rot": 0.0},
+     {"damping_ratio": "0.7"}, {"d_c": True}, {"max_base_force": -5.0}, {"no_such_gain": 1.0},
+     {"k_c": 100.0, "d_c": -1.0}],
+)
+def test_bad_gains_refused_old_values_kept(robot, bad):
+    ctl = WorkspaceFixationController(robot)
+    ctl.set_gains(k_c=650.0)
+    before = ctl.gains
+    with pytest.raises(ValueError):
+        ctl.set_gains(**bad)
+    assert ctl.gains == before
+    with pytest.raises(ValueError):
+        WorkspaceFixationController(robot, ControllerGains(d_c=-1.0))
+
+
+def test_bad_targets_refused(robot):
+    ctl = WorkspaceFixationController(robot)
+    ctl.set_target([0.1, 0.2, 0.3], [0, 0, 0, 1])
+    for pos, quat in (([0, 0], [0, 0, 0, 1]), ([0, 0, np.nan], [0, 0, 0, 1]), ([0, 0, 0], [0, 0, 0, 2]),
+                      ([0, 0, 0], [0, 0, 0, 0])):
+        with pytest.raises(ValueError):
+            ctl.set_target(pos, quat)
+    p, qt = ctl.target
+    assert np.array_equal(p, [0.1, 0.2, 0.3]) and np.array_equal(qt, [0, 0, 0, 1])
+    with pytest.raises(ValueError):
+        ctl.set_com_setpoint([np.inf, 0, 0])
+
+
+def test_saturation_counted_and_triangle_kept(robot):
+    s = robot.state(robot.configuration(HOME), np.r_[0.2, 0.1, 0.0, 0.05, 0.0, 0.1, np.zeros(7)])
+    ctl = WorkspaceFixationController(robot)
+    ctl.set_gains(max_base_force=5.0, max_base_torque=1.0)
+    ctl.set_target(s.ee_position + np.array([0.5, 0.0, 0.0]), s.ee_quaternion)  # 500 N at the ee
+    o = ctl.compute(s)
+    assert o.base_force_saturated and o.base_torque_saturated and o.joint_saturated
+    assert np.linalg.norm(o.f_b) == pytest.approx(5.0) and np.linalg.norm(o.tau_b) == pytest.approx(1.0)
+    assert np.all(np.abs(o.tau) <= robot.effort_limit)
+    assert ctl.saturation_counts == {"joint": 1, "base_force": 1, "base_torque": 1}
+    # the applied centroidal inputs are what the saturated base wrench realises
+    fb, tb, _ = triangular_map(s, o.f_c_applied, o.tau_c_applied, o.w_e_int)
+    assert np.allclose(fb, o.f_b) and np.allclose(tb, o.tau_b)
