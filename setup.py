@@ -50,6 +50,7 @@ setup(
     entry_points={
         "console_scripts": [
             "space-robot = satellite_sim.cli:main",
+            "recorder_node = satellite_sim.recorder_node:main",
         ],
     },
 )

@@ -4,6 +4,12 @@ Subcommands:
 
 * ``space-robot model [--urdf PATH] [--joints q1 ... q7] [--json]``: masses, CoM, reach and manipulability
   (eq. 29) of the robot model at a pose (default: the home pose of the experiments).
+* ``space-robot experiment [--scenario PATH] [--strategy com_control|momentum_dumping|free_floating|paper]
+  [--out DIR] [--mode lockstep|realtime|offline]``: the paper's experiments (satellite_sim.experiment): one bag
+  per strategy under ``DIR/<strategy>/``, the figures ``DIR/*.png``, ``DIR/summary.json`` and a table.
+* ``space-robot info BAG [--check] [--json]``: what ``ros2 bag info`` shows (from ``metadata.yaml`` or, without
+  one, from the MCAP summary or a scan); ``--check`` also reports gaps and rate drops per topic.
+* ``space-robot plot BAG [BAG ...] [--out DIR]``: the paper's figures from bags alone (satellite_sim.figures).
 """
 
 from __future__ import annotations
@@ -50,6 +56,109 @@ def _cmd_model(args: argparse.Namespace) -> int:
     return 0
 
 
+NOMINAL_RATES = {"/arm/joint_states": 1000.0, "/satellite/odom": 250.0, "/arm/effort_cmd": 1000.0,
+                 "/satellite/wrench_cmd": 250.0}
+"""Nominal rates (Hz) that ``info --check`` holds these topics to; other topics: their own median interval."""
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from satellite_sim.bag import bag_info, check_bag, format_info
+
+    try:
+        info = bag_info(args.bag)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    findings = []
+    if args.check:
+        present = {name: rate for name, rate in NOMINAL_RATES.items() if name in info["topics"]}
+        findings = check_bag(args.bag, expected_rates=present)
+    if args.json:
+        info = dict(info)
+        if args.check:
+            info["findings"] = [str(f) for f in findings]
+        print(json.dumps(info, indent=2, default=str))
+    else:
+        print(format_info(info))
+        if args.check:
+            print(f"Check:             {len(findings)} finding(s)")
+            for f in findings:
+                print(f"  {f}")
+    return 1 if findings else 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from satellite_sim.figures import draw_figures, load_run
+
+    runs = []
+    for bag in args.bags:
+        if not Path(bag).exists():
+            print(f"error: no such bag: {bag}", file=sys.stderr)
+            return 2
+        runs.append(load_run(bag))
+    out = Path(args.out) if args.out else Path(args.bags[0]).resolve().parent
+    for path in draw_figures(runs, out):
+        print(path)
+    return 0
+
+
+def _default_scenario() -> str:
+    from space_robot_control.model import find_default_urdf
+
+    return str(find_default_urdf().parent / "scenarios" / "repeated_impulses.yaml")
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    import datetime
+    from pathlib import Path
+
+    from satellite_sim.experiment import format_summary, run_offline, summarize_bag
+    from satellite_sim.figures import draw_figures, load_run
+    from satellite_sim.scenario import load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario or _default_scenario())
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    strategies = ["momentum_dumping", "com_control"] if args.strategy == "paper" else [args.strategy]
+    out = Path(args.out) if args.out else Path("bags") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    existing = [out / s for s in strategies if (out / s).exists()]
+    if existing:
+        print(f"error: {existing[0]} exists; choose another --out", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
+          f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)
+    bags: dict[str, Path] = {}
+    interrupted = False
+    for strategy in strategies:
+        try:
+            if args.mode == "offline":
+                bags[strategy] = run_offline(scenario, strategy, out / strategy, progress=True)
+            else:
+                from satellite_sim.suite import run_suite
+
+                bags[strategy] = run_suite(scenario, strategy, out / strategy, mode=args.mode, progress=True)
+        except KeyboardInterrupt:
+            print(f"\ninterrupted: the bag of {strategy} was finalised in {out / strategy}", file=sys.stderr)
+            interrupted = True
+            if (out / strategy).exists():
+                bags[strategy] = out / strategy
+            break
+    summaries = {s: summarize_bag(b, scenario) for s, b in bags.items()}
+    (out / "summary.json").write_text(json.dumps({"scenario": scenario.to_dict(), "mode": args.mode,
+                                                  "strategies": summaries}, indent=2))
+    figures = draw_figures([load_run(b, name=s) for s, b in bags.items()], out)
+    print(format_summary(summaries))
+    print(f"bags:     {', '.join(str(b) for b in bags.values())}")
+    print(f"figures:  {', '.join(str(f) for f in figures)}")
+    print(f"summary:  {out / 'summary.json'}")
+    return 130 if interrupted else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``space-robot``."""
     parser = argparse.ArgumentParser(prog="space-robot", description=__doc__.splitlines()[0])
@@ -59,6 +168,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--joints", nargs="+", type=float, help="joint positions (rad), default: the home pose")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_model)
+    p = sub.add_parser("experiment", help="run the paper's experiments, record bags, draw the figures")
+    p.add_argument("--scenario", help="scenario YAML (default: config/scenarios/repeated_impulses.yaml)")
+    p.add_argument("--strategy", default="paper",
+                   choices=["com_control", "momentum_dumping", "free_floating", "paper"],
+                   help="controller strategy; 'paper' runs momentum_dumping then com_control (default)")
+    p.add_argument("--out", help="output folder (default: bags/<date-time>/)")
+    p.add_argument("--mode", default="lockstep", choices=["lockstep", "realtime", "offline"],
+                   help="the node suite in lockstep (default) or real time, or offline without ROS")
+    p.set_defaults(func=_cmd_experiment)
+    p = sub.add_parser("info", help="summarise a bag like `ros2 bag info`")
+    p.add_argument("bag", help="bag folder (with metadata.yaml) or .mcap file")
+    p.add_argument("--check", action="store_true", help="also report gaps and rate drops (exit 1 if any)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_cmd_info)
+    p = sub.add_parser("plot", help="draw the paper's figures from bags")
+    p.add_argument("bags", nargs="+", help="bag folders, one per strategy (drawn side by side)")
+    p.add_argument("--out", help="output folder (default: the folder that holds the first bag)")
+    p.set_defaults(func=_cmd_plot)
     return parser
 
 

@@ -1,0 +1,28 @@
+# recorder_node parameters (satellite_sim/recorder_node.py documents each one; `ros2 param describe` too).
+/**:
+  ros__parameters:
+    output: ""                 # bag folder to create; empty: bags/recording_<UTC date-time>
+    topics:                    # DESIGN.md topics; an entry ending in "/" is a prefix discovered at run time
+      - /clock
+      - /satellite/odom
+      - /arm/joint_states
+      - /satellite/wrench_cmd
+      - /arm/effort_cmd
+      - /controller/target_pose
+      - /contact/wrench
+      - /controller/com
+      - /controller/com_velocity
+      - /controller/linear_momentum
+      - /controller/angular_momentum
+      - /controller/ee_pose
+      - /controller/manipulability
+      - /diagnostics
+      - /sim/
+    discover: false            # true: also record every other topic that appears (like ros2 bag record -a)
+    exclude: [/rosout, /parameter_events]
+    discovery_period: 0.5      # s
+    chunk_size: 262144         # bytes per MCAP chunk
+    flush_period: 0.5          # s: a chunk is written out at least this often (SIGKILL loses at most this)
+    history_depth: 1000        # KEEP_LAST depth of each RELIABLE recording subscription (1 s at 1 kHz)
+    drain_timeout: 0.3         # s: on SIGINT/SIGTERM keep taking messages until none came for this long
+    drain_max: 5.0             # s: longest drain

@@ -1,0 +1,980 @@
+"""rosbag2 (ROS 2 Jazzy) bags in MCAP storage: a writer, an inspector and a reader, without rosbag2 itself.
+
+rosbag2 is not on PyPI, so the recorder node and the experiment runner write the bag format themselves. A bag is
+a folder ``<path>/`` holding
+
+- ``<name>_0.mcap``: MCAP with profile ``ros2``; one schema per message type, encoding ``ros2msg``, whose data is
+  the *complete* message definition in rosbag2's format (the type's ``.msg`` text, then for every dependency,
+  depth first in sorted order as rosbag2's ``LocalMessageDefinitionSource`` does, a line of 80 ``=``, a line
+  ``MSG: pkg/Type`` and that type's ``.msg`` text); one channel per topic, message encoding ``cdr``, channel
+  metadata ``offered_qos_profiles`` (a YAML string, as rosbag2_storage_mcap writes it) and ``topic_type_hash``;
+  messages in uncompressed chunks with message indexes, a summary (schemas, channels, statistics, chunk indexes)
+  and a ``rosbag2`` metadata record carrying the serialized bag metadata, as rosbag2_storage_mcap writes.
+- ``metadata.yaml``: root key ``rosbag2_bagfile_information``, ``version: 9`` (Jazzy), ``storage_identifier:
+  mcap``, duration and starting time in ns, message counts in total and per topic, per topic its name, type
+  ``pkg/msg/Type``, ``serialization_format: cdr``, ``offered_qos_profiles`` (in version 9 rosbag2 writes them as
+  a YAML *sequence* of mappings with lower-case policy names, e.g. ``reliability: reliable``; version <= 8 wrote
+  one YAML string with integer policies) and ``type_description_hash`` (RIHS01, from the installed
+  ``share/<pkg>/msg/<Type>.json``), ``relative_file_paths`` and ``files``.
+
+Crash safety: a chunk is closed (written and flushed to the OS) when it reaches ``chunk_size`` bytes or when its
+oldest message is ``flush_period`` wall seconds old (:meth:`BagWriter.flush_if_due` is checked on every write and
+should also be called from a timer when traffic may stop). So after a SIGKILL everything but the last
+``flush_period`` (default 0.5 s) of messages is in complete chunks; :func:`bag_info`, :func:`read_messages` and
+:func:`reindex` recover them by scanning the file
+(``reindex`` also rewrites it as a finished MCAP). ``metadata.yaml`` is written only by :meth:`BagWriter.close`
+(atomically, via a temporary file), like rosbag2.
+
+Message time (MCAP ``log_time``, and the time rosbag2 readers report) is chosen by the caller of
+:meth:`BagWriter.write`. The recorder node uses the message's header stamp (``header.stamp``, the publisher's
+ROS time: simulated time in lockstep) for every type whose first field is a ``std_msgs/Header`` or a
+``builtin_interfaces/Time`` (``rosgraph_msgs/Clock``: its ``clock`` field); :func:`cdr_leading_stamp_ns` reads it
+from the raw CDR bytes without deserialising. Types without one (``std_msgs/Float64`` manipulability) get the
+recorder's ROS time at reception (simulated time under ``use_sim_time``). ``publish_time`` is the DDS source
+timestamp (system clock) when known, else the log time.
+
+Reading: :func:`bag_info` (what ``ros2 bag info`` shows, plus per-topic rates), :func:`check_bag` (gaps and rate
+drops), :func:`read_messages` (raw or deserialised), :func:`reindex` (finish a killed writer's bag: the MCAP
+rewritten from its complete chunks, and ``metadata.yaml``). The bags open with ``rosbags.rosbag2.Reader`` and
+with ``mcap``'s readers (tested in test/test_bag.py).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import io
+import itertools
+import json
+import os
+import re
+import struct
+import sys
+import time
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import yaml
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, IndexType
+from mcap.writer import Writer as McapWriter
+
+__all__ = [
+    "METADATA_FILE",
+    "ROSBAG2_VERSION",
+    "BagWriter",
+    "Finding",
+    "bag_info",
+    "cdr_leading_stamp_ns",
+    "check_bag",
+    "format_info",
+    "has_leading_stamp",
+    "message_definition",
+    "normalize_qos",
+    "normalize_type",
+    "read_messages",
+    "reindex",
+    "type_description_hash",
+]
+
+ROSBAG2_VERSION = 9
+"""rosbag2 metadata version written (ROS 2 Jazzy)."""
+METADATA_FILE = "metadata.yaml"
+ROS_DISTRO = "jazzy"
+DELIMITER = "=" * 80
+NS = 1_000_000_000
+DEFAULT_CHUNK_SIZE = 256 * 1024
+"""Bytes per chunk: about 0.1 s of the experiment's full topic set (about 2 MB/s), far less at low rates."""
+DEFAULT_FLUSH_PERIOD = 0.5
+"""Wall seconds after which a chunk holding messages is closed even if not full (SIGKILL loses at most this)."""
+
+_PRIMITIVES = frozenset({"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
+                         "int32", "uint32", "int64", "uint64", "string", "wstring"})
+# rosbag2's LocalMessageDefinitionSource regex for field types in .msg text ("foo_msgs/Bar" in "foo_msgs/Bar[] b")
+_MSG_FIELD_TYPE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+")
+_NAME = r"[a-zA-Z][a-zA-Z0-9_]*"
+_TYPE_RE = re.compile(rf"^({_NAME})/(?:({_NAME})/)?({_NAME})$")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Message definitions (from the installed ROS packages)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def normalize_type(msg_type: str) -> str:
+    """``pkg/msg/Type`` for ``pkg/msg/Type`` or ``pkg/Type`` (ValueError for anything else)."""
+    if not isinstance(msg_type, str):
+        raise ValueError(f"message type must be a string like 'std_msgs/msg/Float64', got {msg_type!r}")
+    m = _TYPE_RE.match(msg_type.strip())
+    if m is None:
+        raise ValueError(f"message type {msg_type!r} is not of the form 'pkg/msg/Type'")
+    pkg, ns, name = m.group(1), m.group(2) or "msg", m.group(3)
+    if ns != "msg":
+        raise ValueError(f"message type {msg_type!r}: only messages ('pkg/msg/Type') can be recorded")
+    return f"{pkg}/msg/{name}"
+
+
+def _share_dirs() -> list[Path]:
+    """Candidate ``share`` directories: AMENT_PREFIX_PATH prefixes, this interpreter's prefix, /opt/ros/jazzy."""
+    prefixes: list[Path] = [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    prefixes += [Path(sys.prefix), Path(sys.base_prefix), Path("/opt/ros/jazzy")]
+    out: list[Path] = []
+    for p in prefixes:
+        share = p / "share"
+        if share.is_dir() and share not in out:
+            out.append(share)
+    return out
+
+
+def _interface_file(msg_type: str, ext: str) -> Path:
+    pkg, _, name = normalize_type(msg_type).split("/")
+    dirs = _share_dirs()
+    for share in dirs:
+        f = share / pkg / "msg" / f"{name}{ext}"
+        if f.is_file():
+            return f
+    # last resort: next to the package's Python module (PyPI ROS wheels install share/ under the prefix)
+    try:
+        spec = importlib.util.find_spec(pkg)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None and spec.origin:
+        for parent in Path(spec.origin).resolve().parents:
+            f = parent / "share" / pkg / "msg" / f"{name}{ext}"
+            if f.is_file():
+                return f
+    looked = ", ".join(str(d / pkg / "msg" / f"{name}{ext}") for d in dirs) or "(no share directory found)"
+    raise ValueError(f"no message definition for {msg_type}: {pkg}/msg/{name}{ext} not found (looked in {looked}); "
+                     f"install the package that provides it or set AMENT_PREFIX_PATH")
+
+
+@cache
+def _msg_text(msg_type: str) -> str:
+    return _interface_file(msg_type, ".msg").read_text(encoding="utf-8")
+
+
+def _msg_dependencies(text: str, package: str) -> list[str]:
+    """Non-primitive field types of a .msg text, as rosbag2 parses them (sorted, ``pkg/Type``)."""
+    deps: set[str] = set()
+    for m in _MSG_FIELD_TYPE.finditer(text):
+        t = m.group(1)
+        if t in _PRIMITIVES:
+            continue
+        deps.add(t if "/" in t else f"{package}/{t}")
+    return sorted(deps)
+
+
+@cache
+def message_definition(msg_type: str) -> str:
+    r"""The complete ``ros2msg`` definition of ``msg_type`` as rosbag2 (Jazzy) stores it in a bag.
+
+    The type's .msg text, then each dependency once (depth first, dependencies of a type in sorted order):
+    ``\\n`` + 80 ``=`` + ``\\nMSG: pkg/Type\\n`` + its .msg text. Raises ValueError naming the type if a
+    definition file is missing.
+    """
+    root = normalize_type(msg_type)
+    seen: set[str] = set()
+
+    def append(type_name: str, depth: int) -> str:
+        if depth <= 0:
+            raise ValueError(f"message definition of {root}: dependency recursion too deep at {type_name}")
+        text = _msg_text(normalize_type(type_name))
+        out = text
+        for dep in _msg_dependencies(text, type_name.split("/")[0]):
+            key = normalize_type(dep)
+            if key not in seen:
+                seen.add(key)
+                out += f"\n{DELIMITER}\nMSG: {dep}\n" + append(dep, depth - 1)
+        return out
+
+    return append(root, 50)
+
+
+@cache
+def type_description_hash(msg_type: str) -> str:
+    """The RIHS01 type hash of ``msg_type`` (from ``share/<pkg>/msg/<Type>.json``), or ``""`` if not installed."""
+    name = normalize_type(msg_type)
+    try:
+        data = json.loads(_interface_file(name, ".json").read_text(encoding="utf-8"))
+    except (ValueError, OSError):
+        return ""
+    for item in data.get("type_hashes", []):
+        if item.get("type_name") == name:
+            return str(item.get("hash_string", ""))
+    return ""
+
+
+def _first_field_type(text: str) -> str | None:
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split(None, 1)
+        if len(parts) < 2:
+            continue
+        if "=" in parts[1].split(None, 1)[0] or re.match(r"^[A-Z0-9_]+\s*=", parts[1]):
+            continue  # a constant
+        return re.sub(r"\[[^\]]*\]$", "", parts[0])
+    return None
+
+
+@cache
+def has_leading_stamp(msg_type: str) -> bool:
+    """True if the first field of ``msg_type`` is a ``std_msgs/Header`` or a ``builtin_interfaces/Time``.
+
+    For those types the stamp is the first 8 bytes of the CDR payload (see :func:`cdr_leading_stamp_ns`).
+    """
+    first = _first_field_type(_msg_text(normalize_type(msg_type)))
+    return first in ("std_msgs/Header", "Header", "builtin_interfaces/Time")
+
+
+_LE_STAMP = struct.Struct("<iI")
+_BE_STAMP = struct.Struct(">iI")
+
+
+def cdr_leading_stamp_ns(data: bytes | memoryview) -> int:
+    """Nanoseconds of the ``builtin_interfaces/Time`` at the start of a CDR message (header.stamp, Clock.clock).
+
+    ``data`` is the serialised message including its 4-byte encapsulation header (byte 1 is 1 for little
+    endian). Only meaningful when :func:`has_leading_stamp` is true for the type. Raises ValueError on a short
+    buffer or a negative stamp.
+    """
+    if len(data) < 12:
+        raise ValueError(f"CDR message too short for a stamp: {len(data)} bytes")
+    sec, nsec = (_LE_STAMP if data[1] & 1 else _BE_STAMP).unpack_from(data, 4)
+    if sec < 0:
+        raise ValueError(f"negative stamp in CDR message: sec={sec}")
+    return sec * NS + nsec
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# QoS (as rosbag2 writes it)
+# ---------------------------------------------------------------------------------------------------------------
+
+_INFINITE = {"sec": 9223372036, "nsec": 854775807}
+
+
+def _duration_dict(value: Any) -> dict[str, int]:
+    if isinstance(value, Mapping):
+        return {"sec": int(value["sec"]), "nsec": int(value["nsec"])}
+    ns = getattr(value, "nanoseconds", value)
+    ns = int(ns)
+    if ns >= 9223372036854775807 or ns < 0:
+        return dict(_INFINITE)
+    return {"sec": ns // NS, "nsec": ns % NS}
+
+
+def _policy_name(value: Any) -> str:
+    if isinstance(value, str):
+        return value.lower()
+    name = getattr(value, "name", None)
+    if name is None:
+        raise ValueError(f"QoS policy {value!r} has no name")
+    name = name.lower()
+    return "system_default" if name == "system_default" else name
+
+
+def normalize_qos(profiles: Iterable[Any] | None) -> list[dict[str, Any]]:
+    """QoS profiles in rosbag2 metadata version 9 form (a list of mappings, lower-case policy names).
+
+    Each item is a mapping with the rosbag2 keys, or an object with the attributes of an ``rclpy.qos.QoSProfile``
+    (history, depth, reliability, durability, deadline, lifespan, liveliness, liveliness_lease_duration,
+    avoid_ros_namespace_conventions); policies may be enums or strings, durations ``rclpy.duration.Duration``,
+    integer ns or ``{sec, nsec}``.
+    """
+    out: list[dict[str, Any]] = []
+    for p in profiles or ():
+        get = p.get if isinstance(p, Mapping) else lambda k, d=None, _p=p: getattr(_p, k, d)
+        try:
+            out.append({
+                "history": _policy_name(get("history", "unknown")),
+                "depth": int(get("depth", 0)),
+                "reliability": _policy_name(get("reliability", "unknown")),
+                "durability": _policy_name(get("durability", "unknown")),
+                "deadline": _duration_dict(get("deadline", 0)),
+                "lifespan": _duration_dict(get("lifespan", 0)),
+                "liveliness": _policy_name(get("liveliness", "unknown")),
+                "liveliness_lease_duration": _duration_dict(get("liveliness_lease_duration", 0)),
+                "avoid_ros_namespace_conventions": bool(get("avoid_ros_namespace_conventions", False)),
+            })
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"bad QoS profile {p!r}: {exc}") from exc
+    return out
+
+
+def _qos_yaml_string(profiles: list[dict[str, Any]]) -> str:
+    """The QoS list as one YAML string (MCAP channel metadata, rosbag2_storage_mcap style); ``""`` if empty."""
+    return yaml.safe_dump(profiles, sort_keys=False, default_flow_style=False).strip() if profiles else ""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Writer
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Topic:
+    name: str
+    msg_type: str
+    channel_id: int
+    qos: list[dict[str, Any]]
+    serialization_format: str = "cdr"
+    count: int = 0
+
+
+class BagWriter:
+    """Write a rosbag2 (Jazzy, MCAP) bag folder: ``BagWriter(path).add_topic(...); .write(...); .close()``.
+
+    ``path`` is the bag folder; it is created and must not exist or be empty. ``name`` is the stem of the MCAP
+    file (default: the folder's name), which is ``<name>_0.mcap``. ``chunk_size`` (bytes) and ``flush_period``
+    (wall s) bound what a SIGKILL can lose (see the module docstring). Use it as a context manager; ``close()``
+    is idempotent and writes the MCAP summary and indexes, then ``metadata.yaml``.
+
+    Not thread safe: call it from one thread (the recorder's single-threaded executor).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], name: str | None = None, *,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, flush_period: float = DEFAULT_FLUSH_PERIOD) -> None:
+        self.path = Path(path)
+        if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            raise ValueError(f"bag folder {self.path} already exists and is not empty (refusing to overwrite)")
+        if int(chunk_size) < 1024:
+            raise ValueError(f"chunk_size must be >= 1024 bytes, got {chunk_size}")
+        if not (0.0 < float(flush_period) <= 60.0):
+            raise ValueError(f"flush_period must be in (0, 60] s, got {flush_period}")
+        stem = name if name is not None else self.path.name
+        if not stem or "/" in stem or stem in (".", ".."):
+            raise ValueError(f"bad bag file name {stem!r}")
+        self.name = stem
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.mcap_path = self.path / f"{stem}_0.mcap"
+        self._file = open(self.mcap_path, "wb")  # closed in close()
+        self._mcap = McapWriter(self._file, chunk_size=int(chunk_size), compression=CompressionType.NONE,
+                                index_types=IndexType.ALL, use_chunking=True)
+        self._mcap.start(profile="ros2", library="satellite_sim.bag (rosbag2 Jazzy compatible)")
+        self._flush_period = float(flush_period)
+        self._schemas: dict[str, int] = {}
+        self._topics: dict[str, _Topic] = {}
+        self._pending = False
+        self._pending_since = 0.0
+        self._min_t: int | None = None
+        self._max_t: int | None = None
+        self.message_count = 0
+        self.closed = False
+
+    # -- setup ---------------------------------------------------------------------------------------------------
+
+    def add_topic(self, name: str, msg_type: str, qos: Iterable[Any] | None = None,
+                  serialization_format: str = "cdr") -> None:
+        """Declare a topic (before its first message). ``qos``: the offered QoS profiles (see normalize_qos).
+
+        The MCAP channel is registered with the topic's first message (or at close), so the QoS stored in the
+        channel and in metadata.yaml are those known at that moment: rosbags matches a topic's connection in
+        metadata.yaml to its MCAP channel by them. Declaring a topic again with the same type is allowed (it
+        updates the QoS if the channel is not registered yet); with another type it is a ValueError.
+        """
+        self._check_open()
+        if not isinstance(name, str) or not name.startswith("/") or len(name) < 2:
+            raise ValueError(f"topic name must be an absolute ROS name like '/arm/joint_states', got {name!r}")
+        mtype = normalize_type(msg_type)
+        if serialization_format != "cdr":
+            raise ValueError(f"serialization_format must be 'cdr', got {serialization_format!r}")
+        profiles = normalize_qos(qos)
+        if name in self._topics:
+            t = self._topics[name]
+            if t.msg_type != mtype:
+                raise ValueError(f"topic {name} already declared with type {t.msg_type}, not {mtype}")
+            if profiles and t.channel_id < 0:
+                t.qos = profiles
+            return
+        if mtype not in self._schemas:
+            text = message_definition(mtype)
+            self._schemas[mtype] = self._mcap.register_schema(name=mtype, encoding="ros2msg",
+                                                              data=text.encode("utf-8"))
+        self._topics[name] = _Topic(name, mtype, -1, profiles, serialization_format)
+
+    def _register(self, t: _Topic) -> int:
+        t.channel_id = self._mcap.register_channel(
+            topic=t.name, message_encoding="cdr", schema_id=self._schemas[t.msg_type],
+            metadata={"offered_qos_profiles": _qos_yaml_string(t.qos),
+                      "topic_type_hash": type_description_hash(t.msg_type)})
+        return t.channel_id
+
+    def set_offered_qos(self, name: str, qos: Iterable[Any]) -> bool:
+        """Set the offered QoS profiles of ``name``; False (and no change) once its channel is registered."""
+        if name not in self._topics:
+            raise ValueError(f"unknown topic {name!r}: add_topic() it first")
+        profiles = normalize_qos(qos)
+        t = self._topics[name]
+        if t.channel_id >= 0:
+            return False
+        t.qos = profiles
+        return True
+
+    def is_registered(self, name: str) -> bool:
+        """True once the topic's MCAP channel exists (after its first message): its QoS is then fixed."""
+        t = self._topics.get(name)
+        return t is not None and t.channel_id >= 0
+
+    # -- writing -------------------------------------------------------------------------------------------------
+
+    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
+              sequence: int = 0) -> None:
+        """Append one serialised (CDR) message of ``topic`` with message time ``log_time_ns`` (ns, >= 0)."""
+        t = self._topics.get(topic)
+        if t is None or self.closed:
+            self._check_open()
+            raise ValueError(f"unknown topic {topic!r}: add_topic() it first")
+        if log_time_ns < 0:
+            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        cid = t.channel_id if t.channel_id >= 0 else self._register(t)
+        self._mcap.add_message(channel_id=cid, log_time=log_time_ns, data=data,
+                               publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                               sequence=sequence & 0xFFFFFFFF)
+        t.count += 1
+        self.message_count += 1
+        if self._min_t is None or log_time_ns < self._min_t:
+            self._min_t = log_time_ns
+        if self._max_t is None or log_time_ns > self._max_t:
+            self._max_t = log_time_ns
+        now = time.monotonic()
+        if not self._pending:
+            self._pending = True
+            self._pending_since = now
+        elif now - self._pending_since >= self._flush_period:
+            self.flush()
+
+    def flush_if_due(self) -> bool:
+        """Close the current chunk if its oldest message is ``flush_period`` old; return True if it did."""
+        if self._pending and not self.closed and time.monotonic() - self._pending_since >= self._flush_period:
+            self.flush()
+            return True
+        return False
+
+    def flush(self) -> None:
+        """Close the current chunk (if it holds messages) and hand everything written so far to the OS."""
+        self._check_open()
+        self._mcap.flush()
+        self._pending = False
+
+    # -- finalisation --------------------------------------------------------------------------------------------
+
+    @property
+    def topic_counts(self) -> dict[str, int]:
+        """Messages written per topic so far."""
+        return {n: t.count for n, t in self._topics.items()}
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """Declared topics and their types."""
+        return {n: t.msg_type for n, t in self._topics.items()}
+
+    def metadata(self) -> dict[str, Any]:
+        """The ``metadata.yaml`` content (as a dict) for what has been written so far."""
+        start = self._min_t or 0
+        duration = (self._max_t - self._min_t) if self._min_t is not None and self._max_t is not None else 0
+        fname = self.mcap_path.name
+        return {"rosbag2_bagfile_information": _metadata_dict(
+            start, duration, self.message_count,
+            [(t.name, t.msg_type, t.serialization_format, t.qos, type_description_hash(t.msg_type), t.count)
+             for t in self._topics.values()], fname)}
+
+    def close(self) -> None:
+        """Finish the MCAP file (summary, indexes) and write ``metadata.yaml``; idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            for t in self._topics.values():
+                if t.channel_id < 0:
+                    self._register(t)
+            info = self.metadata()
+            self._mcap.add_metadata("rosbag2", {
+                "serialized_metadata": yaml.safe_dump(info["rosbag2_bagfile_information"], sort_keys=False),
+                "ROS_DISTRO": ROS_DISTRO})
+            self._mcap.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+        _write_metadata_file(self.path, info)
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise ValueError(f"bag {self.path} is closed")
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _metadata_dict(start: int, duration: int, count: int,
+                   topics: Sequence[tuple[str, str, str, list[dict[str, Any]], str, int]],
+                   fname: str) -> dict[str, Any]:
+    """rosbag2 v9 ``rosbag2_bagfile_information`` (keys in the order rosbag2 writes them)."""
+    return {
+        "version": ROSBAG2_VERSION,
+        "storage_identifier": "mcap",
+        "duration": {"nanoseconds": int(duration)},
+        "starting_time": {"nanoseconds_since_epoch": int(start)},
+        "message_count": int(count),
+        "topics_with_message_count": [
+            {"topic_metadata": {"name": name, "type": mtype, "serialization_format": fmt,
+                                "offered_qos_profiles": qos, "type_description_hash": h},
+             "message_count": int(n)}
+            for name, mtype, fmt, qos, h, n in topics],
+        "compression_format": "",
+        "compression_mode": "",
+        "relative_file_paths": [fname],
+        "files": [{"path": fname, "starting_time": {"nanoseconds_since_epoch": int(start)},
+                   "duration": {"nanoseconds": int(duration)}, "message_count": int(count)}],
+        "custom_data": None,
+        "ros_distro": ROS_DISTRO,
+    }
+
+
+def _write_metadata_file(folder: Path, info: dict[str, Any]) -> None:
+    tmp = folder / (METADATA_FILE + ".tmp")
+    tmp.write_text(yaml.safe_dump(info, sort_keys=False, default_flow_style=False), encoding="utf-8")
+    os.replace(tmp, folder / METADATA_FILE)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _mcap_files(path: Path) -> list[Path]:
+    """The MCAP files of a bag folder (from metadata.yaml if present, else ``*.mcap``), or ``[path]``."""
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise ValueError(f"no bag at {path}: not a folder or an .mcap file")
+    meta = path / METADATA_FILE
+    if meta.is_file():
+        info = _load_metadata(meta)
+        files = [path / Path(p).name for p in info.get("relative_file_paths", [])]
+        if files and all(f.is_file() for f in files):
+            return files
+    files = sorted(path.glob("*.mcap"))
+    if not files:
+        raise ValueError(f"no .mcap file in bag folder {path}")
+    return files
+
+
+def _load_metadata(meta: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(meta.read_text(encoding="utf-8"))
+        return data["rosbag2_bagfile_information"]
+    except (yaml.YAMLError, KeyError, TypeError) as exc:
+        raise ValueError(f"{meta}: not a rosbag2 metadata file ({exc})") from exc
+
+
+@dataclass
+class _Scan:
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    times: dict[int, list[int]] = field(default_factory=dict)
+    complete: bool = False  # reached the footer
+    error: str = ""
+
+
+def _iter_records_robust(f: io.BufferedReader, scan: _Scan) -> Iterator[Any]:
+    """Records of an MCAP stream in file order, stopping quietly at a truncated or corrupt tail."""
+    reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=False)
+    try:
+        for rec in reader.records:
+            if isinstance(rec, Chunk):
+                try:
+                    records = breakup_chunk(rec, validate_crc=True)
+                except (McapError, EOFError, ValueError, struct.error) as exc:
+                    scan.error = f"corrupt chunk ({type(exc).__name__}): {exc}"
+                    return
+                yield from records
+                continue
+            yield rec
+            if isinstance(rec, Footer):
+                scan.complete = True
+    except (McapError, EOFError, ValueError, struct.error, IndexError) as exc:
+        scan.error = f"file ends early ({type(exc).__name__}): the writer did not finish"
+
+
+def _scan_messages(mcap_path: Path, scan: _Scan) -> Iterator[Message]:
+    with open(mcap_path, "rb") as f:
+        for rec in _iter_records_robust(f, scan):
+            if isinstance(rec, Schema):
+                scan.schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                scan.channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                yield rec
+            elif isinstance(rec, DataEnd):
+                return  # the summary section repeats schemas/channels only
+
+
+def _summary(mcap_path: Path) -> tuple[Any, dict[str, dict[str, str]]] | None:
+    """(summary, metadata records) from an MCAP file with a footer, or None if it has none."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(mcap_path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None or summary.statistics is None:
+                return None
+            metas = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            return summary, metas
+    except (McapError, EOFError, ValueError, struct.error, OSError):
+        return None
+
+
+def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """What ``ros2 bag info`` shows, as a dict.
+
+    Keys: ``path``, ``source`` (``metadata.yaml``, ``mcap summary`` or ``mcap scan``), ``complete`` (False for a
+    bag whose writer did not finish), ``files``, ``storage_identifier``, ``start_ns``, ``end_ns``,
+    ``duration_ns``, ``duration_s``, ``message_count`` and ``topics``: ``{name: {type, count, rate_hz,
+    serialization_format, offered_qos_profiles}}``. ``rate_hz`` is (count - 1) / (last - first message time)
+    of that topic when the messages are scanned, else count / bag duration (metadata and summary do not hold
+    per-topic time ranges).
+    """
+    p = Path(path)
+    meta = p / METADATA_FILE if p.is_dir() else None
+    if meta is not None and meta.is_file():
+        m = _load_metadata(meta)
+        start = int(m["starting_time"]["nanoseconds_since_epoch"])
+        dur = int(m["duration"]["nanoseconds"])
+        topics = {}
+        for t in m.get("topics_with_message_count", []):
+            tm = t["topic_metadata"]
+            n = int(t["message_count"])
+            qos = tm.get("offered_qos_profiles", [])
+            if isinstance(qos, str):
+                qos = yaml.safe_load(qos) or []
+            topics[tm["name"]] = {"type": tm["type"], "count": n, "rate_hz": _rate(n, dur),
+                                  "serialization_format": tm.get("serialization_format", "cdr"),
+                                  "offered_qos_profiles": qos}
+        return _info(p, "metadata.yaml", True, [str(p / f) for f in m.get("relative_file_paths", [])],
+                     m.get("storage_identifier", "mcap"), start, dur, int(m["message_count"]), topics)
+    files = _mcap_files(p)
+    summaries = [_summary(f) for f in files]
+    if all(s is not None for s in summaries):
+        counts: dict[str, list[Any]] = {}
+        start, end, total = None, None, 0
+        for s, _ in summaries:  # type: ignore[misc]
+            st = s.statistics
+            total += st.message_count
+            if st.message_count:
+                start = st.message_start_time if start is None else min(start, st.message_start_time)
+                end = st.message_end_time if end is None else max(end, st.message_end_time)
+            for cid, ch in s.channels.items():
+                sch = s.schemas.get(ch.schema_id)
+                entry = counts.setdefault(ch.topic, [sch.name if sch else "", 0, ch.metadata])
+                entry[1] += st.channel_message_counts.get(cid, 0)
+        start = start or 0
+        dur = (end - start) if end is not None else 0
+        topics = {name: {"type": t, "count": n, "rate_hz": _rate(n, dur), "serialization_format": "cdr",
+                         "offered_qos_profiles": yaml.safe_load(md.get("offered_qos_profiles", "") or "[]") or []}
+                  for name, (t, n, md) in counts.items()}
+        return _info(p, "mcap summary", True, [str(f) for f in files], "mcap", start, dur, total, topics)
+    # no summary: scan the chunks that made it to disk
+    per_topic: dict[str, dict[str, Any]] = {}
+    complete = True
+    errors = []
+    for f in files:
+        scan = _Scan()
+        for msg in _scan_messages(f, scan):
+            scan.times.setdefault(msg.channel_id, []).append(msg.log_time)
+        complete &= scan.complete
+        if scan.error:
+            errors.append(f"{f.name}: {scan.error}")
+        for cid, ch in scan.channels.items():
+            sch = scan.schemas.get(ch.schema_id)
+            entry = per_topic.setdefault(ch.topic, {"type": sch.name if sch else "", "times": [],
+                                                    "qos": ch.metadata.get("offered_qos_profiles", "")})
+            entry["times"] += scan.times.get(cid, [])
+    all_t = [t for e in per_topic.values() for t in e["times"]]
+    start = min(all_t) if all_t else 0
+    dur = (max(all_t) - start) if all_t else 0
+    topics = {}
+    for name, e in per_topic.items():
+        ts = e["times"]
+        span = (max(ts) - min(ts)) if len(ts) > 1 else 0
+        topics[name] = {"type": e["type"], "count": len(ts),
+                        "rate_hz": ((len(ts) - 1) * NS / span) if span > 0 else 0.0,
+                        "serialization_format": "cdr",
+                        "offered_qos_profiles": yaml.safe_load(e["qos"] or "[]") or []}
+    info = _info(p, "mcap scan", complete, [str(f) for f in files], "mcap", start, dur, len(all_t), topics)
+    if errors:
+        info["warnings"] = errors
+    return info
+
+
+def _rate(n: int, duration_ns: int) -> float:
+    return n * NS / duration_ns if duration_ns > 0 else 0.0
+
+
+def _info(p: Path, source: str, complete: bool, files: list[str], storage: str, start: int, dur: int,
+          count: int, topics: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    return {"path": str(p), "source": source, "complete": complete, "files": files, "storage_identifier": storage,
+            "start_ns": start, "end_ns": start + dur, "duration_ns": dur, "duration_s": dur / NS,
+            "message_count": count, "topics": dict(sorted(topics.items()))}
+
+
+def format_info(info: Mapping[str, Any]) -> str:
+    """A ``ros2 bag info``-like text for a :func:`bag_info` dict."""
+    import datetime as _dt
+
+    start = info["start_ns"]
+    when = _dt.datetime.fromtimestamp(start / NS, tz=_dt.UTC).isoformat() if start > 10 * 365 * 86400 * NS \
+        else "(simulated time)"
+    lines = [
+        f"Files:             {', '.join(Path(f).name for f in info['files'])}",
+        f"Bag size:          {sum(Path(f).stat().st_size for f in info['files'] if Path(f).exists())} B",
+        f"Storage id:        {info['storage_identifier']}",
+        f"Read from:         {info['source']}" + ("" if info["complete"] else " (INCOMPLETE: writer did not finish)"),
+        f"Duration:          {info['duration_s']:.9f}s",
+        f"Start:             {start / NS:.9f} s {when}",
+        f"End:               {info['end_ns'] / NS:.9f} s",
+        f"Messages:          {info['message_count']}",
+        "Topic information:",
+    ]
+    width = max((len(n) for n in info["topics"]), default=0)
+    for name, t in info["topics"].items():
+        lines.append(f"  Topic: {name:<{width}} | Type: {t['type']} | Count: {t['count']} | "
+                     f"Rate: {t['rate_hz']:.2f} Hz | Serialization Format: {t['serialization_format']}")
+    for w in info.get("warnings", []):
+        lines.append(f"Warning: {w}")
+    return "\n".join(lines)
+
+
+def _python_type(msg_type: str) -> Any | None:
+    pkg, _, name = normalize_type(msg_type).split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except (ImportError, AttributeError):
+        return None
+
+
+def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = None, raw: bool = False,
+                  log_time_order: bool = True) -> Iterator[tuple[str, str, int, Any]]:
+    """Yield ``(topic, msg_type, log_time_ns, message)`` for the messages of a bag (folder or .mcap file).
+
+    ``message`` is the raw CDR ``bytes`` if ``raw``, else the deserialised message: an instance of the ROS
+    Python class (``rclpy.serialization.deserialize_message``) when the package is importable, else a dynamic
+    object decoded from the bag's own ``ros2msg`` schema by ``mcap_ros2``. Finished bags are read through the
+    MCAP indexes (in log time order if ``log_time_order``); bags of a killed writer are scanned, in file order,
+    up to the last complete chunk.
+    """
+    wanted = set(topics) if topics is not None else None
+    decoders: dict[str, Any] = {}
+
+    def decode(mtype: str, schema: Schema | None, data: bytes) -> Any:
+        if raw:
+            return data
+        fn = decoders.get(mtype)
+        if fn is None:
+            cls = _python_type(mtype)
+            if cls is not None:
+                from rclpy.serialization import deserialize_message
+
+                def fn(b: bytes, _c: Any = cls) -> Any:
+                    return deserialize_message(b, _c)
+            else:
+                if schema is None:
+                    raise ValueError(f"no schema for {mtype} in the bag and no Python type installed")
+                from mcap_ros2._dynamic import generate_dynamic
+
+                fn = generate_dynamic(schema.name, schema.data.decode("utf-8"))[schema.name]
+            decoders[mtype] = fn
+        return fn(data)
+
+    for f in _mcap_files(Path(path)):
+        if _summary(f) is not None:
+            from mcap.reader import make_reader
+
+            with open(f, "rb") as fh:
+                reader = make_reader(fh)
+                for schema, channel, message in reader.iter_messages(
+                        topics=list(wanted) if wanted is not None else None, log_time_order=log_time_order):
+                    mtype = schema.name if schema else ""
+                    yield channel.topic, mtype, message.log_time, decode(mtype, schema, message.data)
+        else:
+            scan = _Scan()
+            for message in _scan_messages(f, scan):
+                ch = scan.channels.get(message.channel_id)
+                if ch is None or (wanted is not None and ch.topic not in wanted):
+                    continue
+                schema = scan.schemas.get(ch.schema_id)
+                mtype = schema.name if schema else ""
+                yield ch.topic, mtype, message.log_time, decode(mtype, schema, message.data)
+
+
+def reindex(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Make a killed writer's bag a finished one: rewrite its MCAP from the readable chunks, write metadata.yaml.
+
+    The original file is kept as ``<name>_0.mcap.truncated``; the new ``<name>_0.mcap`` holds every message of
+    the complete chunks (schemas and channels copied as they were), with summary and indexes, so every reader
+    (``rosbags`` needs the MCAP footer) opens it. Returns the metadata written. ValueError if the folder already
+    has a metadata.yaml or holds more than one .mcap file.
+    """
+    p = Path(path)
+    if not p.is_dir():
+        raise ValueError(f"{p} is not a bag folder")
+    if (p / METADATA_FILE).exists():
+        raise ValueError(f"{p / METADATA_FILE} exists already: the bag is finished")
+    files = _mcap_files(p)
+    if len(files) != 1:
+        raise ValueError(f"reindex handles one .mcap file per bag, found {len(files)}")
+    src = files[0]
+    kept = src.with_name(src.name + ".truncated")
+    os.replace(src, kept)
+    scan = _Scan()
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    counts: dict[int, int] = {}
+    t_min: int | None = None
+    t_max: int | None = None
+    with open(src, "wb") as out:
+        w = McapWriter(out, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType.NONE)
+        w.start(profile="ros2", library="satellite_sim.bag reindex")
+        for msg in _scan_messages(kept, scan):
+            ch = scan.channels.get(msg.channel_id)
+            if ch is None:
+                continue
+            if ch.id not in channel_ids:
+                sch = scan.schemas.get(ch.schema_id)
+                if sch is not None and sch.id not in schema_ids:
+                    schema_ids[sch.id] = w.register_schema(sch.name, sch.encoding, sch.data)
+                channel_ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                        schema_ids.get(ch.schema_id, 0), dict(ch.metadata))
+            w.add_message(channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            counts[ch.id] = counts.get(ch.id, 0) + 1
+            t_min = msg.log_time if t_min is None else min(t_min, msg.log_time)
+            t_max = msg.log_time if t_max is None else max(t_max, msg.log_time)
+        # topics declared but without a readable message are kept too
+        for ch in scan.channels.values():
+            if ch.id not in channel_ids:
+                sch = scan.schemas.get(ch.schema_id)
+                if sch is not None and sch.id not in schema_ids:
+                    schema_ids[sch.id] = w.register_schema(sch.name, sch.encoding, sch.data)
+                channel_ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                        schema_ids.get(ch.schema_id, 0), dict(ch.metadata))
+        topics = []
+        for cid, ch in scan.channels.items():
+            sch = scan.schemas.get(ch.schema_id)
+            mtype = sch.name if sch else ""
+            qos = yaml.safe_load(ch.metadata.get("offered_qos_profiles", "") or "[]") or []
+            topics.append((ch.topic, mtype, "cdr", normalize_qos(qos), ch.metadata.get("topic_type_hash", ""),
+                           counts.get(cid, 0)))
+        start = t_min or 0
+        dur = (t_max - t_min) if t_min is not None and t_max is not None else 0
+        total = sum(counts.values())
+        info = {"rosbag2_bagfile_information": _metadata_dict(start, dur, total, topics, src.name)}
+        w.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(info["rosbag2_bagfile_information"],
+                                                                         sort_keys=False), "ROS_DISTRO": ROS_DISTRO})
+        w.finish()
+    _write_metadata_file(p, info)
+    return info
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Checks
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One problem found by :func:`check_bag`: ``kind`` is ``missing``, ``gap`` or ``rate_drop``.
+
+    ``start_ns``/``end_ns`` delimit it in message time; ``detail`` says what was expected and seen.
+    """
+
+    topic: str
+    kind: str
+    start_ns: int
+    end_ns: int
+    detail: str
+
+    def __str__(self) -> str:
+        """One line: topic, kind, times in s, detail."""
+        return f"{self.topic}: {self.kind} {self.start_ns / NS:.3f}..{self.end_ns / NS:.3f} s: {self.detail}"
+
+
+def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float | None] | None = None,
+              gap_factor: float = 3.0, rate_tolerance: float = 0.8, window_s: float = 1.0) -> list[Finding]:
+    """Gaps and rate drops per topic, in message time (header stamps: simulated time in lockstep).
+
+    ``expected_rates`` maps topic -> nominal rate in Hz (``None``: skip that topic); topics not in it are
+    checked against their own median message interval. A ``gap`` is an interval between consecutive messages
+    longer than ``gap_factor`` nominal periods; a ``rate_drop`` is a run of ``window_s`` windows (from the
+    topic's first message to its last) holding fewer than ``rate_tolerance`` x nominal rate x window messages;
+    a topic named in ``expected_rates`` with a rate but absent or empty is ``missing``. Findings are sorted by
+    topic and time.
+    """
+    if gap_factor <= 1.0:
+        raise ValueError(f"gap_factor must be > 1, got {gap_factor}")
+    if not (0.0 < rate_tolerance <= 1.0):
+        raise ValueError(f"rate_tolerance must be in (0, 1], got {rate_tolerance}")
+    if window_s <= 0.0:
+        raise ValueError(f"window_s must be > 0, got {window_s}")
+    expected = dict(expected_rates or {})
+    for name, rate in expected.items():
+        if rate is not None and not rate > 0.0:
+            raise ValueError(f"expected rate of {name} must be > 0 Hz or None, got {rate}")
+    times: dict[str, list[int]] = {}
+    for topic, _, t, _ in read_messages(path, raw=True, log_time_order=False):
+        times.setdefault(topic, []).append(t)
+    findings: list[Finding] = []
+    for name, rate in expected.items():
+        if rate is not None and not times.get(name):
+            findings.append(Finding(name, "missing", 0, 0, f"no messages (expected {rate:g} Hz)"))
+    for name, ts in sorted(times.items()):
+        if name in expected and expected[name] is None:
+            continue
+        ts.sort()
+        if len(ts) < 2:
+            continue
+        dts = [b - a for a, b in itertools.pairwise(ts)]
+        positive = sorted(d for d in dts if d > 0)
+        if name in expected:
+            period = NS / float(expected[name])  # type: ignore[arg-type]
+        elif positive:
+            period = float(positive[len(positive) // 2])
+        else:
+            continue
+        rate = NS / period
+        for a, d in zip(ts, dts, strict=False):
+            if d > gap_factor * period:
+                findings.append(Finding(name, "gap", a, a + d,
+                                        f"{d / NS:.4f} s without a message (nominal period {period / NS:.4f} s)"))
+        win = int(window_s * NS)
+        need = rate_tolerance * rate * window_s
+        start, end = ts[0], ts[-1]
+        nwin = max(1, int((end - start) // win))
+        counts = [0] * nwin
+        for t in ts:
+            k = min(int((t - start) // win), nwin - 1)
+            counts[k] += 1
+        k = 0
+        while k < nwin:
+            if counts[k] < need and (end - start) >= win:
+                j = k
+                while j + 1 < nwin and counts[j + 1] < need:
+                    j += 1
+                seen = sum(counts[k:j + 1]) / ((j - k + 1) * window_s)
+                findings.append(Finding(name, "rate_drop", start + k * win, start + (j + 1) * win,
+                                        f"{seen:.1f} Hz < {rate_tolerance:.0%} of {rate:.1f} Hz"))
+                k = j + 1
+            else:
+                k += 1
+    findings.sort(key=lambda f: (f.topic, f.start_ns, f.kind))
+    return findings
+

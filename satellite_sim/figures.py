@@ -1,0 +1,293 @@
+"""The paper's figures, drawn from recorded bags alone.
+
+``load_run(bag)`` reads one bag (a rosbag2 folder or an ``.mcap`` file) into time series; ``draw_figures(runs,
+out_dir)`` draws, for the runs side by side (normally ``momentum_dumping`` and ``com_control``):
+
+* ``fig3_5_workspace.png``: contact force, CoM position, manipulability (the paper's Fig. 3 and Fig. 5);
+* ``fig4_6_ee_momentum.png``: end-effector position error, linear and angular momentum (Fig. 4 and Fig. 6);
+* ``fig7_base_wrench.png``: base forces and torques commanded to the thrusters (Fig. 7);
+* ``fig8_base_attitude.png``: base attitude as roll, pitch, yaw (Fig. 8);
+* ``workspace.png``: in the spirit of Figs. 1-2, the distance from the system CoM to the target against the
+  radius of the maximum reachable workspace (a sphere about the CoM), over time, and a top view of the CoM
+  path and the reach circle at the start and the end.
+
+Topics used (DESIGN.md): ``/contact/wrench``, ``/controller/com``, ``/controller/manipulability``,
+``/controller/ee_pose``, ``/controller/target_pose`` (optional; without it the target is the first recorded
+end-effector pose, which is the controller's default), ``/controller/linear_momentum``,
+``/controller/angular_momentum``, ``/satellite/wrench_cmd``, ``/satellite/odom``. Times are the message log
+times (header stamps, simulated seconds in lockstep), relative to the bag's first message.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from satellite_sim.bag import read_messages
+
+TOPICS = {
+    "contact": "/contact/wrench",
+    "com": "/controller/com",
+    "manipulability": "/controller/manipulability",
+    "ee_pose": "/controller/ee_pose",
+    "target_pose": "/controller/target_pose",
+    "h_t": "/controller/linear_momentum",
+    "h_r": "/controller/angular_momentum",
+    "wrench_cmd": "/satellite/wrench_cmd",
+    "odom": "/satellite/odom",
+}
+
+
+@dataclass
+class Series:
+    """A time series: ``t`` (s, n), ``y`` (n x k)."""
+
+    t: np.ndarray
+    y: np.ndarray
+
+    @classmethod
+    def empty(cls, k: int) -> Series:
+        """A series with no samples and ``k`` columns."""
+        return cls(np.zeros(0), np.zeros((0, k)))
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        """Zero-order-hold sample at times ``t`` (the last value at or before each t; the first before it)."""
+        idx = np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, max(len(self.t) - 1, 0))
+        return self.y[idx]
+
+
+@dataclass
+class RunData:
+    """The time series of one run, from its bag."""
+
+    name: str
+    series: dict[str, Series] = field(default_factory=dict)
+
+    def get(self, key: str, k: int) -> Series:
+        """The series ``key`` or an empty one with ``k`` columns."""
+        return self.series.get(key, Series.empty(k))
+
+
+def _xyz(v: object) -> list[float]:
+    return [v.x, v.y, v.z]  # type: ignore[attr-defined]
+
+
+def _quat(o: object) -> list[float]:
+    return [o.x, o.y, o.z, o.w]  # type: ignore[attr-defined]
+
+
+def load_run(bag: str | os.PathLike[str], name: str | None = None, decimate_s: float = 0.01) -> RunData:
+    """Read the figure topics of ``bag`` into a :class:`RunData`.
+
+    ``decimate_s``: keep one sample per this many seconds per topic (the figures span minutes; 0 keeps all).
+    The contact wrench is never decimated below its changes: every sample where it changes is kept.
+    """
+    path = Path(bag)
+    run = RunData(name or path.name)
+    rows: dict[str, tuple[list[float], list[list[float]]]] = {k: ([], []) for k in TOPICS}
+    last_t: dict[str, float] = {}
+    last_contact: list[float] | None = None
+    t0: int | None = None
+    wanted = {v: k for k, v in TOPICS.items()}
+    for topic, _type, log_ns, msg in read_messages(path, topics=list(TOPICS.values())):
+        key = wanted[topic]
+        if t0 is None:
+            t0 = log_ns
+        t = (log_ns - t0) * 1e-9
+        if key == "contact":
+            value = _xyz(msg.wrench.force) + _xyz(msg.wrench.torque)
+            if value == last_contact and t - last_t.get(key, -math.inf) < decimate_s:
+                continue
+            last_contact = value
+        elif decimate_s > 0 and t - last_t.get(key, -math.inf) < decimate_s * (1 - 1e-9):
+            continue
+        last_t[key] = t
+        if key in ("com",):
+            value = _xyz(msg.point)
+        elif key in ("h_t", "h_r"):
+            value = _xyz(msg.vector)
+        elif key == "manipulability":
+            value = [msg.data]
+        elif key in ("ee_pose", "target_pose"):
+            value = _xyz(msg.pose.position) + _quat(msg.pose.orientation)
+        elif key == "wrench_cmd":
+            value = _xyz(msg.wrench.force) + _xyz(msg.wrench.torque)
+        elif key == "odom":
+            value = _xyz(msg.pose.pose.position) + _quat(msg.pose.pose.orientation)
+        rows[key][0].append(t)
+        rows[key][1].append(value)
+    for key, (ts, ys) in rows.items():
+        if ts:
+            run.series[key] = Series(np.array(ts), np.array(ys, dtype=float))
+    return run
+
+
+def quat_to_rpy(q: np.ndarray) -> np.ndarray:
+    """Quaternions (n x 4, x y z w) to roll, pitch, yaw (n x 3, rad; ZYX convention)."""
+    x, y, z, w = q.T
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.column_stack([roll, pitch, yaw])
+
+
+def ee_position_error(run: RunData) -> Series:
+    """End-effector position error ``p_e - p_t`` in ``world`` (m) over time."""
+    ee = run.get("ee_pose", 7)
+    if len(ee.t) == 0:
+        return Series.empty(3)
+    target = run.series.get("target_pose")
+    if target is None or len(target.t) == 0:
+        goal = np.repeat(ee.y[:1, :3], len(ee.t), axis=0)
+    else:
+        goal = target.at(ee.t)[:, :3]
+        goal[ee.t < target.t[0]] = ee.y[0, :3]
+    return Series(ee.t, ee.y[:, :3] - goal)
+
+
+def reach_radius(samples: int = 4000, seed: int = 0) -> float:
+    """Radius (m) of the maximum reachable workspace about the system CoM (the paper's ref. [7]).
+
+    For a free-floating robot with zero momentum the end-effector can reach, with the base attitude free, any
+    point at distance ``|p_e - p_c|`` achievable by some joint configuration; the radius is the largest such
+    distance, estimated here as the maximum over random joint configurations and the straight arm.
+    """
+    from space_robot_control.model import SpaceRobotModel
+
+    robot = SpaceRobotModel.default()
+    rng = np.random.default_rng(seed)
+    best = 0.0
+    candidates = [np.zeros(robot.n)] + [rng.uniform(robot.position_lower, robot.position_upper)
+                                        for _ in range(samples)]
+    for joints in candidates:
+        s = robot.state(robot.configuration(joints))
+        best = max(best, float(np.linalg.norm(s.ee_position - s.com_position)))
+    return best
+
+
+def _target_position(run: RunData) -> np.ndarray | None:
+    target = run.series.get("target_pose")
+    if target is not None and len(target.t):
+        return target.y[-1, :3]
+    ee = run.series.get("ee_pose")
+    return None if ee is None or len(ee.t) == 0 else ee.y[0, :3]
+
+
+def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: float | None = None) -> list[Path]:
+    """Draw the paper's figures for ``runs`` side by side into ``out_dir``; return the PNG paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ncol = max(len(runs), 1)
+    paths: list[Path] = []
+    comp = ("x", "y", "z")
+
+    def save(fig: object, name: str) -> None:
+        path = out / name
+        fig.tight_layout()  # type: ignore[attr-defined]
+        fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
+        plt.close(fig)  # type: ignore[arg-type]
+        paths.append(path)
+
+    def grid(nrow: int) -> tuple[object, np.ndarray]:
+        fig, axes = plt.subplots(nrow, ncol, figsize=(6.0 * ncol, 2.6 * nrow), sharex="col", squeeze=False)
+        return fig, axes
+
+    def lines(ax: object, s: Series, labels: tuple[str, ...], scale: float = 1.0, steps: bool = False) -> None:
+        for i, lab in enumerate(labels):
+            if len(s.t):
+                ax.plot(s.t, s.y[:, i] * scale, label=lab, lw=1.0,  # type: ignore[attr-defined]
+                        drawstyle="steps-post" if steps else "default")
+        ax.grid(True, alpha=0.3)  # type: ignore[attr-defined]
+        if len(s.t):
+            ax.legend(loc="upper right", fontsize=7)  # type: ignore[attr-defined]
+
+    # Fig. 3 / 5
+    fig, axes = grid(3)
+    for c, run in enumerate(runs):
+        lines(axes[0, c], run.get("contact", 6), tuple(f"F_{a}" for a in comp), steps=True)
+        axes[0, c].set_title(f"{run.name}: workspace (paper Fig. 3 / 5)")
+        axes[0, c].set_ylabel("contact force [N]")
+        lines(axes[1, c], run.get("com", 3), tuple(f"p_c,{a}" for a in comp))
+        axes[1, c].set_ylabel("CoM position [m]")
+        lines(axes[2, c], run.get("manipulability", 1), ("manipulability",))
+        axes[2, c].set_ylabel("manipulability (eq. 29) [-]")
+        axes[2, c].set_xlabel("time [s]")
+    save(fig, "fig3_5_workspace.png")
+
+    # Fig. 4 / 6
+    fig, axes = grid(3)
+    for c, run in enumerate(runs):
+        lines(axes[0, c], ee_position_error(run), tuple(f"e_{a}" for a in comp), scale=1000.0)
+        axes[0, c].set_title(f"{run.name}: end effector and momenta (paper Fig. 4 / 6)")
+        axes[0, c].set_ylabel("EE position error [mm]")
+        lines(axes[1, c], run.get("h_t", 3), tuple(f"h_t,{a}" for a in comp))
+        axes[1, c].set_ylabel("linear momentum [N s]")
+        lines(axes[2, c], run.get("h_r", 3), tuple(f"h_r,{a}" for a in comp))
+        axes[2, c].set_ylabel("angular momentum [N m s]")
+        axes[2, c].set_xlabel("time [s]")
+    save(fig, "fig4_6_ee_momentum.png")
+
+    # Fig. 7
+    fig, axes = grid(2)
+    for c, run in enumerate(runs):
+        w = run.get("wrench_cmd", 6)
+        lines(axes[0, c], Series(w.t, w.y[:, :3]), tuple(f"f_b,{a}" for a in comp), steps=True)
+        axes[0, c].set_title(f"{run.name}: base commands (paper Fig. 7)")
+        axes[0, c].set_ylabel("base force [N] (base_link)")
+        lines(axes[1, c], Series(w.t, w.y[:, 3:]), tuple(f"tau_b,{a}" for a in comp), steps=True)
+        axes[1, c].set_ylabel("base torque [N m] (base_link)")
+        axes[1, c].set_xlabel("time [s]")
+    save(fig, "fig7_base_wrench.png")
+
+    # Fig. 8
+    fig, axes = grid(1)
+    for c, run in enumerate(runs):
+        odom = run.get("odom", 7)
+        rpy = Series(odom.t, np.degrees(quat_to_rpy(odom.y[:, 3:7])) if len(odom.t) else np.zeros((0, 3)))
+        lines(axes[0, c], rpy, ("roll", "pitch", "yaw"))
+        axes[0, c].set_title(f"{run.name}: base attitude (paper Fig. 8)")
+        axes[0, c].set_ylabel("attitude [deg]")
+        axes[0, c].set_xlabel("time [s]")
+    save(fig, "fig8_base_attitude.png")
+
+    # Workspace (Figs. 1-2 in spirit)
+    r = reach_radius() if radius is None else radius
+    fig, axes = plt.subplots(2, ncol, figsize=(6.0 * ncol, 7.0), squeeze=False)
+    for c, run in enumerate(runs):
+        com = run.get("com", 3)
+        target = _target_position(run)
+        ax = axes[0, c]
+        if len(com.t) and target is not None:
+            dist = np.linalg.norm(com.y - target, axis=1)
+            ax.plot(com.t, dist, label="|p_target - p_c|")
+        ax.axhline(r, color="r", ls="--", label=f"reach radius about the CoM ({r:.2f} m)")
+        ax.set_title(f"{run.name}: target vs maximum reachable workspace")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("distance [m]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize=7)
+        ax = axes[1, c]
+        if len(com.t):
+            ax.plot(com.y[:, 0], com.y[:, 1], label="CoM path")
+            for idx, style, lab in ((0, "-", "start"), (-1, ":", "end")):
+                circle = plt.Circle(com.y[idx, :2], r, fill=False, ls=style, label=f"reach, {lab}")
+                ax.add_patch(circle)
+        if target is not None:
+            ax.plot(target[0], target[1], "r*", ms=12, label="target")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("world x [m]")
+        ax.set_ylabel("world y [m]")
+        ax.set_title("top view (world x-y)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7)
+    save(fig, "workspace.png")
+    return paths

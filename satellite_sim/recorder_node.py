@@ -1,0 +1,446 @@
+"""``recorder_node``: record the project's topics into a rosbag2 (Jazzy, MCAP) bag, losing nothing on a clean stop.
+
+Run: ``recorder_node --ros-args -p output:=bags/run1`` (or ``python -m satellite_sim.recorder_node ...``).
+
+Topics (DESIGN.md "Nodes, topics, types"; parameter ``topics``, default :data:`DEFAULT_TOPICS`)
+---------------------------------------------------------------------------------------------------
+``/clock`` rosgraph_msgs/Clock, ``/satellite/odom`` nav_msgs/Odometry, ``/arm/joint_states`` and ``/arm/effort_cmd``
+sensor_msgs/JointState, ``/satellite/wrench_cmd`` and ``/contact/wrench`` geometry_msgs/WrenchStamped,
+``/controller/target_pose`` and ``/controller/ee_pose`` geometry_msgs/PoseStamped, ``/controller/com``
+geometry_msgs/PointStamped, ``/controller/com_velocity``, ``/controller/linear_momentum`` and
+``/controller/angular_momentum`` geometry_msgs/Vector3Stamped, ``/controller/manipulability`` std_msgs/Float64,
+``/diagnostics`` diagnostic_msgs/DiagnosticArray, and every topic under ``/sim/`` (an entry ending in ``/`` is a
+prefix: its topics and their types are discovered at run time). An entry ``/name:pkg/msg/Type`` gives the type;
+a plain ``/name`` not in the table waits for discovery to learn it. ``discover: true`` records every topic that
+appears (except ``exclude`` and hidden ``/_...`` topics), like ``ros2 bag record -a``.
+
+Hot path: raw subscriptions (``raw=True``: CDR bytes, never deserialised); the message time is read from the
+first 8 bytes of the CDR payload (header.stamp, or Clock.clock) and the bytes go straight into the MCAP chunk
+(about 0.5 us + 5-9 us per message in-process). The rest of the cost is rclpy's SingleThreadedExecutor, which
+rebuilds its wait set from every entity for each message taken: so the node has one housekeeping timer and no
+QoS event handlers. Measured with bench/recorder.py on this 2-core machine: about 10 k messages/s sustained
+without loss at about one core (100 us per message), 460 us per message at 1 k messages/s (the wait loop).
+
+Message time (MCAP log time)
+----------------------------
+- Types whose first field is a ``std_msgs/Header`` or a ``builtin_interfaces/Time`` (all of the above except
+  the manipulability): the header stamp, i.e. the publisher's ROS time (simulated time in lockstep).
+- ``std_msgs/Float64`` (``/controller/manipulability``) and any other type without one: this node's ROS time at
+  reception (simulated time when ``use_sim_time`` is true: then it is the last ``/clock`` received, which can
+  trail the controller's step by about a step).
+- MCAP publish time: the DDS source timestamp (system clock) of the sample.
+
+QoS
+---
+Every subscription is RELIABLE, VOLATILE, KEEP_LAST ``history_depth`` (default 1000 = 1 s at 1 kHz). The
+recorder's worst pauses are a chunk write (< 5 ms for 256 KiB), a discovery pass (a few ms), Python's garbage
+collector (tens of ms) and being starved of CPU on a loaded 2-core machine (hundreds of ms); 1 s covers them
+with margin. Note that a reliable *publisher* with KEEP_LAST n overwrites samples not yet acknowledged, so the
+pause the whole chain survives is min(publisher depth, ``history_depth``) / rate (100 ms for the project's
+KEEP_LAST 100 publishers at 1 kHz). When a topic's publishers are discovered, the request is adapted to their
+offers as rosbag2 does: BEST_EFFORT if any publisher is best effort (a RELIABLE reader would silently never match
+it; the subscription is replaced and a warning logged), TRANSIENT_LOCAL if all are (latched ``/sim/`` topics).
+The offered profiles of the publishers are stored in the bag's metadata.
+
+Stopping
+--------
+SIGINT or SIGTERM (handlers installed by this node; rclpy's own are off so the context stays up): stop
+waiting for new work, drain the DDS reader queues (spin until no message arrived for ``drain_timeout`` s, at
+most ``drain_max`` s; a second signal skips the drain), close the bag (MCAP summary and indexes, then
+``metadata.yaml``), then log and publish on ``/diagnostics`` the received and written counts per topic (equal
+unless a write failed: that is counted as lost and makes the exit code 1). After a SIGKILL, the bag holds
+every message but those of the last ``flush_period`` s (chunks are closed at ``chunk_size`` bytes or
+``flush_period`` s, whichever comes first); see :mod:`satellite_sim.bag`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
+from space_robot_control.ros_util import ParamSpec, declare_parameters
+
+#: Topic -> type of every topic of DESIGN.md (the /sim/ coupling topics are discovered: their types are internal).
+TOPIC_TYPES: dict[str, str] = {
+    "/clock": "rosgraph_msgs/msg/Clock",
+    "/satellite/odom": "nav_msgs/msg/Odometry",
+    "/arm/joint_states": "sensor_msgs/msg/JointState",
+    "/satellite/wrench_cmd": "geometry_msgs/msg/WrenchStamped",
+    "/arm/effort_cmd": "sensor_msgs/msg/JointState",
+    "/controller/target_pose": "geometry_msgs/msg/PoseStamped",
+    "/contact/wrench": "geometry_msgs/msg/WrenchStamped",
+    "/controller/com": "geometry_msgs/msg/PointStamped",
+    "/controller/com_velocity": "geometry_msgs/msg/Vector3Stamped",
+    "/controller/linear_momentum": "geometry_msgs/msg/Vector3Stamped",
+    "/controller/angular_momentum": "geometry_msgs/msg/Vector3Stamped",
+    "/controller/ee_pose": "geometry_msgs/msg/PoseStamped",
+    "/controller/manipulability": "std_msgs/msg/Float64",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+#: Default of the ``topics`` parameter: every topic of the table, and the ``/sim/`` prefix.
+DEFAULT_TOPICS: list[str] = [*TOPIC_TYPES, "/sim/"]
+
+
+def _check_topics(entries: list[str]) -> str | None:
+    """Each entry: '/name', '/name:pkg/msg/Type' or a prefix '/ns/'."""
+    for e in entries:
+        name, _, mtype = e.partition(":")
+        if not name.startswith("/") or len(name) < 2 or " " in name:
+            return f"bad topic entry {e!r}: expected '/name', '/name:pkg/msg/Type' or '/prefix/'"
+        if mtype:
+            try:
+                normalize_type(mtype)
+            except ValueError as exc:
+                return f"bad topic entry {e!r}: {exc}"
+    return None
+
+
+PARAMS = [
+    ParamSpec("output", "", "bag folder to create (must not exist); empty: bags/recording_<UTC date-time>",
+              read_only=True),
+    ParamSpec("topics", DEFAULT_TOPICS, "topics to record: '/name', '/name:pkg/msg/Type', or a prefix '/ns/'",
+              read_only=True, check=_check_topics),
+    ParamSpec("discover", False, "also record every other topic that appears (except 'exclude' and /_hidden)",
+              read_only=True),
+    ParamSpec("exclude", ["/rosout", "/parameter_events"], "topics never recorded", read_only=True),
+    ParamSpec("discovery_period", 0.5, "period of the topic discovery and QoS adaptation pass", lo=0.05, hi=10.0,
+              read_only=True, unit="s"),
+    ParamSpec("chunk_size", 262144, "MCAP chunk size (a chunk is also closed after flush_period)", lo=1024,
+              hi=64 * 1024 * 1024, read_only=True, unit="bytes"),
+    ParamSpec("flush_period", 0.5, "a chunk holding messages is written out after this long (SIGKILL loses at most"
+              " this much)", lo=0.01, hi=60.0, read_only=True, unit="s"),
+    ParamSpec("history_depth", 1000, "KEEP_LAST depth of every recording subscription (the longest pause the"
+              " recorder survives x rate)", lo=1, hi=1_000_000, read_only=True, unit="messages"),
+    ParamSpec("drain_timeout", 0.3, "on stop: keep taking messages until none arrived for this long", lo=0.0,
+              hi=10.0, unit="s"),
+    ParamSpec("drain_max", 5.0, "on stop: longest drain", lo=0.0, hi=60.0, unit="s"),
+]
+
+
+def _python_class(msg_type: str) -> Any:
+    pkg, _, name = normalize_type(msg_type).split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"message type {msg_type} is not installed (no Python module {pkg}.msg.{name})") from exc
+
+
+class RecorderNode(Node):
+    """Subscribe raw to the configured topics and write every message into a :class:`~satellite_sim.bag.BagWriter`.
+
+    Counters: ``received[topic]`` (callbacks run), ``written[topic]`` (messages in the bag), ``lost[topic]``
+    (write failures), ``sequence_gaps[topic]`` (holes in the DDS publication sequence numbers of topics with one
+    publisher: samples the middleware did not deliver).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("recorder_node", **kwargs)
+        self.params = declare_parameters(self, PARAMS)
+        out = self.params.output or str(Path("bags") / ("recording_" + _dt.datetime.now(_dt.UTC)
+                                                          .strftime("%Y%m%d-%H%M%S")))
+        self.bag = BagWriter(out, chunk_size=int(self.params.chunk_size), flush_period=float(self.params.flush_period))
+        self.output = str(self.bag.path)
+        self._explicit: dict[str, str | None] = {}
+        self._prefixes: list[str] = []
+        for entry in self.params.topics:
+            name, _, mtype = entry.partition(":")
+            if name.endswith("/"):
+                self._prefixes.append(name)
+            else:
+                self._explicit[name] = normalize_type(mtype) if mtype else TOPIC_TYPES.get(name)
+        self._exclude = set(self.params.exclude)
+        self._subs: dict[str, Any] = {}
+        self._sub_qos: dict[str, QoSProfile] = {}
+        self._types: dict[str, str] = {}
+        self.received: dict[str, int] = {}
+        self.written: dict[str, int] = {}
+        self.lost: dict[str, int] = {}
+        self.sequence_gaps: dict[str, int] = {}
+        self._last_seq: dict[str, int] = {}
+        self._single_publisher: set[str] = set()
+        self._offered: dict[str, list[dict[str, Any]]] = {}
+        self.total_received = 0
+        self.total_written = 0
+        self._closed = False
+        for name, mtype in self._explicit.items():
+            if mtype is not None and name not in self._exclude:
+                self._subscribe(name, mtype, self._base_qos())
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE), event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+        # one housekeeping timer (every entity in the wait set costs the executor time on every message)
+        self._tick = min(float(self.params.flush_period) / 4.0, float(self.params.discovery_period))
+        self._next_discovery = self._next_diag = time.monotonic()
+        self.create_timer(max(0.01, self._tick), self.housekeeping, clock=steady)
+        self.discover()
+        self.get_logger().info(f"recording {len(self._subs)} topics (+ prefixes {self._prefixes}) into {self.output}")
+
+    # -- subscriptions -------------------------------------------------------------------------------------------
+
+    def housekeeping(self) -> None:
+        """Timer: close a due chunk; every ``discovery_period`` discover topics; every second publish counters."""
+        self.bag.flush_if_due()
+        now = time.monotonic()
+        if now >= self._next_discovery:
+            self._next_discovery = now + float(self.params.discovery_period)
+            self.discover()
+        if now >= self._next_diag:
+            self._next_diag = now + 1.0
+            self.publish_diagnostics()
+
+    def _base_qos(self) -> QoSProfile:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(self.params.history_depth),
+                          reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+    def _make_callback(self, topic: str, stamped: bool) -> Callable[[bytes, dict[str, Any]], None]:
+        write = self.bag.write
+        clock = self.get_clock()
+        received, written, lost, gaps = self.received, self.written, self.lost, self.sequence_gaps
+        last_seq, single = self._last_seq, self._single_publisher
+        received.setdefault(topic, 0)
+        written.setdefault(topic, 0)
+
+        first = [True]
+
+        def callback(data: bytes, info: dict[str, Any]) -> None:
+            if first[0]:  # once per topic: store the publishers' offers before the MCAP channel is created
+                first[0] = False
+                self._store_offers(topic)
+            received[topic] += 1
+            self.total_received += 1
+            seq = info.get("publication_sequence_number")
+            if seq is not None:
+                prev = last_seq.get(topic)
+                if prev is not None and seq > prev + 1 and topic in single:
+                    gaps[topic] = gaps.get(topic, 0) + (seq - prev - 1)
+                last_seq[topic] = seq
+            t = -1
+            if stamped:
+                try:
+                    t = cdr_leading_stamp_ns(data)
+                except ValueError:
+                    t = -1
+            if t < 0:
+                t = clock.now().nanoseconds
+            try:
+                write(topic, data, t, info.get("source_timestamp") or t)
+            except ValueError as exc:
+                lost[topic] = lost.get(topic, 0) + 1
+                self.get_logger().error(f"{topic}: message not written: {exc}", throttle_duration_sec=1.0)
+                return
+            written[topic] += 1
+            self.total_written += 1
+
+        return callback
+
+    def _subscribe(self, name: str, msg_type: str, qos: QoSProfile) -> None:
+        """Create (or replace) the raw subscription of ``name``; declare the topic in the bag."""
+        try:
+            cls = _python_class(msg_type)
+            self.bag.add_topic(name, msg_type, qos=self._offered.get(name))
+        except ValueError as exc:
+            self.get_logger().error(f"cannot record {name}: {exc}")
+            self._exclude.add(name)
+            return
+        old = self._subs.pop(name, None)
+        # no QoS event handlers (incompatible-QoS warnings): discover() adapts the QoS itself, and each handler is
+        # one more entity the executor polls per message
+        self._subs[name] = self.create_subscription(
+            cls, name, self._make_callback(name, has_leading_stamp(msg_type)), qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+        if old is not None:
+            self.destroy_subscription(old)
+        self._sub_qos[name] = qos
+        self._types[name] = normalize_type(msg_type)
+
+    def _wanted(self, name: str) -> bool:
+        if name in self._exclude or name in self._subs:
+            return False
+        if name in self._explicit:
+            return True
+        if any(name.startswith(p) for p in self._prefixes):
+            return True
+        return bool(self.params.discover) and not any(part.startswith("_") for part in name.split("/"))
+
+    def discover(self) -> None:
+        """One discovery pass: subscribe new wanted topics, adapt QoS to the publishers' offers, store offers."""
+        try:
+            graph = self.get_topic_names_and_types()
+        except Exception as exc:  # noqa: BLE001 - graph queries fail transiently during shutdown
+            self.get_logger().debug(f"discovery failed: {exc}")
+            return
+        for name, types in graph:
+            if not self._wanted(name) or not types:
+                continue
+            if len(types) > 1:
+                self.get_logger().warning(f"{name} has several types {types}; recording {types[0]}")
+            self._subscribe(name, types[0], self._adapted_qos(name))
+        for name in list(self._subs):
+            try:
+                pubs = self.get_publishers_info_by_topic(name)
+            except Exception:  # noqa: BLE001
+                continue
+            if len(pubs) == 1:
+                self._single_publisher.add(name)
+            else:
+                self._single_publisher.discard(name)
+            if not self.bag.is_registered(name):
+                self._store_offers(name, pubs)
+            want = self._adapted_qos(name, pubs)
+            have = self._sub_qos[name]
+            if want.reliability != have.reliability or want.durability != have.durability:
+                self.get_logger().warning(
+                    f"{name}: publishers offer {want.reliability.name}/{want.durability.name}; re-subscribing "
+                    f"(was {have.reliability.name}/{have.durability.name})")
+                self._subscribe(name, self._types[name], want)
+
+    def _store_offers(self, name: str, pubs: list[Any] | None = None) -> None:
+        """Record the publishers' offered QoS of ``name`` (stored in the bag with its first message)."""
+        if pubs is None:
+            try:
+                pubs = self.get_publishers_info_by_topic(name)
+            except Exception:  # noqa: BLE001
+                return
+        offered = normalize_qos([p.qos_profile for p in pubs])
+        if offered:
+            self._offered[name] = offered
+            self.bag.set_offered_qos(name, offered)
+
+    def _adapted_qos(self, name: str, pubs: list[Any] | None = None) -> QoSProfile:
+        """RELIABLE unless some publisher is BEST_EFFORT; TRANSIENT_LOCAL only if every publisher is."""
+        qos = self._base_qos()
+        if pubs is None:
+            try:
+                pubs = self.get_publishers_info_by_topic(name)
+            except Exception:  # noqa: BLE001
+                pubs = []
+        if pubs:
+            if any(p.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for p in pubs):
+                qos.reliability = ReliabilityPolicy.BEST_EFFORT
+            if all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in pubs):
+                qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+        return qos
+
+    # -- reporting and stopping ----------------------------------------------------------------------------------
+
+    def counts_text(self) -> str:
+        """One line: totals and per-topic received/written (and lost, sequence gaps if any)."""
+        per = ", ".join(
+            f"{t}={self.received.get(t, 0)}/{self.written.get(t, 0)}"
+            + (f" lost={self.lost[t]}" if self.lost.get(t) else "")
+            + (f" gaps={self.sequence_gaps[t]}" if self.sequence_gaps.get(t) else "")
+            for t in sorted(self.received))
+        return (f"received={self.total_received} written={self.total_written} "
+                f"lost={sum(self.lost.values())} sequence_gaps={sum(self.sequence_gaps.values())} [{per}]")
+
+    def publish_diagnostics(self, final: bool = False) -> None:
+        """Publish the counters on /diagnostics (1 Hz, and once more after the bag is closed)."""
+        st = DiagnosticStatus()
+        st.name = self.get_name()
+        st.hardware_id = "space_robot_control"
+        bad = sum(self.lost.values()) + sum(self.sequence_gaps.values())
+        st.level = DiagnosticStatus.WARN if bad else DiagnosticStatus.OK
+        st.message = ("closed: " if final else "recording: ") + ("messages lost" if bad else "ok")
+        kv = [KeyValue(key="output", value=self.output), KeyValue(key="received", value=str(self.total_received)),
+              KeyValue(key="written", value=str(self.total_written)),
+              KeyValue(key="lost", value=str(sum(self.lost.values()))),
+              KeyValue(key="sequence_gaps", value=str(sum(self.sequence_gaps.values()))),
+              KeyValue(key="topics", value=str(len(self._subs)))]
+        kv += [KeyValue(key=f"received{t}", value=str(n)) for t, n in sorted(self.received.items())]
+        st.values = kv
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [st]
+        try:
+            self._diag_pub.publish(msg)
+        except Exception:  # noqa: BLE001 - the context may be going down
+            pass
+
+    def drain(self, executor: SingleThreadedExecutor, stop_now: Callable[[], bool] | None = None) -> None:
+        """Take the messages still queued: spin until none arrived for ``drain_timeout`` s (<= ``drain_max``)."""
+        quiet, longest = float(self.params.drain_timeout), float(self.params.drain_max)
+        start = last_change = time.monotonic()
+        last_n = self.total_received
+        while rclpy.ok() and not (stop_now and stop_now()):
+            executor.spin_once(timeout_sec=min(0.05, max(quiet, 0.001)))
+            now = time.monotonic()
+            if self.total_received != last_n:
+                last_n, last_change = self.total_received, now
+            elif now - last_change >= quiet or now - start >= longest:
+                break
+
+    def close(self) -> bool:
+        """Close the bag (summary, indexes, metadata.yaml), log and publish the counts; True if nothing was lost."""
+        if self._closed:
+            return not any(self.lost.values())
+        self._closed = True
+        for sub in list(self._subs.values()):
+            self.destroy_subscription(sub)
+        self._subs.clear()
+        self.bag.close()
+        ok = self.total_received == self.total_written and not any(self.lost.values())
+        counts = self.bag.topic_counts
+        ok = ok and all(counts.get(t, 0) == n for t, n in self.written.items())
+        text = f"bag closed: {self.output}: {self.counts_text()}"
+        (self.get_logger().info if ok else self.get_logger().error)(text)
+        self.publish_diagnostics(final=True)
+        return ok
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry point ``recorder_node``: record until SIGINT/SIGTERM, then finalise the bag."""
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    signals: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        signals.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node: RecorderNode | None = None
+    code = 0
+    try:
+        try:
+            node = RecorderNode()
+        except ValueError as exc:
+            print(f"recorder_node: refused: {exc}", file=sys.stderr, flush=True)
+            return 2
+        executor = SingleThreadedExecutor()  # rclpy 7.1.6's EventsExecutor: spin_once raises SystemError
+        executor.add_node(node)
+        while not signals and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        if signals:
+            node.get_logger().info(f"signal {signal.Signals(signals[0]).name}: draining and closing the bag")
+        node.drain(executor, stop_now=lambda: len(signals) > 1)
+        code = 0 if node.close() else 1
+        executor.remove_node(node)
+    finally:
+        if node is not None:
+            try:
+                node.close()
+            finally:
+                node.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,316 @@
+"""Experiment scenarios (``config/scenarios/*.yaml``): the schema, its validation, and a frozen :class:`Scenario`.
+
+Schema
+------
+.. code-block:: yaml
+
+    description: "free text"           # optional
+    duration: 250.0                    # simulated seconds, > 0
+    initial_joint_positions: [...]     # rad, 7 values within the LWR 4+ limits (FACTS.md); optional
+    contacts:                          # optional (default: none)
+      - start: 20.0                    # s, >= 0
+        duration: 0.5                  # s, > 0; the contact ends at start + duration <= scenario duration
+        force: [-40.0, 0.0, 0.0]       # N, 3 values
+        torque: [0.0, 0.0, 0.0]        # N m, 3 values, optional (default zero)
+    effects: ideal                     # 'ideal', 'facility', or a mapping (below); optional (default ideal)
+
+Contacts model the paper's impulses given by hand with a rod (Sec. V): a wrench acting at the ``ee_link``
+origin, expressed in ``world`` axes, constant while it lasts, on the half-open interval
+``start <= t < start + duration`` (so with a 1 ms step a contact of 0.5 s acts on exactly 500 steps and its
+impulse is ``force * duration``). Contacts must not overlap (they may touch: one may start where the previous
+ends); they are stored sorted by start time.
+
+``effects``: ``ideal`` switches every facility effect off; ``facility`` turns on the set of :data:`FACILITY`
+(joint friction, sensor noise, a command delay, torque and base actuator saturation: the effects the paper's
+hardware run shows, e.g. the 1.5 cm end-effector error from joint static friction, Sec. V-B). A mapping selects
+``base: ideal|facility`` (default ideal) and overrides any field of :class:`Effects`; the numbers of
+``facility`` are rough, plausible values for the OOS-Sim facility, not identified ones.
+
+Errors: :func:`load_scenario` and :meth:`Scenario.from_dict` raise ``ValueError`` naming the file, the key and
+the problem (unknown key, missing key, wrong type, negative or zero duration, wrong vector length, a contact
+beyond the end, overlapping contacts, a joint beyond its limit).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+__all__ = ["FACILITY", "IDEAL", "Contact", "Effects", "Scenario", "load_scenario"]
+
+N_JOINTS = 7
+#: LWR 4+ joint limits (rad), FACTS.md (CentroEPiaggio kuka-lwr URDF): +-170, +-120, ... deg alternating.
+JOINT_LIMITS = tuple(math.radians(d) for d in (170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 170.0))
+#: LWR 4+ maximum joint torques (N m), FACTS.md.
+JOINT_TORQUE_LIMITS = (176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0)
+
+
+@dataclass(frozen=True)
+class Effects:
+    """Facility effects applied by the emulator (all zero / off = ideal). Units SI.
+
+    - ``joint_static_friction`` (N m): Coulomb/static friction torque magnitude at every joint.
+    - ``joint_viscous_friction`` (N m s/rad): viscous friction coefficient at every joint.
+    - ``joint_position_noise`` (rad), ``joint_velocity_noise`` (rad/s): std of white noise on the measured joints.
+    - ``base_position_noise`` (m), ``base_attitude_noise`` (rad), ``base_velocity_noise`` (m/s and rad/s): std of
+      white noise on the measured satellite state.
+    - ``command_delay`` (s): transport delay of the commands (rounded to whole steps by the emulator).
+    - ``joint_torque_saturation`` (bool): clip joint torques to the LWR 4+ limits (:data:`JOINT_TORQUE_LIMITS`).
+    - ``max_base_force`` (N), ``max_base_torque`` (N m): thruster saturation per axis (0 = none).
+    - ``seed`` (int): seed of the noise generators.
+    """
+
+    joint_static_friction: float = 0.0
+    joint_viscous_friction: float = 0.0
+    joint_position_noise: float = 0.0
+    joint_velocity_noise: float = 0.0
+    base_position_noise: float = 0.0
+    base_attitude_noise: float = 0.0
+    base_velocity_noise: float = 0.0
+    command_delay: float = 0.0
+    joint_torque_saturation: bool = False
+    max_base_force: float = 0.0
+    max_base_torque: float = 0.0
+    seed: int = 0
+
+    @property
+    def ideal(self) -> bool:
+        """True if no effect is on."""
+        return self == IDEAL
+
+
+IDEAL = Effects()
+#: The ``facility`` preset (rough values: LWR joint friction of a few N m gives centimetre errors at k_e = 1000 N/m).
+FACILITY = Effects(joint_static_friction=1.0, joint_viscous_friction=0.5, joint_position_noise=1e-4,
+                   joint_velocity_noise=1e-3, base_position_noise=1e-4, base_attitude_noise=1e-4,
+                   base_velocity_noise=1e-4, command_delay=0.002, joint_torque_saturation=True,
+                   max_base_force=150.0, max_base_torque=30.0, seed=1)
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One contact: wrench ``[force; torque]`` at the ee_link origin, world axes, on ``start <= t < end``."""
+
+    start: float
+    duration: float
+    force: tuple[float, float, float]
+    torque: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def end(self) -> float:
+        """End time (s): ``start + duration``."""
+        return self.start + self.duration
+
+    @property
+    def wrench(self) -> np.ndarray:
+        """``[f; tau]`` (6,), N and N m, world axes."""
+        return np.array([*self.force, *self.torque], dtype=float)
+
+    @property
+    def impulse(self) -> np.ndarray:
+        """Linear impulse ``force * duration`` (3,), N s."""
+        return np.asarray(self.force, dtype=float) * self.duration
+
+    @property
+    def angular_impulse(self) -> np.ndarray:
+        """``torque * duration`` (3,), N m s, about the ee_link origin."""
+        return np.asarray(self.torque, dtype=float) * self.duration
+
+    def active(self, t: float) -> bool:
+        """True on ``start <= t < end``."""
+        return self.start <= t < self.end
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario (see the module docstring for the schema)."""
+
+    duration: float
+    contacts: tuple[Contact, ...] = ()
+    initial_joint_positions: tuple[float, ...] | None = None
+    effects: Effects = field(default_factory=Effects)
+    effects_name: str = "ideal"
+    description: str = ""
+    source: str = "<dict>"
+
+    def contact_wrench_at(self, t: float) -> np.ndarray:
+        """The contact wrench ``[f; tau]`` (6,) acting at time ``t`` (s): zero outside every contact."""
+        for c in self.contacts:
+            if c.active(t):
+                return c.wrench
+            if c.start > t:
+                break
+        return np.zeros(6)
+
+    def active_contact(self, t: float) -> int | None:
+        """Index of the contact acting at ``t``, or None."""
+        for i, c in enumerate(self.contacts):
+            if c.active(t):
+                return i
+        return None
+
+    @property
+    def total_impulse(self) -> np.ndarray:
+        """Sum of the contacts' linear impulses (3,), N s."""
+        return sum((c.impulse for c in self.contacts), np.zeros(3))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scenario as plain data (what :meth:`from_dict` accepts)."""
+        out: dict[str, Any] = {"duration": self.duration}
+        if self.description:
+            out["description"] = self.description
+        if self.initial_joint_positions is not None:
+            out["initial_joint_positions"] = list(self.initial_joint_positions)
+        out["contacts"] = [{"start": c.start, "duration": c.duration, "force": list(c.force),
+                            "torque": list(c.torque)} for c in self.contacts]
+        if self.effects_name in ("ideal", "facility"):
+            out["effects"] = self.effects_name
+        else:
+            out["effects"] = {f.name: getattr(self.effects, f.name) for f in fields(Effects)}
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "<dict>") -> Scenario:
+        """Validate ``data`` (the parsed YAML) and build the Scenario; ValueError naming the key and problem."""
+        where = source
+
+        def err(key: str, problem: str) -> ValueError:
+            return ValueError(f"{where}: {key}: {problem}")
+
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where}: a scenario must be a mapping with at least 'duration', "
+                             f"got {type(data).__name__}")
+        known = {"duration", "initial_joint_positions", "contacts", "effects", "description"}
+        for key in data:
+            if key not in known:
+                raise err(str(key), f"unknown key (allowed: {', '.join(sorted(known))})")
+        if "duration" not in data:
+            raise err("duration", "missing (simulated seconds, > 0)")
+        duration = _number(data["duration"], "duration", err)
+        if duration <= 0.0:
+            raise err("duration", f"must be > 0 s, got {duration}" + (" (negative)" if duration < 0 else ""))
+
+        description = data.get("description", "") or ""
+        if not isinstance(description, str):
+            raise err("description", f"must be a string, got {type(description).__name__}")
+
+        q0 = None
+        if data.get("initial_joint_positions") is not None:
+            q0 = _vector(data["initial_joint_positions"], N_JOINTS, "initial_joint_positions", err)
+            for i, (q, lim) in enumerate(zip(q0, JOINT_LIMITS, strict=True)):
+                if abs(q) > lim:
+                    raise err(f"initial_joint_positions[{i}]",
+                              f"{q} rad is beyond the joint limit +-{lim:.4f} rad ({math.degrees(lim):.0f} deg)")
+
+        raw_contacts = data.get("contacts") or []
+        if not isinstance(raw_contacts, Sequence) or isinstance(raw_contacts, str | bytes):
+            raise err("contacts", f"must be a list of mappings, got {type(raw_contacts).__name__}")
+        contacts: list[tuple[int, Contact]] = []
+        ckeys = {"start", "duration", "force", "torque"}
+        for i, c in enumerate(raw_contacts):
+            k = f"contacts[{i}]"
+            if not isinstance(c, Mapping):
+                raise err(k, f"must be a mapping with start, duration, force, got {type(c).__name__}")
+            for key in c:
+                if key not in ckeys:
+                    raise err(f"{k}.{key}", f"unknown key (allowed: {', '.join(sorted(ckeys))})")
+            for key in ("start", "duration", "force"):
+                if key not in c:
+                    raise err(f"{k}.{key}", "missing")
+            start = _number(c["start"], f"{k}.start", err)
+            if start < 0.0:
+                raise err(f"{k}.start", f"must be >= 0 s, got {start} (negative)")
+            cdur = _number(c["duration"], f"{k}.duration", err)
+            if cdur <= 0.0:
+                raise err(f"{k}.duration", f"must be > 0 s, got {cdur}" + (" (negative)" if cdur < 0 else ""))
+            force = _vector(c["force"], 3, f"{k}.force", err)
+            torque = _vector(c["torque"], 3, f"{k}.torque", err) if c.get("torque") is not None else (0.0,) * 3
+            contact = Contact(start, cdur, force, torque)  # type: ignore[arg-type]
+            if contact.end > duration + 1e-9:
+                raise err(f"{k}", f"ends at {contact.end} s, beyond the end of the scenario (duration {duration} s)")
+            contacts.append((i, contact))
+        contacts.sort(key=lambda ic: ic[1].start)
+        for (ia, a), (ib, b) in itertools.pairwise(contacts):
+            if b.start < a.end - 1e-12:
+                raise err(f"contacts[{ib}]", f"overlaps contacts[{ia}]: starts at {b.start} s before it ends at "
+                          f"{a.end} s")
+
+        effects, name = _effects(data.get("effects", "ideal"), err)
+        return cls(duration=duration, contacts=tuple(c for _, c in contacts), initial_joint_positions=q0,
+                   effects=effects, effects_name=name, description=description, source=source)
+
+
+def _number(value: Any, key: str, err: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise err(key, f"must be a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise err(key, f"must be finite, got {value!r}")
+    return x
+
+
+def _vector(value: Any, n: int, key: str, err: Any) -> tuple[float, ...]:
+    if not isinstance(value, Sequence) or isinstance(value, str | bytes):
+        raise err(key, f"must be a list of {n} numbers, got {value!r}")
+    if len(value) != n:
+        raise err(key, f"must have {n} values, got {len(value)}")
+    return tuple(_number(v, f"{key}[{i}]", err) for i, v in enumerate(value))
+
+
+def _effects(value: Any, err: Any) -> tuple[Effects, str]:
+    presets = {"ideal": IDEAL, "facility": FACILITY}
+    if isinstance(value, str):
+        if value not in presets:
+            raise err("effects", f"must be 'ideal', 'facility' or a mapping, got {value!r}")
+        return presets[value], value
+    if value is None:
+        return IDEAL, "ideal"
+    if not isinstance(value, Mapping):
+        raise err("effects", f"must be 'ideal', 'facility' or a mapping, got {type(value).__name__}")
+    base_name = value.get("base", "ideal")
+    if base_name not in presets:
+        raise err("effects.base", f"must be 'ideal' or 'facility', got {base_name!r}")
+    types = {f.name: f.type for f in fields(Effects)}
+    changes: dict[str, Any] = {}
+    for key, v in value.items():
+        if key == "base":
+            continue
+        if key not in types:
+            raise err(f"effects.{key}", f"unknown key (allowed: base, {', '.join(types)})")
+        t = types[key]
+        if t == "bool":
+            if not isinstance(v, bool):
+                raise err(f"effects.{key}", f"must be true or false, got {v!r}")
+            changes[key] = v
+        elif t == "int":
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise err(f"effects.{key}", f"must be an integer >= 0, got {v!r}")
+            changes[key] = v
+        else:
+            x = _number(v, f"effects.{key}", err)
+            if x < 0.0:
+                raise err(f"effects.{key}", f"must be >= 0, got {x} (negative)")
+            changes[key] = x
+    return replace(presets[base_name], **changes), "custom"
+
+
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """Read and validate a scenario YAML file (ValueError naming the file, the key and the problem)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read scenario: {exc.strerror or exc}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{p}: not valid YAML: {exc}") from exc
+    return Scenario.from_dict(data, source=str(p))

@@ -1,0 +1,631 @@
+"""ROS 2 helpers shared by every node of the project (the simulator nodes and the controller node).
+
+Only ``*_node.py`` modules and the experiment runner import this module (it imports rclpy).
+
+Contents
+--------
+- QoS profiles per topic (see :data:`TOPIC_QOS` for the table) and why they are what they are.
+- :class:`ParamSpec` and :func:`declare_parameters`: parameters with ParameterDescriptors (description, range,
+  read_only), validated at start-up (a bad value raises :class:`ValueError` with the reason, the node does not
+  start) and at run time (an on-set-parameters callback refuses NaN/inf, out-of-range, wrong-length, wrong-type
+  values with the reason and keeps the old value).
+- :class:`Diagnostics`: a 1 Hz (wall clock) ``/diagnostics`` publisher of counters (rate achieved, misses,
+  dropped messages).
+- Stamp and time conversions in integer nanoseconds (exact for the simulator's 1 ms grid).
+- :func:`run_node`: the ``main()`` wrapper that builds a node, spins it and shuts down cleanly on SIGINT/SIGTERM.
+
+QoS design (DESIGN.md "QoS"; FACTS.md: a BEST_EFFORT publisher never reaches a RELIABLE subscriber)
+----------------------------------------------------------------------------------------------------
+Every publisher of the project is RELIABLE: a reliable writer matches both reliable and best-effort readers,
+so a user's best-effort subscriber still gets data. Publishers keep a deep history (KEEP_LAST 100 = 100 ms at
+1 kHz) so that a slow reliable reader (the recorder) is not overrun by a KEEP_LAST 1 writer overwriting a sample
+before it is acknowledged. Control-path subscribers are RELIABLE with a short history (KEEP_LAST 10): the
+lockstep protocol must not lose a state or a command (a lost command is a miss and changes the trajectory),
+and in real-time mode the node uses the newest sample only. Consequence for users: commands to the simulator
+(``/satellite/wrench_cmd``, ``/arm/effort_cmd``) and ``/contact/wrench`` must be published RELIABLE.
+``/clock`` is published RELIABLE, KEEP_LAST 1 (rclpy's time source subscribes BEST_EFFORT depth 1; compatible).
+``/sim/contact_schedule`` is RELIABLE + TRANSIENT_LOCAL (latched), so a node that starts later still gets it.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import rclpy
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# --------------------------------------------------------------------------------------------------------------
+# QoS
+# --------------------------------------------------------------------------------------------------------------
+
+#: Publishers of states, commands, coupling and telemetry: RELIABLE, KEEP_LAST 100, VOLATILE.
+QOS_PUB = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+#: Control-path subscribers (states, commands, coupling, contact): RELIABLE, KEEP_LAST 10, VOLATILE.
+QOS_SUB = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+#: Recorder subscribers: RELIABLE, KEEP_LAST 1000 (1 s at 1 kHz: the worst pause of a slow reader).
+QOS_RECORD = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+#: ``/clock`` publisher: RELIABLE, KEEP_LAST 1 (only the newest time matters; rclpy subscribes BEST_EFFORT 1).
+QOS_CLOCK = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+#: Latched configuration topics (``/sim/contact_schedule``): RELIABLE, TRANSIENT_LOCAL, KEEP_LAST 1.
+QOS_LATCHED = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+#: ``/diagnostics``: RELIABLE, KEEP_LAST 10.
+QOS_DIAGNOSTICS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: Topic -> (publisher QoS, subscriber QoS) used by the project's nodes (documentation and single source).
+TOPIC_QOS: dict[str, tuple[QoSProfile, QoSProfile]] = {
+    "/satellite/odom": (QOS_PUB, QOS_SUB),
+    "/arm/joint_states": (QOS_PUB, QOS_SUB),
+    "/satellite/wrench_cmd": (QOS_PUB, QOS_SUB),
+    "/arm/effort_cmd": (QOS_PUB, QOS_SUB),
+    "/contact/wrench": (QOS_PUB, QOS_SUB),
+    "/controller/target_pose": (QOS_PUB, QOS_SUB),
+    "/sim/arm_to_satellite": (QOS_PUB, QOS_SUB),
+    "/sim/satellite_to_arm": (QOS_PUB, QOS_SUB),
+    "/sim/contact_schedule": (QOS_LATCHED, QOS_LATCHED),
+    "/clock": (QOS_CLOCK, QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)),
+    "/diagnostics": (QOS_DIAGNOSTICS, QOS_DIAGNOSTICS),
+}
+
+# --------------------------------------------------------------------------------------------------------------
+# Time
+# --------------------------------------------------------------------------------------------------------------
+
+NS_PER_S = 1_000_000_000
+
+
+def stamp_to_ns(stamp: TimeMsg) -> int:
+    """Nanoseconds of a ``builtin_interfaces/Time`` (exact integer)."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> TimeMsg:
+    """A ``builtin_interfaces/Time`` from integer nanoseconds (``ns`` >= 0)."""
+    ns = int(ns)
+    if ns < 0:
+        raise ValueError(f"a stamp cannot be negative: {ns} ns")
+    return TimeMsg(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
+
+
+def stamp_to_sec(stamp: TimeMsg) -> float:
+    """Seconds (float) of a ``builtin_interfaces/Time``."""
+    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
+
+
+def sec_to_ns(t: float) -> int:
+    """Integer nanoseconds of ``t`` seconds, rounded to the nearest ns (1 ms grid points are exact)."""
+    if not math.isfinite(t):
+        raise ValueError(f"time must be finite, got {t}")
+    return round(t * NS_PER_S)
+
+
+def sec_to_stamp(t: float) -> TimeMsg:
+    """A ``builtin_interfaces/Time`` for ``t`` seconds (rounded to the ns)."""
+    return ns_to_stamp(sec_to_ns(t))
+
+
+def ns_to_sec(ns: int) -> float:
+    """Seconds (float) of integer nanoseconds."""
+    return ns / NS_PER_S
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------------------------
+
+Checker = Callable[[Any], "str | None"]
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: name, default (its type fixes the ROS type), description and constraints.
+
+    ``lo``/``hi`` bound a number or every element of a number array (inclusive); ``lengths`` lists the
+    allowed lengths of an array; ``choices`` the allowed values of a string; ``check`` is a further
+    validator returning a reason string (refused) or ``None`` (accepted); ``read_only`` parameters can only be
+    set at start-up (``--ros-args -p`` or a params file).
+    """
+
+    name: str
+    default: Any
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    read_only: bool = False
+    lengths: tuple[int, ...] | None = None
+    choices: tuple[str, ...] | None = None
+    check: Checker | None = None
+    unit: str = ""
+
+    @property
+    def ptype(self) -> ParameterType:
+        """The ROS parameter type implied by the default value."""
+        return _ros_type(self.default, self.name)
+
+    def descriptor(self) -> ParameterDescriptor:
+        """The ParameterDescriptor (description, range, read_only, constraints text)."""
+        d = ParameterDescriptor()
+        d.name = self.name
+        d.type = int(self.ptype)
+        d.description = self.description + (f" [{self.unit}]" if self.unit else "")
+        d.read_only = self.read_only
+        constraints = []
+        if self.lo is not None or self.hi is not None:
+            constraints.append(f"range [{self.lo}, {self.hi}]")
+        if self.lengths is not None:
+            constraints.append(f"length in {list(self.lengths)}")
+        if self.choices is not None:
+            constraints.append(f"one of {list(self.choices)}")
+        if self.check is not None and self.check.__doc__:
+            constraints.append(self.check.__doc__.strip().splitlines()[0])
+        d.additional_constraints = "; ".join(constraints)
+        if self.lo is not None and self.hi is not None:
+            if d.type == ParameterType.PARAMETER_DOUBLE:
+                d.floating_point_range = [FloatingPointRange(from_value=float(self.lo), to_value=float(self.hi),
+                                                             step=0.0)]
+            elif d.type == ParameterType.PARAMETER_INTEGER:
+                d.integer_range = [IntegerRange(from_value=int(self.lo), to_value=int(self.hi), step=0)]
+        return d
+
+    def validate(self, value: Any) -> str | None:
+        """Return why ``value`` is refused, or ``None`` if it is acceptable."""
+        ptype = self.ptype
+        numeric = ptype in (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_INTEGER,
+                            ParameterType.PARAMETER_DOUBLE_ARRAY, ParameterType.PARAMETER_INTEGER_ARRAY)
+        is_array = ptype in (ParameterType.PARAMETER_DOUBLE_ARRAY, ParameterType.PARAMETER_INTEGER_ARRAY,
+                             ParameterType.PARAMETER_STRING_ARRAY, ParameterType.PARAMETER_BOOL_ARRAY)
+        try:
+            vtype = _ros_type(value, self.name)
+        except ValueError as exc:
+            return str(exc)
+        if vtype != ptype and not (is_array and _is_empty_array(value)):
+            hint = ""
+            if ptype == ParameterType.PARAMETER_DOUBLE and vtype == ParameterType.PARAMETER_INTEGER:
+                hint = f" (write {value}.0, not {value})"
+            return f"{self.name} must be of type {_TYPE_NAMES[ptype]}, got {_TYPE_NAMES.get(vtype, vtype)}{hint}"
+        items = list(value) if is_array else [value]
+        if self.lengths is not None and is_array and len(items) not in self.lengths:
+            return f"{self.name} must have {' or '.join(map(str, self.lengths))} values, got {len(items)}"
+        if numeric:
+            for x in items:
+                if not math.isfinite(float(x)):
+                    return f"{self.name} must be finite, got {x}"
+                if self.lo is not None and x < self.lo:
+                    return f"{self.name} must be >= {self.lo}, got {x}"
+                if self.hi is not None and x > self.hi:
+                    return f"{self.name} must be <= {self.hi}, got {x}"
+        if self.choices is not None:
+            for x in items:
+                if x not in self.choices:
+                    return f"{self.name} must be one of {list(self.choices)}, got {x!r}"
+        if self.check is not None:
+            reason = self.check(list(value) if is_array else value)
+            if reason:
+                return f"{self.name}: {reason}"
+        return None
+
+
+_TYPE_NAMES = {
+    ParameterType.PARAMETER_BOOL: "bool", ParameterType.PARAMETER_INTEGER: "integer",
+    ParameterType.PARAMETER_DOUBLE: "double", ParameterType.PARAMETER_STRING: "string",
+    ParameterType.PARAMETER_BOOL_ARRAY: "bool array", ParameterType.PARAMETER_INTEGER_ARRAY: "integer array",
+    ParameterType.PARAMETER_DOUBLE_ARRAY: "double array", ParameterType.PARAMETER_STRING_ARRAY: "string array",
+    ParameterType.PARAMETER_NOT_SET: "not set", ParameterType.PARAMETER_BYTE_ARRAY: "byte array",
+}
+
+
+def _is_empty_array(value: Any) -> bool:
+    return isinstance(value, list | tuple) and len(value) == 0
+
+
+def _ros_type(value: Any, name: str) -> ParameterType:
+    """ROS parameter type of a Python value (bool before int: bool is an int in Python)."""
+    if value is None:
+        return ParameterType.PARAMETER_NOT_SET
+    if isinstance(value, bool):
+        return ParameterType.PARAMETER_BOOL
+    if isinstance(value, int):
+        return ParameterType.PARAMETER_INTEGER
+    if isinstance(value, float):
+        return ParameterType.PARAMETER_DOUBLE
+    if isinstance(value, str):
+        return ParameterType.PARAMETER_STRING
+    if isinstance(value, bytes):
+        return ParameterType.PARAMETER_BYTE_ARRAY
+    if hasattr(value, "__len__"):
+        items = list(value)
+        if not items:
+            return ParameterType.PARAMETER_DOUBLE_ARRAY
+        if all(isinstance(x, bool) for x in items):
+            return ParameterType.PARAMETER_BOOL_ARRAY
+        if all(isinstance(x, int) and not isinstance(x, bool) for x in items):
+            return ParameterType.PARAMETER_INTEGER_ARRAY
+        if all(isinstance(x, float) for x in items):
+            return ParameterType.PARAMETER_DOUBLE_ARRAY
+        if all(isinstance(x, str) for x in items):
+            return ParameterType.PARAMETER_STRING_ARRAY
+    raise ValueError(f"{name}: unsupported parameter value {value!r}")
+
+
+def _from_parameter_value(p: Parameter) -> Any:
+    """Plain Python value of an rclpy Parameter (arrays as lists)."""
+    v = p.value
+    if v is None and p.type_ == Parameter.Type.NOT_SET:
+        return []  # an empty array (YAML ``[]`` and empty defaults come in as NOT_SET)
+    if v is not None and not isinstance(v, str | bytes | bool | int | float):
+        v = list(v)
+    return v
+
+
+@dataclass
+class ParameterSet:
+    """Current validated values of a node's parameters, kept in step with the node by :func:`declare_parameters`.
+
+    Read values as ``params["mass"]`` or ``params.mass``. ``on_change(changes)`` (if given) is called after a
+    run-time change was accepted, with ``{name: new_value}``; it may raise ``ValueError`` to refuse.
+    """
+
+    specs: dict[str, ParamSpec]
+    values: dict[str, Any] = field(default_factory=dict)
+    group_check: Callable[[dict[str, Any]], str | None] | None = None
+    on_change: Callable[[dict[str, Any]], None] | None = None
+
+    def __getitem__(self, name: str) -> Any:
+        """The current value of parameter ``name``."""
+        return self.values[name]
+
+    def __getattr__(self, name: str) -> Any:
+        """Attribute access to the current values."""
+        values = self.__dict__.get("values", {})
+        if name in values:
+            return values[name]
+        raise AttributeError(name)
+
+    def validate_changes(self, changes: dict[str, Any]) -> str | None:
+        """Why ``changes`` would be refused (each value, then the whole set), or ``None``."""
+        for name, value in changes.items():
+            spec = self.specs.get(name)
+            if spec is None:
+                continue
+            reason = spec.validate(value)
+            if reason:
+                return reason
+        if self.group_check is not None:
+            merged = {**self.values, **{k: v for k, v in changes.items() if k in self.specs}}
+            reason = self.group_check(merged)
+            if reason:
+                return reason
+        return None
+
+    def on_set(self, parameters: list[Parameter]) -> SetParametersResult:
+        """The on-set-parameters callback: validate all, keep old values on refusal, give the reason."""
+        changes: dict[str, Any] = {}
+        for p in parameters:
+            spec = self.specs.get(p.name)
+            if spec is None:
+                continue
+            if spec.read_only:
+                return SetParametersResult(successful=False,
+                                           reason=f"{p.name} is read-only (set it at start-up)")
+            changes[p.name] = _from_parameter_value(p)
+        reason = self.validate_changes(changes)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+        if changes and self.on_change is not None:
+            try:
+                self.on_change(changes)
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        self.values.update(changes)
+        return SetParametersResult(successful=True, reason="")
+
+
+def declare_parameters(
+    node: Node,
+    specs: Iterable[ParamSpec],
+    group_check: Callable[[dict[str, Any]], str | None] | None = None,
+    on_change: Callable[[dict[str, Any]], None] | None = None,
+) -> ParameterSet:
+    """Declare ``specs`` on ``node`` with descriptors, validate the start-up values and install the callback.
+
+    Raises ``ValueError`` naming the parameter and the reason if a start-up value (default, params file or
+    ``-p``) is refused: wrong type (a YAML ``5`` for a double), NaN/inf, out of range, wrong length, a failed
+    ``check`` or ``group_check`` (cross-parameter: e.g. a non-positive-definite inertia).
+    """
+    spec_map = {s.name: s for s in specs}
+    pset = ParameterSet(specs=spec_map, group_check=group_check, on_change=on_change)
+    for spec in spec_map.values():
+        try:
+            # ranges are enforced by our validator (which also catches NaN); declare with the descriptor
+            # an empty array default would be typed BYTE_ARRAY by rclpy: declare it by type (NOT_SET == [])
+            default = Parameter.Type.DOUBLE_ARRAY if _is_empty_array(spec.default) else spec.default
+            param = node.declare_parameter(spec.name, default, spec.descriptor())
+        except Exception as exc:  # rclpy raises several exception types; all mean "refused"
+            raise ValueError(f"parameter {spec.name} refused: {_exception_reason(exc, spec)}") from exc
+        value = _from_parameter_value(param)
+        reason = spec.validate(value)
+        if reason:
+            raise ValueError(f"parameter refused: {reason}")
+        pset.values[spec.name] = value
+    if group_check is not None:
+        reason = group_check(dict(pset.values))
+        if reason:
+            raise ValueError(f"parameters refused: {reason}")
+    node.add_on_set_parameters_callback(pset.on_set)
+    return pset
+
+
+def _exception_reason(exc: Exception, spec: ParamSpec) -> str:
+    text = str(exc) or type(exc).__name__
+    if type(exc).__name__ == "InvalidParameterTypeException":
+        text = f"must be of type {_TYPE_NAMES[spec.ptype]} ({text})"
+        if spec.ptype == ParameterType.PARAMETER_DOUBLE:
+            text += "; write a float such as 5.0, not 5"
+    return text
+
+
+def check_positive_definite(values: Sequence[float]) -> str | None:
+    """Inertia: 3 values (Ixx, Iyy, Izz) or 6 (Ixx, Iyy, Izz, Ixy, Ixz, Iyz), positive definite."""
+    import numpy as np
+
+    v = [float(x) for x in values]
+    if len(v) == 3:
+        mat = np.diag(v)
+    elif len(v) == 6:
+        ixx, iyy, izz, ixy, ixz, iyz = v
+        mat = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    else:
+        return f"needs 3 or 6 values, got {len(v)}"
+    if not np.all(np.isfinite(mat)):
+        return "must be finite"
+    eig = np.linalg.eigvalsh(mat)
+    if eig[0] <= 0.0:
+        return f"not positive definite (eigenvalues {eig.round(6).tolist()})"
+    return None
+
+
+def inertia_matrix(values: Sequence[float]) -> Any:
+    """3x3 inertia matrix from 3 (diagonal) or 6 (Ixx, Iyy, Izz, Ixy, Ixz, Iyz) values (kg m^2)."""
+    import numpy as np
+
+    v = [float(x) for x in values]
+    if len(v) == 3:
+        return np.diag(v)
+    ixx, iyy, izz, ixy, ixz, iyz = v
+    return np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Diagnostics
+# --------------------------------------------------------------------------------------------------------------
+
+
+class Diagnostics:
+    """A 1 Hz (wall clock, steady) ``/diagnostics`` publisher for one node.
+
+    ``count(key)`` increments a counter (``misses``, ``dropped_effort_cmd`` ...); ``tick()`` counts one step of
+    the node's main loop, from which the rate achieved over the last period is computed; ``set(key, value)``
+    publishes a free value. Counters are totals since start; the status level is WARN when a counter named in
+    ``warn_keys`` grew during the last period, else OK. ``expected_rate`` (Hz) is reported alongside.
+    """
+
+    def __init__(self, node: Node, expected_rate: float | None = None, period: float = 1.0,
+                 warn_keys: Sequence[str] | None = None, hardware_id: str = "space_robot_control") -> None:
+        self._node = node
+        self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", QOS_DIAGNOSTICS)
+        self._expected = expected_rate
+        self._counters: dict[str, int] = {}
+        self._values: dict[str, str] = {}
+        self._last_counters: dict[str, int] = {}
+        self._warn_keys = set(warn_keys) if warn_keys is not None else None
+        self._hardware_id = hardware_id
+        self._ticks = 0
+        self._last_ticks = 0
+        self._last_wall = time.monotonic()
+        self.last_rate = 0.0
+        self._timer = node.create_timer(period, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def count(self, key: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``key``."""
+        self._counters[key] = self._counters.get(key, 0) + n
+
+    def get(self, key: str) -> int:
+        """The current total of counter ``key``."""
+        return self._counters.get(key, 0)
+
+    def set(self, key: str, value: Any) -> None:
+        """Publish ``value`` (str()-ed) under ``key``."""
+        self._values[key] = str(value)
+
+    def tick(self, n: int = 1) -> None:
+        """Count ``n`` steps of the main loop (the achieved rate is computed from these)."""
+        self._ticks += n
+
+    @property
+    def ticks(self) -> int:
+        """Total steps counted by :meth:`tick`."""
+        return self._ticks
+
+    def status(self) -> DiagnosticStatus:
+        """Build the current DiagnosticStatus (also updates the achieved-rate window)."""
+        now = time.monotonic()
+        dt = max(now - self._last_wall, 1e-9)
+        self.last_rate = (self._ticks - self._last_ticks) / dt
+        self._last_wall, self._last_ticks = now, self._ticks
+        grew = [k for k, v in self._counters.items()
+                if v > self._last_counters.get(k, 0) and (self._warn_keys is None or k in self._warn_keys)]
+        self._last_counters = dict(self._counters)
+        st = DiagnosticStatus()
+        st.name = f"{self._node.get_name()}"
+        st.hardware_id = self._hardware_id
+        st.level = DiagnosticStatus.WARN if grew else DiagnosticStatus.OK
+        st.message = ("increasing: " + ", ".join(sorted(grew))) if grew else "ok"
+        kv = [KeyValue(key="rate_achieved_hz", value=f"{self.last_rate:.3f}"),
+              KeyValue(key="steps", value=str(self._ticks))]
+        if self._expected is not None:
+            kv.append(KeyValue(key="rate_expected_hz", value=f"{self._expected:.3f}"))
+        kv += [KeyValue(key=k, value=str(v)) for k, v in sorted(self._counters.items())]
+        kv += [KeyValue(key=k, value=v) for k, v in sorted(self._values.items())]
+        st.values = kv
+        return st
+
+    def publish(self) -> None:
+        """Publish one DiagnosticArray now (called by the 1 Hz timer)."""
+        msg = DiagnosticArray()
+        msg.header.stamp = self._node.get_clock().now().to_msg()
+        msg.status = [self.status()]
+        self._pub.publish(msg)
+
+
+def parse_diagnostics(msg: DiagnosticArray, node_name: str) -> dict[str, str] | None:
+    """The key/values of ``node_name``'s status in a DiagnosticArray (``None`` if absent)."""
+    for st in msg.status:
+        if st.name == node_name or st.name.endswith("/" + node_name):
+            return {kv.key: kv.value for kv in st.values}
+    return None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Lockstep helpers
+# --------------------------------------------------------------------------------------------------------------
+
+
+class StampedInbox:
+    """Messages keyed by their stamp (integer ns), for the lockstep protocol (match a reply to a state).
+
+    ``put`` stores a value under its stamp (keeping at most ``maxlen``, dropping the oldest); ``take(t)``
+    returns and removes the value stamped exactly ``t`` and discards every older one (a late reply to a past
+    step is useless); ``latest`` is the newest value by stamp (real-time mode: latest-value input).
+    """
+
+    def __init__(self, maxlen: int = 256) -> None:
+        self._items: dict[int, Any] = {}
+        self._maxlen = maxlen
+        self.latest_ns: int | None = None
+        self.latest_value: Any = None
+        self.latest_wall: float = -math.inf
+
+    def put(self, stamp_ns: int, value: Any) -> None:
+        """Store ``value`` under ``stamp_ns`` (a duplicate stamp replaces the older value)."""
+        self._items[stamp_ns] = value
+        if len(self._items) > self._maxlen:
+            del self._items[min(self._items)]
+        if self.latest_ns is None or stamp_ns >= self.latest_ns:
+            self.latest_ns, self.latest_value, self.latest_wall = stamp_ns, value, time.monotonic()
+
+    def has(self, stamp_ns: int) -> bool:
+        """Whether a value stamped ``stamp_ns`` is waiting."""
+        return stamp_ns in self._items
+
+    def take(self, stamp_ns: int) -> Any:
+        """Remove and return the value stamped ``stamp_ns`` (``None`` if absent); drop all older values."""
+        value = self._items.pop(stamp_ns, None)
+        for k in [k for k in self._items if k < stamp_ns]:
+            del self._items[k]
+        return value
+
+    def pop_until(self, stamp_ns: int) -> list[tuple[int, Any]]:
+        """Remove and return every ``(stamp, value)`` stamped ``<= stamp_ns``, oldest first."""
+        keys = sorted(k for k in self._items if k <= stamp_ns)
+        return [(k, self._items.pop(k)) for k in keys]
+
+    def clear(self) -> None:
+        """Forget everything."""
+        self._items.clear()
+        self.latest_ns, self.latest_value, self.latest_wall = None, None, -math.inf
+
+
+def spin_until(executor: Any, done: Callable[[], bool], timeout: float) -> bool:
+    """Spin ``executor`` until ``done()`` is true or ``timeout`` wall seconds passed; return ``done()``.
+
+    ``done`` is checked before the first wait, so a reply that already arrived costs nothing.
+    """
+    if done():
+        return True
+    deadline = time.monotonic() + timeout
+    while rclpy.ok(context=executor.context):
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            return done()
+        executor.spin_once(timeout_sec=remaining)
+        if done():
+            return True
+    return done()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# main() wrapper
+# --------------------------------------------------------------------------------------------------------------
+
+
+def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> int:
+    """Build ``node_cls()``, spin it, and shut down cleanly on SIGINT/SIGTERM; return the exit code.
+
+    A node may define ``run()`` (its own loop, e.g. the lockstep loop; it must return when ``rclpy.ok()`` is
+    false); otherwise it is spun with a SingleThreadedExecutor. A ``ValueError`` from the constructor (refused
+    parameters) is printed as ``<node>: refused: <reason>`` on stderr and gives exit code 2.
+    """
+    rclpy.init(args=args if args is not None else sys.argv)
+    # rclpy installs SIGINT/SIGTERM handlers that shut the context down; spinning then ends.
+    node: Node | None = None
+    code = 0
+    try:
+        try:
+            node = node_cls()
+        except ValueError as exc:
+            print(f"{getattr(node_cls, '__name__', 'node')}: refused: {exc}", file=sys.stderr, flush=True)
+            return 2
+        runner = getattr(node, "run", None)
+        if callable(runner):
+            runner()
+        else:
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                closer = getattr(node, "close", None)
+                if callable(closer):
+                    closer()
+                node.destroy_node()
+            except Exception:  # noqa: BLE001 - best effort at shutdown
+                pass
+        rclpy.try_shutdown()
+    return code
+
+
+def ignore_sigpipe() -> None:
+    """Restore the default SIGPIPE action (so a closed stdout pipe ends a node quietly)."""
+    if hasattr(signal, "SIGPIPE"):
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)

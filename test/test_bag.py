@@ -1,0 +1,379 @@
+"""The rosbag2/MCAP writer: real messages round-trip through two independent readers (rosbags, mcap + mcap_ros2).
+
+Every comparison is exact: CDR carries IEEE doubles and strings bit for bit, so a reader that decodes a field
+differently from rclpy's serializer (wrong offset, alignment or definition text) fails the test.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped, WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.serialization import serialize_message
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+from satellite_sim.bag import (
+    DELIMITER,
+    BagWriter,
+    bag_info,
+    cdr_leading_stamp_ns,
+    check_bag,
+    format_info,
+    has_leading_stamp,
+    message_definition,
+    read_messages,
+    reindex,
+    type_description_hash,
+)
+
+NS = 1_000_000_000
+JOINTS = [f"lwr_joint_{i}" for i in range(1, 8)]
+
+
+def stamp(msg, t_ns: int):
+    msg.header.stamp.sec = t_ns // NS
+    msg.header.stamp.nanosec = t_ns % NS
+    return msg
+
+
+def make_messages(rng: np.random.Generator, n: int = 60) -> list[tuple[str, str, object, int]]:
+    """(topic, type, message, log time ns) of six types, random contents, 1 kHz / 250 Hz / 1 Hz like the suite."""
+    out = []
+    for k in range(n):
+        t = 1_000_000 * k  # 1 ms steps of simulated time
+        js = stamp(JointState(), t)
+        js.name = list(JOINTS)
+        js.position, js.velocity, js.effort = (rng.normal(size=7).tolist() for _ in range(3))
+        out.append(("/arm/joint_states", "sensor_msgs/msg/JointState", js, t))
+        man = Float64(data=float(rng.uniform()))
+        out.append(("/controller/manipulability", "std_msgs/msg/Float64", man, t))
+        clk = Clock()
+        clk.clock.sec, clk.clock.nanosec = t // NS, t % NS
+        out.append(("/clock", "rosgraph_msgs/msg/Clock", clk, t))
+        if k % 4 == 0:
+            od = stamp(Odometry(), t)
+            od.header.frame_id, od.child_frame_id = "world", "base_link"
+            p = od.pose.pose
+            p.position.x, p.position.y, p.position.z = rng.normal(size=3).tolist()
+            q = rng.normal(size=4)
+            q /= np.linalg.norm(q)
+            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = q.tolist()
+            od.pose.covariance = rng.normal(size=36)
+            tw = od.twist.twist
+            tw.linear.x, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y, tw.angular.z = rng.normal(size=6)
+            out.append(("/satellite/odom", "nav_msgs/msg/Odometry", od, t))
+            w = stamp(WrenchStamped(), t)
+            w.header.frame_id = "base_link"
+            w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = rng.normal(size=3).tolist()
+            w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = rng.normal(size=3).tolist()
+            out.append(("/satellite/wrench_cmd", "geometry_msgs/msg/WrenchStamped", w, t))
+            c = stamp(PointStamped(), t)
+            c.header.frame_id = "world"
+            c.point.x, c.point.y, c.point.z = rng.normal(size=3).tolist()
+            out.append(("/controller/com", "geometry_msgs/msg/PointStamped", c, t))
+        if k % 30 == 0:
+            d = stamp(DiagnosticArray(), t)
+            st = DiagnosticStatus(level=DiagnosticStatus.WARN, name="arm_node", message="misses increasing",
+                                  hardware_id="space_robot_control")
+            st.values = [KeyValue(key="misses", value=str(k)), KeyValue(key="rate_achieved_hz", value="999.5")]
+            d.status = [st, DiagnosticStatus(name="satellite_node", message="ok")]
+            out.append(("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", d, t))
+    return out
+
+
+def write_bag(path: Path, msgs, chunk_size: int = 4096) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    with BagWriter(path, chunk_size=chunk_size) as bag:
+        for topic, mtype, _, _ in msgs:
+            if topic not in counts:
+                bag.add_topic(topic, mtype, qos=[{"history": "keep_last", "depth": 100, "reliability": "reliable",
+                                                  "durability": "volatile"}])
+                counts[topic] = 0
+        for topic, _, msg, t in msgs:
+            data = serialize_message(msg)
+            bag.write(topic, data, t, publish_time_ns=t + 5)
+            counts[topic] += 1
+    return counts
+
+
+def assert_same(ref, other, path="msg"):
+    """Field-by-field comparison of an rclpy message with any object exposing the same attribute names."""
+    if hasattr(ref, "get_fields_and_field_types"):
+        for name in ref.get_fields_and_field_types():
+            assert_same(getattr(ref, name), getattr(other, name), f"{path}.{name}")
+        return
+    if isinstance(ref, list | tuple | np.ndarray) or (hasattr(ref, "__len__") and not isinstance(ref, str | bytes)):
+        assert len(ref) == len(other), path
+        for i, (a, b) in enumerate(zip(ref, other, strict=True)):
+            assert_same(a, b, f"{path}[{i}]")
+        return
+    if isinstance(ref, bytes) and len(ref) == 1 and not isinstance(other, bytes):
+        ref = ref[0]  # a .msg 'byte' field: rclpy gives b'\x01', rosbags and mcap_ros2 an integer
+    assert ref == other, f"{path}: {ref!r} != {other!r}"
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    rng = np.random.default_rng(7)
+    msgs = make_messages(rng)
+    path = tmp_path_factory.mktemp("bags") / "run"
+    counts = write_bag(path, msgs)
+    return path, msgs, counts
+
+
+def by_topic(msgs):
+    out: dict[str, list] = {}
+    for topic, _, msg, t in msgs:
+        out.setdefault(topic, []).append((t, msg))
+    return out
+
+
+def test_rosbags_reader_round_trip(bag):
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    path, msgs, counts = bag
+    expected = by_topic(msgs)
+    store = get_typestore(Stores.EMPTY)  # types only from the bag's own definitions: tests the schema text
+    seen: dict[str, list] = {}
+    with Reader(path) as reader:
+        assert {c.topic: c.msgcount for c in reader.connections} == counts
+        for c in reader.connections:
+            assert c.msgdef.data.startswith(message_definition(c.msgtype).split("\n")[0])
+            store.register(get_types_from_msg(c.msgdef.data, c.msgtype))
+            assert c.ext.offered_qos_profiles[0].depth == 100
+            assert c.digest == type_description_hash(c.msgtype) != ""
+        for conn, t, raw in reader.messages():
+            seen.setdefault(conn.topic, []).append((t, store.deserialize_cdr(raw, conn.msgtype)))
+    assert seen.keys() == expected.keys()
+    for topic, items in expected.items():
+        got = seen[topic]
+        assert [t for t, _ in got] == [t for t, _ in items], topic
+        for (_, ref), (_, other) in zip(items, got, strict=True):
+            assert_same(ref, other, topic)
+
+
+def test_mcap_reader_round_trip_and_structure(bag):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path, msgs, _ = bag
+    expected = by_topic(msgs)
+    mcap_file = path / "run_0.mcap"
+    with open(mcap_file, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+        assert {s.name for s in summary.schemas.values()} == {m for _, m, _, _ in msgs}
+        assert len(summary.chunk_indexes) > 3  # 4 KiB chunks: several
+        assert all(ci.message_index_offsets for ci in summary.chunk_indexes)  # indexed
+        assert summary.statistics.message_count == len(msgs)
+        assert any(m.name == "rosbag2" and "serialized_metadata" in m.metadata for m in reader.iter_metadata())
+        seen: dict[str, list] = {}
+        for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
+            seen.setdefault(channel.topic, []).append((message.log_time, decoded))
+            assert message.publish_time == message.log_time + 5
+    for topic, items in expected.items():
+        assert [t for t, _ in seen[topic]] == [t for t, _ in items]
+        for (_, ref), (_, other) in zip(items, seen[topic], strict=True):
+            assert_same(ref, other, topic)
+
+
+def test_own_reader_returns_equal_rclpy_messages(bag):
+    path, msgs, _ = bag
+    expected = by_topic(msgs)
+    got: dict[str, list] = {}
+    for topic, mtype, t, msg in read_messages(path):
+        got.setdefault(topic, []).append((t, msg))
+        assert type(msg).__name__ == mtype.split("/")[-1]
+    for topic, items in expected.items():
+        assert got[topic] == items  # rclpy messages compare by value
+    raw = list(read_messages(path, topics=["/controller/com"], raw=True))
+    assert len(raw) == len(expected["/controller/com"]) and isinstance(raw[0][3], bytes)
+
+
+def test_metadata_yaml(bag):
+    path, msgs, counts = bag
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9 and meta["storage_identifier"] == "mcap"
+    assert meta["relative_file_paths"] == ["run_0.mcap"]
+    t0, t1 = min(t for *_, t in msgs), max(t for *_, t in msgs)
+    assert meta["starting_time"]["nanoseconds_since_epoch"] == t0
+    assert meta["duration"]["nanoseconds"] == t1 - t0
+    assert meta["message_count"] == len(msgs)
+    assert meta["files"] == [{"path": "run_0.mcap", "starting_time": {"nanoseconds_since_epoch": t0},
+                              "duration": {"nanoseconds": t1 - t0}, "message_count": len(msgs)}]
+    topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
+    assert {n: t["message_count"] for n, t in topics.items()} == counts
+    odom = topics["/satellite/odom"]["topic_metadata"]
+    assert odom["type"] == "nav_msgs/msg/Odometry" and odom["serialization_format"] == "cdr"
+    assert odom["type_description_hash"].startswith("RIHS01_")
+    qos = odom["offered_qos_profiles"][0]
+    assert qos["reliability"] == "reliable" and qos["history"] == "keep_last" and qos["depth"] == 100
+    assert meta["ros_distro"] == "jazzy"
+
+
+def test_message_definition_format():
+    text = message_definition("nav_msgs/msg/Odometry")
+    blocks = text.split("\n" + DELIMITER + "\n")
+    assert blocks[0].startswith("# This represents an estimate of a position and velocity")
+    names = [b.split("\n", 1)[0] for b in blocks[1:]]
+    assert all(n.startswith("MSG: ") for n in names)
+    deps = {n[5:] for n in names}
+    assert len(deps) == len(names)  # each dependency once
+    assert {"std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/PoseWithCovariance", "geometry_msgs/Pose",
+            "geometry_msgs/Point", "geometry_msgs/Quaternion", "geometry_msgs/TwistWithCovariance",
+            "geometry_msgs/Twist", "geometry_msgs/Vector3"} == deps
+    assert message_definition("std_msgs/Float64") == message_definition("std_msgs/msg/Float64")
+    assert DELIMITER not in message_definition("std_msgs/msg/Float64")
+    with pytest.raises(ValueError, match=r"no message definition for foo_msgs/msg/Nope"):
+        message_definition("foo_msgs/msg/Nope")
+    with pytest.raises(ValueError, match=r"not of the form"):
+        message_definition("Odometry")
+
+
+def test_leading_stamp_detection_and_extraction():
+    assert has_leading_stamp("nav_msgs/msg/Odometry") and has_leading_stamp("rosgraph_msgs/msg/Clock")
+    assert has_leading_stamp("diagnostic_msgs/msg/DiagnosticArray")
+    assert not has_leading_stamp("std_msgs/msg/Float64")
+    t = 123 * NS + 456_789
+    assert cdr_leading_stamp_ns(serialize_message(stamp(JointState(), t))) == t
+    c = Clock()
+    c.clock.sec, c.clock.nanosec = 5, 7
+    assert cdr_leading_stamp_ns(serialize_message(c)) == 5 * NS + 7
+    with pytest.raises(ValueError):
+        cdr_leading_stamp_ns(b"\x00\x01\x00\x00")
+
+
+def test_info_from_metadata_summary_and_scan(bag, tmp_path):
+    path, msgs, counts = bag
+    a = bag_info(path)
+    assert a["source"] == "metadata.yaml" and a["complete"]
+    assert a["message_count"] == len(msgs)
+    assert {n: t["count"] for n, t in a["topics"].items()} == counts
+    assert a["topics"]["/satellite/odom"]["type"] == "nav_msgs/msg/Odometry"
+    assert "Topic: /satellite/odom" in format_info(a)
+    # without metadata.yaml: the MCAP summary gives the same numbers
+    copy = tmp_path / "nometa"
+    shutil.copytree(path, copy)
+    (copy / "metadata.yaml").unlink()
+    b = bag_info(copy)
+    assert b["source"] == "mcap summary" and b["complete"]
+    for key in ("message_count", "start_ns", "duration_ns"):
+        assert b[key] == a[key], key
+    assert {n: (t["type"], t["count"]) for n, t in b["topics"].items()} == \
+        {n: (t["type"], t["count"]) for n, t in a["topics"].items()}
+    # scanning (as for a bag without summary) gives the exact per-topic rate: 1 kHz topics over 59 ms
+    mcap = copy / "run_0.mcap"
+    data = mcap.read_bytes()
+    (copy / "run_0.mcap").write_bytes(data[: len(data) * 3 // 5])  # cut mid-file: like a killed writer
+    c = bag_info(copy)
+    assert c["source"] == "mcap scan" and not c["complete"]
+    assert 0 < c["message_count"] < len(msgs)
+    js = c["topics"]["/arm/joint_states"]
+    assert js["rate_hz"] == pytest.approx(1000.0, rel=1e-9)
+    # the readable part is an exact prefix of what was written, per topic
+    expected = by_topic(msgs)
+    got: dict[str, list] = {}
+    for topic, _, t, m in read_messages(copy):
+        got.setdefault(topic, []).append((t, m))
+    assert sum(len(v) for v in got.values()) == c["message_count"]
+    for topic, items in got.items():
+        assert items == expected[topic][: len(items)]
+    # reindex: metadata.yaml rebuilt, then rosbags reads the truncated bag
+    meta = reindex(copy)["rosbag2_bagfile_information"]
+    assert meta["message_count"] == c["message_count"]
+    assert (copy / "run_0.mcap.truncated").is_file()
+    from rosbags.rosbag2 import Reader
+
+    with Reader(copy) as r:
+        assert {c.topic: c.msgcount for c in r.connections} == {n: len(v) for n, v in got.items()} | {
+            n: 0 for n in counts if n not in got}
+        assert sum(1 for _ in r.messages()) == c["message_count"]
+    assert bag_info(copy)["source"] == "metadata.yaml"
+    after: dict[str, list] = {}
+    for topic, _, t, m in read_messages(copy):
+        after.setdefault(topic, []).append((t, m))
+    assert after == got
+
+
+def test_check_bag_finds_gaps_rate_drops_and_missing(tmp_path):
+    path = tmp_path / "gappy"
+    with BagWriter(path) as bag:
+        bag.add_topic("/a", "std_msgs/msg/Float64")
+        bag.add_topic("/clean", "std_msgs/msg/Float64")
+        data = serialize_message(Float64(data=1.0))
+        for k in range(1000):  # 100 Hz for 10 s
+            t = k * 10_000_000
+            bag.write("/clean", data, t)
+            if 300 <= k < 350:  # a 0.5 s hole at 3 s
+                continue
+            if 600 <= k < 800 and k % 2:  # half rate from 6 s to 8 s
+                continue
+            bag.write("/a", data, t)
+    findings = check_bag(path, expected_rates={"/a": 100.0, "/clean": 100.0, "/absent": 10.0})
+    kinds = {(f.topic, f.kind) for f in findings}
+    assert ("/absent", "missing") in kinds
+    assert not [f for f in findings if f.topic == "/clean"]
+    gaps = [f for f in findings if f.topic == "/a" and f.kind == "gap"]
+    assert len(gaps) == 1 and gaps[0].start_ns == 2_990_000_000 and gaps[0].end_ns == 3_500_000_000
+    drops = [f for f in findings if f.topic == "/a" and f.kind == "rate_drop"]
+    # windows [3, 4) s (the hole: 50 of 100) and [6, 8) s (50 of 100 each)
+    assert [(d.start_ns, d.end_ns) for d in drops] == [(3 * NS, 4 * NS), (6 * NS, 8 * NS)]
+    # without expected rates the median interval is the nominal one: same gap and drops
+    auto = check_bag(path)
+    assert {(f.kind, f.start_ns) for f in auto if f.topic == "/a"} == {(f.kind, f.start_ns) for f in gaps + drops}
+    assert check_bag(path, expected_rates={"/a": None, "/clean": 100.0}) == []
+
+
+def test_chunks_reach_disk_within_flush_period_while_writer_open(tmp_path):
+    """The SIGKILL guarantee's mechanism: a writer left open has its messages on disk after flush_period."""
+    path = tmp_path / "open"
+    bag = BagWriter(path, chunk_size=1 << 20, flush_period=0.2)
+    bag.add_topic("/x", "std_msgs/msg/Float64")
+    for k in range(10):
+        bag.write("/x", serialize_message(Float64(data=float(k))), k)
+    assert bag_info(path)["message_count"] == 0  # still in the open chunk
+    time.sleep(0.25)
+    assert bag.flush_if_due()
+    info = bag_info(path)
+    assert info["source"] == "mcap scan" and info["message_count"] == 10 and not info["complete"]
+    assert [m.data for *_, m in read_messages(path)] == [float(k) for k in range(10)]
+    bag.close()
+    assert bag_info(path)["source"] == "metadata.yaml"
+
+
+def test_writer_refuses_bad_input(tmp_path):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(ValueError, match="not empty"):
+        BagWriter(tmp_path / "full")
+    bag = BagWriter(tmp_path / "b", name="custom")
+    assert bag.mcap_path.name == "custom_0.mcap"
+    with pytest.raises(ValueError, match="absolute ROS name"):
+        bag.add_topic("odom", "nav_msgs/msg/Odometry")
+    with pytest.raises(ValueError, match="no message definition for foo_msgs/msg/Nope"):
+        bag.add_topic("/x", "foo_msgs/msg/Nope")
+    bag.add_topic("/x", "std_msgs/msg/Float64")
+    with pytest.raises(ValueError, match="already declared with type std_msgs/msg/Float64"):
+        bag.add_topic("/x", "std_msgs/msg/Int32")
+    with pytest.raises(ValueError, match="unknown topic '/y'"):
+        bag.write("/y", b"", 0)
+    with pytest.raises(ValueError, match="log_time_ns must be >= 0"):
+        bag.write("/x", serialize_message(Float64()), -1)
+    bag.close()
+    bag.close()  # idempotent
+    with pytest.raises(ValueError, match="closed"):
+        bag.write("/x", serialize_message(Float64()), 0)
+    assert bag_info(tmp_path / "b")["message_count"] == 0

@@ -1,0 +1,229 @@
+"""recorder_node as a real process: zero loss on SIGINT/SIGTERM, QoS adaptation, discovery, readability after SIGKILL.
+
+The recorder runs as ``python -m satellite_sim.recorder_node`` (a subprocess inheriting the test session's
+ROS_DOMAIN_ID from test/conftest.py); this process publishes with real rclpy publishers and then checks the bag
+with the independent ``rosbags`` reader and with :mod:`satellite_sim.bag`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+import yaml
+from geometry_msgs.msg import PointStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+from satellite_sim.bag import bag_info, read_messages, reindex
+
+NS = 1_000_000_000
+N = 400  # messages per reliable topic
+
+
+@pytest.fixture(scope="module")
+def ros():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = Node("recorder_test_publisher", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    yield node, ex
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def start_recorder(tmp_path: Path, out: Path, *params: str) -> tuple[subprocess.Popen, Path]:
+    log = tmp_path / f"{out.name}.log"
+    args = [sys.executable, "-m", "satellite_sim.recorder_node", "--ros-args", "-p", f"output:={out}"]
+    for p in params:
+        args += ["-p", p]
+    fh = open(log, "w")  # the child writes it; our handle is closed right away
+    proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, env=dict(os.environ))
+    fh.close()
+    return proc, log
+
+
+def wait_matched(ex, pubs, proc, log: Path, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if all(p.get_subscription_count() >= 1 for p in pubs):
+            return
+        assert proc.poll() is None, f"recorder exited early:\n{log.read_text()}"
+        ex.spin_once(timeout_sec=0.05)
+    raise AssertionError(f"recorder did not subscribe to {[p.topic_name for p in pubs]}:\n{log.read_text()}")
+
+
+def reliable(depth: int) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def joint_state(k: int) -> JointState:
+    m = JointState()
+    t = 100 * NS + k * 1_000_000  # simulated time, 1 ms steps from 100 s
+    m.header.stamp.sec, m.header.stamp.nanosec = t // NS, t % NS
+    m.name = [f"lwr_joint_{i}" for i in range(1, 8)]
+    m.position = [0.001 * k + i for i in range(7)]
+    m.velocity = [float(k)] * 7
+    m.effort = [-float(k)] * 7
+    return m
+
+
+def odom(k: int) -> Odometry:
+    m = Odometry()
+    t = 100 * NS + k * 4_000_000
+    m.header.stamp.sec, m.header.stamp.nanosec = t // NS, t % NS
+    m.header.frame_id, m.child_frame_id = "world", "base_link"
+    m.pose.pose.position.x = 0.01 * k
+    m.twist.twist.angular.z = -0.5 * k
+    return m
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig):
+    node, ex = ros
+    out = tmp_path / f"bag_{sig.name}"
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.2")
+    try:
+        pubs = {
+            "/arm/joint_states": node.create_publisher(JointState, "/arm/joint_states", reliable(N)),
+            "/satellite/odom": node.create_publisher(Odometry, "/satellite/odom", reliable(N)),
+            "/controller/manipulability": node.create_publisher(Float64, "/controller/manipulability", reliable(N)),
+            # not in the DESIGN table: discovered at run time through the /sim/ prefix
+            "/sim/test_coupling": node.create_publisher(Vector3Stamped, "/sim/test_coupling", reliable(N)),
+        }
+        # a BEST_EFFORT publisher: the recorder must notice and re-subscribe best effort (else: nothing, silently)
+        be = node.create_publisher(PointStamped, "/controller/com",
+                                   QoSProfile(depth=N, reliability=ReliabilityPolicy.BEST_EFFORT))
+        wait_matched(ex, [*pubs.values(), be], proc, log)
+        sent: dict[str, list] = {t: [] for t in [*pubs, "/controller/com"]}
+        wall0 = time.time_ns()
+        for k in range(N):
+            msgs = {"/arm/joint_states": joint_state(k), "/controller/manipulability": Float64(data=0.5 + 1e-4 * k)}
+            if k % 4 == 0:
+                msgs["/satellite/odom"] = odom(k)
+                v = Vector3Stamped()
+                v.header.stamp.sec, v.header.stamp.nanosec = 100, k
+                v.vector.x = float(k)
+                msgs["/sim/test_coupling"] = v
+                c = PointStamped()
+                c.header.stamp.sec, c.header.stamp.nanosec = 100, k
+                c.point.z = float(k)
+                be.publish(c)
+                sent["/controller/com"].append(c)
+            for topic, m in msgs.items():
+                pubs[topic].publish(m)
+                sent[topic].append(m)
+            if k % 50 == 0:
+                time.sleep(0.005)
+        for p in pubs.values():
+            assert p.wait_for_all_acked(rclpy.duration.Duration(seconds=20.0))
+        time.sleep(0.2)  # best effort has no acknowledgement: give it time to arrive
+        wall1 = time.time_ns()
+        proc.send_signal(sig)
+        assert proc.wait(timeout=30) == 0, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    text = log.read_text()
+    assert (out / "metadata.yaml").is_file(), text
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    got: dict[str, list] = {}
+    for topic, _, t, msg in read_messages(out):
+        got.setdefault(topic, []).append((t, msg))
+    # zero loss, in order, field by field equal, on every reliable topic (not bytes: CDR padding is not zeroed)
+    for topic in pubs:
+        assert counts[topic] == len(sent[topic]), (topic, text)
+        assert [d for _, d in got[topic]] == sent[topic], topic
+    # best effort on loopback: the subscription was adapted (else 0 would arrive); allow a rare drop
+    assert len(got.get("/controller/com", [])) >= 0.9 * len(sent["/controller/com"]), text
+    # message time: the header stamp for stamped types, the recorder's ROS time (here wall) for Float64
+    assert [t for t, _ in got["/arm/joint_states"]] == [100 * NS + k * 1_000_000 for k in range(N)]
+    assert all(wall0 <= t <= wall1 for t, _ in got["/controller/manipulability"])
+    # the log line counts received against written: equal, nothing lost
+    m = re.search(r"received=(\d+) written=(\d+) lost=(\d+)", text)
+    assert m is not None, text
+    assert m.group(1) == m.group(2) and m.group(3) == "0"
+    # metadata.yaml: types, the publisher's own type hash, offered QoS as seen on the graph
+    topics = {t["topic_metadata"]["name"]: t["topic_metadata"] for t in meta["topics_with_message_count"]}
+    js = topics["/arm/joint_states"]
+    assert js["type"] == "sensor_msgs/msg/JointState"
+    assert js["type_description_hash"] == str(node.get_publishers_info_by_topic("/arm/joint_states")[0].topic_type_hash)
+    assert js["offered_qos_profiles"][0]["reliability"] == "reliable"
+    assert topics["/controller/com"]["offered_qos_profiles"][0]["reliability"] == "best_effort"
+    assert topics["/sim/test_coupling"]["type"] == "geometry_msgs/msg/Vector3Stamped"
+    # an independent reader agrees
+    from rosbags.rosbag2 import Reader
+
+    with Reader(out) as r:
+        rc = {c.topic: c.msgcount for c in r.connections}
+        assert all(rc[t] == len(sent[t]) for t in pubs)
+        assert sum(1 for _ in r.messages()) == meta["message_count"]
+    for p in [*pubs.values(), be]:
+        node.destroy_publisher(p)
+
+
+def test_sigkill_leaves_all_but_the_last_second_readable(ros, tmp_path):
+    node, ex = ros
+    out = tmp_path / "killed"
+    proc, log = start_recorder(tmp_path, out, "topics:=[/arm/joint_states]")
+    pub = node.create_publisher(JointState, "/arm/joint_states", reliable(1000))
+    try:
+        wait_matched(ex, [pub], proc, log)
+        walls: list[int] = []
+        t_end = time.monotonic() + 2.5
+        k = 0
+        while time.monotonic() < t_end:  # about 200 Hz for 2.5 s
+            pub.publish(joint_state(k))
+            walls.append(time.time_ns())
+            k += 1
+            time.sleep(0.005)
+        kill_wall = time.time_ns()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        node.destroy_publisher(pub)
+    assert not (out / "metadata.yaml").exists()
+    info = bag_info(out)
+    assert info["source"] == "mcap scan" and not info["complete"]
+    stamps = [t for _, _, t, _ in read_messages(out, raw=True)]
+    n = len(stamps)
+    assert n == info["message_count"] > 0, log.read_text()
+    # what is readable is an exact prefix of what was published ...
+    assert stamps == [100 * NS + i * 1_000_000 for i in range(n)]
+    # ... and it reaches to within 1 s of the kill (chunks are closed every flush_period = 0.5 s)
+    assert walls[n - 1] >= kill_wall - 1 * NS, (n, k, (kill_wall - walls[n - 1]) / NS)
+    # the killed bag can be finished afterwards and then opens with rosbags
+    reindex(out)
+    from rosbags.rosbag2 import Reader
+
+    with Reader(out) as r:
+        assert sum(1 for _ in r.messages()) == n
+
+
+def test_refuses_existing_output(tmp_path):
+    out = tmp_path / "exists"
+    out.mkdir()
+    (out / "x").write_text("x")
+    proc, log = start_recorder(tmp_path, out)
+    assert proc.wait(timeout=30) == 2
+    assert "not empty" in log.read_text()
