@@ -285,7 +285,7 @@ class SpaceRobotState:
         """CoM velocity ``v_c = h_t / m`` in ``world`` (m/s), eq. (9)."""
         self.I_C = data.Ig.inertia.copy()
         """Centroidal rotational inertia ``I_C`` of the whole system about C, world axes (kg m^2), eq. (5)."""
-        r_cb = data.oMi[1].rotation
+        r_cb = data.oMi[1].rotation.copy()  # oMi[1].rotation is a view into data: copy it
         self.R_cb = r_cb
         """Base attitude ``R_cb``: maps ``base_link`` coordinates to world (= C) axes."""
         self.base_position = q[:3]

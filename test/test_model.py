@@ -167,10 +167,12 @@ def test_eq12_transformed_inertia_is_block_diagonal_for_a_six_joint_arm(robot, r
 def test_state_keeps_its_own_copies(robot, rng):
     q1, v1 = next(random_states(robot, rng, 1))
     s1 = robot.state(q1, v1)
-    com1, ee1 = s1.com_position.copy(), s1.ee_position.copy()
+    before = {name: np.array(getattr(s1, name), copy=True) for name in
+              ("com_position", "ee_position", "ee_rotation", "R_cb", "momentum", "I_C", "J_e", "Ag",
+               "generalized_jacobian", "M_m_star_inv")}
     robot.state(*next(random_states(robot, rng, 1)))
-    assert np.array_equal(s1.com_position, com1)
-    assert np.array_equal(s1.ee_position, ee1)
+    for name, value in before.items():
+        assert np.array_equal(getattr(s1, name), value), f"{name} changed with a later evaluation"
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,232 @@
+"""Facility effects of the emulated OOS-Sim: friction, saturation, sensor noise, command delay.
+
+Every effect is a parameter of :class:`FacilityEffects` and every one is OFF by default, so the ideal runs are
+exactly the physics of :mod:`satellite_sim.plant` and reproducible. :meth:`FacilityEffects.facility` is the
+documented "facility" configuration. The split plant applies them as follows (``satellite_sim/plant.py``):
+
+* joint friction acts inside the arm part's dynamics (it is physics, integrated in the RK4 stages);
+* joint torque and base wrench saturation clip the *applied* input (what the joint_states ``effort`` reports);
+* noise is added only to what is *measured/published* (``/arm/joint_states``, ``/satellite/odom``), never to the
+  true state nor to the ``/sim/`` coupling messages;
+* command delay: a joint torque command acts ``torque_delay`` seconds after it was given, a base wrench command
+  ``wrench_delay`` seconds after; both must be whole multiples of the part's step (checked by the part).
+
+Joint friction model (per joint ``i``; an elasto-plastic "reset-integrator" bristle model, Haessig & Friedland,
+"On the modeling and simulation of friction", ASME JDSMC 1991, a stick-slip model without LuGre's stiff
+relaxation)::
+
+    tau_f = -(sigma0 z + sigma1 z' + b qdot),    z' = qdot  unless |z| >= tau_s / sigma0 and z qdot > 0, else 0
+
+The bristle deflection ``z`` (rad) is a state integrated with the joint state. While ``|sigma0 z| < tau_s`` the
+joint *sticks*: friction is a stiff spring ``sigma0`` (pre-sliding deflection ``tau_s/sigma0``, a fraction of a
+mrad), so any external torque below ``tau_s`` is held with no creep (a smooth ``tanh`` law would creep and let
+a compliant controller's steady error decay). Beyond it the joint *slips* at the Coulomb level ``tau_s``. The
+bristle oscillator ``sqrt(sigma0 / I)`` with the smallest joint inertia (armature 0.1 kg m^2) is 316 rad/s for
+``sigma0 = 1e4`` N m/rad, ``0.3/dt`` at 1 ms, well inside RK4's stability region (``|lambda dt| < 2.78``);
+``sigma1`` adds about 0.7 of critical damping to it (``2 * 0.7 * sqrt(sigma0 * 0.1)`` = 44 N m s/rad).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+N_JOINTS = 7
+_JOINT_FIELDS = ("friction_static", "friction_viscous")
+
+# KUKA LWR 4+ torque limits (N m), ../shared/FACTS.md (CentroEPiaggio kuka_lwr.urdf.xacro); also robot.effort_limit.
+LWR_TORQUE_LIMITS = (176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0)
+
+
+def _as_joint_vector(value: object, name: str) -> np.ndarray:
+    """A scalar or 7-vector as a float 7-vector; ``ValueError`` naming ``name`` if NaN, negative or misshaped."""
+    a = np.asarray(value, dtype=float)
+    if a.ndim == 0:
+        a = np.full(N_JOINTS, float(a))
+    if a.shape != (N_JOINTS,):
+        raise ValueError(f"{name} must be a scalar or {N_JOINTS} values, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {a.tolist()}")
+    if np.any(a < 0.0):
+        raise ValueError(f"{name} must be >= 0, got {a.tolist()}")
+    return a
+
+
+def _as_scalar(value: object, name: str, allow_none: bool = False) -> float | None:
+    if value is None and allow_none:
+        return None
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number, got {value!r}") from exc
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {x}")
+    if x < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {x}")
+    return x
+
+
+@dataclass
+class FacilityEffects:
+    """Facility effects, each a parameter, all off by default (see the module docstring for the models).
+
+    Joint vectors may be given as a scalar (same for all 7 joints) or 7 values; they are stored as arrays.
+    """
+
+    friction_static: np.ndarray | float = 0.0
+    """Static = Coulomb friction level ``tau_s`` per joint (N m); 0 turns friction's stiction part off."""
+    friction_viscous: np.ndarray | float = 0.0
+    """Viscous friction ``b`` per joint (N m s/rad)."""
+    friction_stiffness: float = 1.0e4
+    """Bristle stiffness ``sigma0`` (N m/rad); only matters when ``friction_static`` > 0."""
+    friction_damping: float = 44.0
+    """Bristle damping ``sigma1`` (N m s/rad); only matters when ``friction_static`` > 0."""
+    torque_limit: np.ndarray | float | None = None
+    """Joint torque saturation (N m, per joint), ``None`` = off. The facility uses the LWR limits."""
+    base_force_limit: float | None = None
+    """Base force saturation per ``base_link`` axis (N), ``None`` = off."""
+    base_torque_limit: float | None = None
+    """Base torque saturation per ``base_link`` axis (N m), ``None`` = off."""
+    joint_position_noise: float = 0.0
+    """Std of the Gaussian noise on measured joint positions (rad)."""
+    joint_velocity_noise: float = 0.0
+    """Std of the Gaussian noise on measured joint velocities (rad/s)."""
+    base_position_noise: float = 0.0
+    """Std of the noise on the measured base position, per world axis (m)."""
+    base_attitude_noise: float = 0.0
+    """Std of the measured base attitude error, a rotation vector in ``base_link`` (rad per axis)."""
+    base_linear_velocity_noise: float = 0.0
+    """Std of the noise on the measured base linear velocity, ``base_link`` (m/s)."""
+    base_angular_velocity_noise: float = 0.0
+    """Std of the noise on the measured base angular velocity, ``base_link`` (rad/s)."""
+    torque_delay: float = 0.0
+    """Transport delay of joint torque commands (s), a multiple of the arm step."""
+    wrench_delay: float = 0.0
+    """Transport delay of base wrench commands (s), a multiple of the satellite step."""
+    seed: int = 0
+    """Seed of the noise generators (one stream per part, so each node is deterministic on its own)."""
+
+    def __post_init__(self) -> None:
+        """Validate and normalise: a negative or NaN value raises ``ValueError`` naming the field."""
+        for name in _JOINT_FIELDS:
+            setattr(self, name, _as_joint_vector(getattr(self, name), name))
+        if self.torque_limit is not None:
+            self.torque_limit = _as_joint_vector(self.torque_limit, "torque_limit")
+        for f in fields(self):
+            if f.name in (*_JOINT_FIELDS, "torque_limit", "seed"):
+                continue
+            allow_none = f.name in ("base_force_limit", "base_torque_limit")
+            setattr(self, f.name, _as_scalar(getattr(self, f.name), f.name, allow_none))
+        if not (isinstance(self.seed, int | np.integer) and self.seed >= 0):
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.friction_stiffness <= 0.0:
+            raise ValueError(f"friction_stiffness must be > 0, got {self.friction_stiffness}")
+
+    # ------------------------------------------------------------------ presets
+    @classmethod
+    def ideal(cls) -> FacilityEffects:
+        """No effect at all (the default)."""
+        return cls()
+
+    @classmethod
+    def facility(cls, seed: int = 0) -> FacilityEffects:
+        """The documented "facility" configuration (values and their reasons below).
+
+        * Static friction ``tau_s`` = [6, 6, 4, 4, 2, 1, 1] N m (2-4 % of the LWR torque limits). The paper's
+          1.5 cm steady end-effector error under ``k_e = 1000`` N/m is a 15 N spring force; through lever arms of
+          0.4-0.6 m (joints 1-4) and 0.1-0.2 m (joints 5-7) that is 6-9 N m and 1.5-3 N m at the joints: the
+          joints can stick with an error of that size. (Identified LWR Coulomb friction is of the same order,
+          a few N m on the big joints: Jubien, Gautier, Janot, "Dynamic identification of the Kuka LightWeight
+          robot", IFAC 2014.) The test checks that a held pose shows a steady error of this magnitude.
+        * Viscous ``b`` = [2, 2, 1, 1, 0.5, 0.3, 0.3] N m s/rad (rough, same source's order of magnitude).
+        * Torque saturation at the LWR limits (``LWR_TORQUE_LIMITS``, = ``robot.effort_limit``).
+        * Base saturation 100 N per axis and 20 N m per axis (a plausible servicer thruster/RW envelope; the
+          paper gives none).
+        * Noise: joints 2e-5 rad and 2e-3 rad/s (LWR encoders / differentiated velocity); base 1e-4 m,
+          1e-4 rad, 1e-4 m/s, 1e-4 rad/s (rough: the facility's base state comes from its own simulation).
+        * Delay: joint torques 1 ms (one FRI cycle), base wrench 4 ms (one satellite step).
+        """
+        return cls(
+            friction_static=np.array([6.0, 6.0, 4.0, 4.0, 2.0, 1.0, 1.0]),
+            friction_viscous=np.array([2.0, 2.0, 1.0, 1.0, 0.5, 0.3, 0.3]),
+            torque_limit=np.array(LWR_TORQUE_LIMITS),
+            base_force_limit=100.0,
+            base_torque_limit=20.0,
+            joint_position_noise=2e-5,
+            joint_velocity_noise=2e-3,
+            base_position_noise=1e-4,
+            base_attitude_noise=1e-4,
+            base_linear_velocity_noise=1e-4,
+            base_angular_velocity_noise=1e-4,
+            torque_delay=1e-3,
+            wrench_delay=4e-3,
+            seed=seed,
+        )
+
+    def with_changes(self, **changes: object) -> FacilityEffects:
+        """A validated copy with some fields changed."""
+        return replace(self, **changes)
+
+    # ------------------------------------------------------------------ queries used by the plant
+    @property
+    def has_friction(self) -> bool:
+        """True if any friction term is nonzero."""
+        return bool(np.any(self.friction_static > 0.0) or np.any(self.friction_viscous > 0.0))
+
+    @property
+    def has_joint_noise(self) -> bool:
+        """True if measured joint states get noise."""
+        return self.joint_position_noise > 0.0 or self.joint_velocity_noise > 0.0
+
+    @property
+    def has_base_noise(self) -> bool:
+        """True if the measured base state gets noise."""
+        return (
+            self.base_position_noise > 0.0
+            or self.base_attitude_noise > 0.0
+            or self.base_linear_velocity_noise > 0.0
+            or self.base_angular_velocity_noise > 0.0
+        )
+
+    def delay_steps(self, name: str, dt: float) -> int:
+        """``torque_delay`` or ``wrench_delay`` as a whole number of steps of ``dt``; ``ValueError`` otherwise."""
+        delay = float(getattr(self, name))
+        n = round(delay / dt)
+        if abs(n * dt - delay) > 1e-9:
+            raise ValueError(f"{name} = {delay} s is not a whole multiple of the step {dt} s")
+        return int(n)
+
+    def rng(self, stream: int) -> np.random.Generator:
+        """The noise generator of one part (``stream`` 0: arm, 1: satellite), seeded from ``seed``."""
+        return np.random.default_rng([int(self.seed), int(stream)])
+
+    def clip_torque(self, tau: np.ndarray) -> np.ndarray:
+        """Joint torques after saturation (a new array)."""
+        if self.torque_limit is None:
+            return tau.copy()
+        return np.clip(tau, -self.torque_limit, self.torque_limit)
+
+    def clip_wrench(self, wrench: np.ndarray) -> np.ndarray:
+        """Base wrench ``[f_b; tau_b]`` after per-axis saturation (a new array)."""
+        w = wrench.copy()
+        if self.base_force_limit is not None:
+            np.clip(w[:3], -self.base_force_limit, self.base_force_limit, out=w[:3])
+        if self.base_torque_limit is not None:
+            np.clip(w[3:], -self.base_torque_limit, self.base_torque_limit, out=w[3:])
+        return w
+
+    def friction_torque(self, qdot: np.ndarray, z: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Friction torque and bristle rate ``(tau_f, z')`` at joint rates ``qdot`` and deflection ``z`` (rad).
+
+        ``z=None`` means no stiction state (viscous only). Signs: ``tau_f`` opposes the motion.
+        """
+        tau = -self.friction_viscous * qdot
+        if z is None:
+            return tau, np.zeros_like(qdot)
+        zmax = self.friction_static / self.friction_stiffness
+        saturated = (np.abs(z) >= zmax) & (z * qdot >= 0.0)  # tau_s = 0: z stays 0
+        zdot = np.where(saturated, 0.0, qdot)
+        tau -= self.friction_stiffness * z + self.friction_damping * zdot
+        return tau, zdot

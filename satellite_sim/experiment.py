@@ -1,0 +1,389 @@
+"""The paper's experiments: run a scenario under a strategy, record a bag, summarise it.
+
+Two ways to run the same scenario, writing the same bag layout (rosbag2 folder, MCAP, the topics of DESIGN.md):
+
+* :func:`run_offline`: no ROS. The split plant (:class:`satellite_sim.plant.SplitPlant`, the objects the
+  satellite and arm nodes run), the base-state estimator and the controller core (the objects the controller
+  node runs) stepped in one Python loop; the messages the nodes would publish are encoded with the fast CDR
+  encoders of :mod:`satellite_sim.cdr` and written by :class:`satellite_sim.bag.BagWriter`.
+* the node suite over ROS (lockstep or real time): :mod:`satellite_sim.suite`.
+
+:func:`summarize_bag` reads a bag back and computes, per contact, what the paper's Figs. 3-7 show: the contact
+impulse, the CoM displacement it caused and where the CoM settled, the minimum manipulability, the end-effector
+error after settling, the angular momentum left before the next contact and the base impulse spent.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from satellite_sim.bag import BagWriter, read_messages
+from satellite_sim.cdr import (
+    clock_encoder,
+    float64_encoder,
+    joint_state_encoder,
+    odometry_encoder,
+    stamped_doubles_encoder,
+)
+from satellite_sim.effects import FacilityEffects
+from satellite_sim.plant import SplitPlant
+from satellite_sim.scenario import Scenario
+from space_robot_control.control import ControllerGains, WorkspaceFixationController
+from space_robot_control.estimation import BaseStateEstimator
+from space_robot_control.model import SpaceRobotModel
+
+ARM_DT = 1e-3
+SATELLITE_DT = 4e-3
+NS = 1_000_000_000
+
+TOPIC_TYPES: dict[str, str] = {
+    "/clock": "rosgraph_msgs/msg/Clock",
+    "/arm/joint_states": "sensor_msgs/msg/JointState",
+    "/arm/effort_cmd": "sensor_msgs/msg/JointState",
+    "/satellite/odom": "nav_msgs/msg/Odometry",
+    "/satellite/wrench_cmd": "geometry_msgs/msg/WrenchStamped",
+    "/contact/wrench": "geometry_msgs/msg/WrenchStamped",
+    "/controller/com": "geometry_msgs/msg/PointStamped",
+    "/controller/com_velocity": "geometry_msgs/msg/Vector3Stamped",
+    "/controller/linear_momentum": "geometry_msgs/msg/Vector3Stamped",
+    "/controller/angular_momentum": "geometry_msgs/msg/Vector3Stamped",
+    "/controller/ee_pose": "geometry_msgs/msg/PoseStamped",
+    "/controller/manipulability": "std_msgs/msg/Float64",
+    "/controller/target": "geometry_msgs/msg/PoseStamped",
+}
+"""Topics a run records (DESIGN.md), with their types."""
+
+STRATEGIES = ("com_control", "momentum_dumping", "free_floating")
+
+
+def effects_from_scenario(scenario: Scenario) -> FacilityEffects:
+    """The plant's :class:`FacilityEffects` for a scenario's ``effects`` (``ideal``, ``facility`` or a mapping)."""
+    e = scenario.effects
+    if e.ideal:
+        return FacilityEffects.ideal()
+    if scenario.effects_name == "facility":
+        return FacilityEffects.facility(seed=e.seed)
+    return FacilityEffects(
+        friction_static=e.joint_static_friction,
+        friction_viscous=e.joint_viscous_friction,
+        torque_limit=None,
+        base_force_limit=e.max_base_force or None,
+        base_torque_limit=e.max_base_torque or None,
+        joint_position_noise=e.joint_position_noise,
+        joint_velocity_noise=e.joint_velocity_noise,
+        base_position_noise=e.base_position_noise,
+        base_attitude_noise=e.base_attitude_noise,
+        base_linear_velocity_noise=e.base_velocity_noise,
+        base_angular_velocity_noise=e.base_velocity_noise,
+        torque_delay=round(e.command_delay / ARM_DT) * ARM_DT,
+        wrench_delay=round(e.command_delay / SATELLITE_DT) * SATELLITE_DT,
+        seed=e.seed,
+    ).with_changes(torque_limit=np.array(SpaceRobotModel.default().effort_limit) if e.joint_torque_saturation
+                   else None)
+
+
+def initial_configuration(robot: SpaceRobotModel, scenario: Scenario) -> np.ndarray:
+    """Base at the world origin, identity attitude; joints from the scenario or the home pose."""
+    from satellite_sim.cli import HOME_JOINTS
+
+    joints = scenario.initial_joint_positions or HOME_JOINTS
+    return robot.configuration(np.array(joints, dtype=float))
+
+
+class Progress:
+    """A one-line progress bar on stderr (silent when ``enabled`` is False)."""
+
+    def __init__(self, label: str, total: float, enabled: bool = True) -> None:
+        """``total``: simulated seconds of the run."""
+        self.label, self.total, self.enabled = label, total, enabled
+        self.start = time.perf_counter()
+        self._last = -1.0
+        self._decile = -1
+
+    def update(self, t: float, force: bool = False) -> None:
+        """Redraw at most 5 times per wall second on a terminal; elsewhere (a log) a line every 10 %."""
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        tty = sys.stderr.isatty()
+        if tty and not force and now - self._last < 0.2:
+            return
+        if not tty:
+            decile = int(10 * t / self.total) if self.total > 0 else 10
+            if not force and decile == self._decile:
+                return
+            self._decile = decile
+        self._last = now
+        frac = min(max(t / self.total, 0.0), 1.0) if self.total > 0 else 1.0
+        wall = now - self.start
+        rate = t / wall if wall > 0 else 0.0
+        end = "" if tty else "\n"
+        head = "\r" if tty else ""
+        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+        sys.stderr.write(f"{head}{self.label:>18s} [{bar}] {100 * frac:5.1f}%  t={t:7.2f} s  "
+                         f"{rate:5.1f}x real time{end}")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        """Finish the line."""
+        if self.enabled:
+            self.update(self.total, force=True)
+            if sys.stderr.isatty():
+                sys.stderr.write("\n")
+
+
+@dataclass
+class _Encoders:
+    clock: Any
+    joint_states: Any
+    odom: Any
+    wrench: Any
+    contact: Any
+    point: Any
+    vector: Any
+    pose: Any
+    float64: Any
+
+
+def _stamp(t_ns: int) -> tuple[int, int]:
+    return t_ns // NS, t_ns % NS
+
+
+def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str],
+                robot: SpaceRobotModel | None = None, gains: ControllerGains | None = None,
+                progress: bool = False, stop: Callable[[], bool] | None = None) -> Path:
+    """Run ``scenario`` under ``strategy`` without ROS and record the bag into ``bag_dir``; return its path.
+
+    The same objects as the node suite, in the same order per 1 ms step: the arm's joint state stamped t (and
+    the satellite's odometry at the 4 ms ticks) feed the estimator, the controller answers with joint torques
+    (and at the ticks the base wrench, held by the satellite over its step), the contact wrench of the scenario
+    acts on the end effector over ``[t, t + 1 ms)``. ``stop()`` is polled every simulated 10 ms: when it returns
+    True the run ends early and the bag is still finalised (Ctrl-C does the same).
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
+    robot = robot or SpaceRobotModel.default()
+    q0 = initial_configuration(robot, scenario)
+    plant = SplitPlant(robot, q0, np.zeros(robot.nv), effects=effects_from_scenario(scenario), arm_dt=ARM_DT,
+                       satellite_dt=SATELLITE_DT)
+    controller = WorkspaceFixationController(robot, gains=gains, strategy=strategy)
+    estimator = BaseStateEstimator(robot)
+    names = robot.joint_names
+    enc = _Encoders(
+        clock=clock_encoder(), joint_states=joint_state_encoder("", names, robot.n, robot.n, robot.n),
+        odom=odometry_encoder("world", "base_link"), wrench=stamped_doubles_encoder("base_link", 6),
+        contact=stamped_doubles_encoder("world", 6), point=stamped_doubles_encoder("world", 3),
+        vector=stamped_doubles_encoder("world", 3), pose=stamped_doubles_encoder("world", 7),
+        float64=float64_encoder(),
+    )
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    effort_msg = JointState()
+    effort_msg.name = list(names)
+    cov = (0.0,) * 36
+    n_steps = round(scenario.duration / ARM_DT)
+    ratio = round(SATELLITE_DT / ARM_DT)
+    bar = Progress(strategy, scenario.duration, enabled=progress)
+    path = Path(bag_dir)
+    writer = BagWriter(path)
+    for name, mtype in TOPIC_TYPES.items():
+        writer.add_topic(name, mtype)
+    write = writer.write
+    base_wrench = np.zeros(6)
+    in_contact = False
+    target_written = False
+    try:
+        for k in range(n_steps + 1):
+            t_ns = k * 1_000_000
+            t = k * ARM_DT
+            sec, nsec = _stamp(t_ns)
+            tick = k % ratio == 0
+            write("/clock", enc.clock.encode(sec, nsec), t_ns)
+            js = plant.joint_state
+            write("/arm/joint_states", enc.joint_states.encode(sec, nsec, *js.position, *js.velocity, *js.effort),
+                  t_ns)
+            estimator.add_joints(t, js.position, js.velocity)
+            if tick:
+                od = plant.odometry
+                write("/satellite/odom", enc.odom.encode(sec, nsec, *od.position, *od.quaternion, *cov,
+                                                         *od.twist, *cov), t_ns)
+                estimator.add_base(t, od.position, od.quaternion, od.twist)
+            q, v = estimator.estimate()
+            state = robot.state(q, v, check=False)
+            out = controller.compute(state)
+            effort_msg.header.stamp.sec, effort_msg.header.stamp.nanosec = sec, nsec
+            effort_msg.effort = out.tau.tolist()
+            write("/arm/effort_cmd", serialize_message(effort_msg), t_ns)
+            if tick:
+                base_wrench = out.base_wrench
+                estimator.add_wrench(t, base_wrench[:3], base_wrench[3:])
+                write("/satellite/wrench_cmd", enc.wrench.encode(sec, nsec, *base_wrench), t_ns)
+            if not target_written:
+                tp, tq = controller.target
+                write("/controller/target", enc.pose.encode(sec, nsec, *tp, *tq), t_ns)
+                target_written = True
+            h = state.momentum
+            write("/controller/com", enc.point.encode(sec, nsec, *state.com_position), t_ns)
+            write("/controller/com_velocity", enc.vector.encode(sec, nsec, *state.com_velocity), t_ns)
+            write("/controller/linear_momentum", enc.vector.encode(sec, nsec, *h[:3]), t_ns)
+            write("/controller/angular_momentum", enc.vector.encode(sec, nsec, *h[3:]), t_ns)
+            write("/controller/ee_pose", enc.pose.encode(sec, nsec, *state.ee_position, *state.ee_quaternion), t_ns)
+            write("/controller/manipulability", enc.float64.encode(state.manipulability), t_ns)
+            contact = scenario.contact_wrench_at(t)
+            active = bool(np.any(contact))
+            if active or in_contact:  # while a contact lasts, and one zero wrench when it ends
+                write("/contact/wrench", enc.contact.encode(sec, nsec, *contact), t_ns)
+            in_contact = active
+            if k == n_steps:
+                break
+            plant.step(out.tau, base_wrench, contact)
+            if k % 10 == 0:
+                bar.update(t)
+                if stop is not None and stop():
+                    break
+    finally:
+        writer.close()
+        bar.done()
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------------- summary
+@dataclass
+class _Run:
+    t: dict[str, np.ndarray]
+    y: dict[str, np.ndarray]
+
+
+def _load_arrays(bag: str | os.PathLike[str]) -> _Run:
+    topics = {
+        "/controller/com": lambda m: (m.point.x, m.point.y, m.point.z),
+        "/controller/angular_momentum": lambda m: (m.vector.x, m.vector.y, m.vector.z),
+        "/controller/linear_momentum": lambda m: (m.vector.x, m.vector.y, m.vector.z),
+        "/controller/manipulability": lambda m: (m.data,),
+        "/controller/ee_pose": lambda m: (m.pose.position.x, m.pose.position.y, m.pose.position.z),
+        "/controller/target": lambda m: (m.pose.position.x, m.pose.position.y, m.pose.position.z),
+        "/satellite/wrench_cmd": lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z,
+                                            m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z),
+        "/contact/wrench": lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z),
+    }
+    ts: dict[str, list[float]] = {k: [] for k in topics}
+    ys: dict[str, list[tuple[float, ...]]] = {k: [] for k in topics}
+    for topic, _type, log_ns, msg in read_messages(bag, topics=list(topics)):
+        ts[topic].append(log_ns / NS)
+        ys[topic].append(topics[topic](msg))
+    return _Run({k: np.array(v) for k, v in ts.items()},
+                {k: np.array(v, dtype=float).reshape(len(v), -1) for k, v in ys.items()})
+
+
+def _window(t: np.ndarray, a: float, b: float) -> np.ndarray:
+    return (t >= a - 1e-9) & (t < b - 1e-9)
+
+
+def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: float = 1.0) -> dict[str, Any]:
+    """Per-contact figures of merit of one run, from its bag (see the module docstring).
+
+    Contact ``i`` spans ``[start_i, end_i)``; its *window* runs from ``start_i`` to the next contact's start (or
+    the end). "Before" is the last sample before ``start_i``; "settled" is the last sample of the window; the
+    end-effector error and the angular momentum are taken there too. Base impulses integrate the recorded
+    ``/satellite/wrench_cmd`` (zero-order hold) over the window. ``settle_s``: the first this-many seconds of the
+    run are skipped for nothing; the value is recorded for the reader.
+    """
+    run = _load_arrays(bag)
+    com_t, com = run.t["/controller/com"], run.y["/controller/com"]
+    hr_t, hr = run.t["/controller/angular_momentum"], run.y["/controller/angular_momentum"]
+    man_t, man = run.t["/controller/manipulability"], run.y["/controller/manipulability"][:, 0]
+    ee_t, ee = run.t["/controller/ee_pose"], run.y["/controller/ee_pose"]
+    target = run.y["/controller/target"][-1] if len(run.t["/controller/target"]) else ee[0]
+    w_t, w = run.t["/satellite/wrench_cmd"], run.y["/satellite/wrench_cmd"]
+    if len(com_t) == 0:
+        raise ValueError(f"{bag}: no /controller/com messages: not a run of this project's controller?")
+    t0 = com_t[0]
+    ends = [c.start for c in scenario.contacts[1:]] + [com_t[-1] - t0 + 1e-3]
+
+    def base_impulse(a: float, b: float) -> tuple[float, float]:
+        if len(w_t) < 2:
+            return 0.0, 0.0
+        tt = w_t - t0
+        dt = np.diff(np.append(tt, tt[-1] + (tt[-1] - tt[-2])))
+        sel = _window(tt, a, b)
+        return (float(np.sum(np.linalg.norm(w[sel, :3], axis=1) * dt[sel])),
+                float(np.sum(np.linalg.norm(w[sel, 3:], axis=1) * dt[sel])))
+
+    def last_before(t: np.ndarray, y: np.ndarray, when: float) -> np.ndarray:
+        i = max(int(np.searchsorted(t - t0, when - 1e-9)) - 1, 0)
+        return y[i]
+
+    contacts = []
+    for i, c in enumerate(scenario.contacts):
+        a, b = c.start, ends[i]
+        before = last_before(com_t, com, a)
+        settled = last_before(com_t, com, b)
+        sel = _window(com_t - t0, a, b)
+        peak = float(np.max(np.linalg.norm(com[sel] - before, axis=1))) if np.any(sel) else 0.0
+        msel = _window(man_t - t0, a, b)
+        fb, tb = base_impulse(a, b)
+        contacts.append({
+            "index": i,
+            "start_s": c.start,
+            "duration_s": c.duration,
+            "impulse_Ns": [float(x) for x in c.impulse],
+            "impulse_norm_Ns": float(np.linalg.norm(c.impulse)),
+            "com_before_m": before.tolist(),
+            "com_settled_m": settled.tolist(),
+            "com_displacement_m": float(np.linalg.norm(settled - before)),
+            "com_peak_excursion_m": peak,
+            "com_offset_from_start_m": float(np.linalg.norm(settled - com[0])),
+            "expected_momentum_dumping_displacement_m": float(np.linalg.norm(c.impulse)) / 1080.0,
+            "min_manipulability": float(np.min(man[msel])) if np.any(msel) else float("nan"),
+            "ee_error_settled_m": float(np.linalg.norm(last_before(ee_t, ee, b) - target)),
+            "angular_momentum_left_Nms": float(np.linalg.norm(last_before(hr_t, hr, b))),
+            "base_force_impulse_Ns": fb,
+            "base_torque_impulse_Nms": tb,
+        })
+    first = scenario.contacts[0].start if scenario.contacts else com_t[-1] - t0
+    fb0, tb0 = base_impulse(0.0, first)
+    return {
+        "bag": str(bag),
+        "duration_s": float(com_t[-1] - t0),
+        "manipulability_start": float(man[0]) if len(man) else float("nan"),
+        "manipulability_min": float(np.min(man)) if len(man) else float("nan"),
+        "manipulability_end": float(man[-1]) if len(man) else float("nan"),
+        "com_final_offset_m": float(np.linalg.norm(com[-1] - com[0])),
+        "ee_error_final_m": float(np.linalg.norm(ee[-1] - target)),
+        "base_force_impulse_before_first_contact_Ns": fb0,
+        "base_torque_impulse_before_first_contact_Nms": tb0,
+        "base_force_impulse_total_Ns": base_impulse(0.0, math.inf)[0],
+        "base_torque_impulse_total_Nms": base_impulse(0.0, math.inf)[1],
+        "contacts": contacts,
+    }
+
+
+def format_summary(summaries: dict[str, dict[str, Any]]) -> str:
+    """A table per strategy: one line per contact."""
+    lines = []
+    for strategy, s in summaries.items():
+        lines.append(f"== {strategy}: manipulability start {s['manipulability_start']:.4f}, min "
+                     f"{s['manipulability_min']:.4f} ({100 * s['manipulability_min'] / s['manipulability_start']:.0f}"
+                     f" %), CoM final offset {1000 * s['com_final_offset_m']:.1f} mm, base impulse "
+                     f"{s['base_force_impulse_total_Ns']:.1f} N s / {s['base_torque_impulse_total_Nms']:.1f} N m s "
+                     f"(before the first contact: {s['base_force_impulse_before_first_contact_Ns']:.2e} N s)")
+        lines.append(f"{'#':>3s} {'t [s]':>7s} {'J [N s]':>8s} {'dCoM [mm]':>10s} {'CoM off [mm]':>12s} "
+                     f"{'min manip':>10s} {'EE err [mm]':>11s} {'|h_r| [Nms]':>11s} {'int|f_b| [Ns]':>13s} "
+                     f"{'int|tau_b|':>10s}")
+        for c in s["contacts"]:
+            lines.append(f"{c['index']:3d} {c['start_s']:7.2f} {c['impulse_norm_Ns']:8.2f} "
+                         f"{1000 * c['com_displacement_m']:10.2f} {1000 * c['com_offset_from_start_m']:12.2f} "
+                         f"{c['min_manipulability']:10.4f} {1000 * c['ee_error_settled_m']:11.3f} "
+                         f"{c['angular_momentum_left_Nms']:11.2e} {c['base_force_impulse_Ns']:13.2f} "
+                         f"{c['base_torque_impulse_Nms']:10.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,93 @@
+"""The main job end to end through the CLI: bags, figures, summary, and the physics read back from the bags.
+
+Physics asserted from the bags (quick.yaml: two contacts of 15 N s and 12 N s, 5 s apart):
+- before the first contact the robot is at rest at its target, so h = 0 and, by (28a)-(28b), the commanded
+  base wrench is zero (to round-off: the momentum of a resting robot evaluates to ~1e-15 N s);
+- under momentum_dumping each impulse J moves the CoM by J / d_c (the closed loop m p'' + d_c p' = F_ext,
+  FACTS.md) and it stays there: 2 % tolerance as in issue 4 (the estimator and the 4 ms base update make it
+  differ at the 0.1 % level);
+- under com_control the CoM comes back to where it started: after 5 s the second-order loop with time
+  constants 1.4 s and 0.17 s has decayed by exp(-5 / 1.4) ~ 3 %, so the 13.9 mm an impulse would cause
+  leaves < 1 mm.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from satellite_sim.bag import bag_info
+from satellite_sim.experiment import summarize_bag
+from satellite_sim.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+QUICK = REPO / "config" / "scenarios" / "quick.yaml"
+D_C = 1080.0
+
+
+def run_cli(out: Path, mode: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(QUICK), "--mode", mode,
+         "--out", str(out)],
+        capture_output=True, text=True, timeout=900,
+    )
+
+
+def check_outputs(out: Path) -> None:
+    scenario = load_scenario(QUICK)
+    for name in ("fig3_5_workspace.png", "fig4_6_ee_momentum.png", "fig7_base_wrench.png",
+                 "fig8_base_attitude.png", "workspace.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    summary = json.loads((out / "summary.json").read_text())["strategies"]
+    assert set(summary) == {"momentum_dumping", "com_control"}
+    for strategy in summary:
+        bag = out / strategy
+        info = bag_info(bag)
+        assert info["complete"] and info["source"] == "metadata.yaml"
+        topics = info["topics"]
+        # one joint state per simulated ms and one odometry per 4 ms, the first at t = 0
+        assert topics["/arm/joint_states"]["count"] == pytest.approx(scenario.duration * 1000 + 1, abs=2)
+        assert topics["/satellite/odom"]["count"] == pytest.approx(scenario.duration * 250 + 1, abs=2)
+        s = summarize_bag(bag, scenario)
+        assert s["base_force_impulse_before_first_contact_Ns"] < 1e-9
+        assert s["base_torque_impulse_before_first_contact_Nms"] < 1e-9
+    md = summary["momentum_dumping"]["contacts"]
+    for c in md:
+        expected = c["impulse_norm_Ns"] / D_C
+        assert c["com_displacement_m"] == pytest.approx(expected, rel=0.02)
+    cc = summary["com_control"]["contacts"]
+    for c in cc:
+        assert c["com_offset_from_start_m"] < 1e-3
+        assert c["angular_momentum_left_Nms"] < 1e-3
+    # the contrast the paper is about: momentum dumping leaves the CoM J_total / d_c away, CoM control does not
+    assert summary["momentum_dumping"]["com_final_offset_m"] > 10 * summary["com_control"]["com_final_offset_m"]
+
+
+def test_experiment_offline_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    proc = run_cli(out, "offline")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "momentum_dumping" in proc.stdout and "com_control" in proc.stdout
+    check_outputs(out)
+
+
+def test_experiment_refuses_to_overwrite(tmp_path):
+    out = tmp_path / "run"
+    (out / "com_control").mkdir(parents=True)
+    proc = run_cli(out, "offline")
+    assert proc.returncode == 2
+    assert "exists" in proc.stderr
+
+
+def test_experiment_bad_scenario_is_named(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("duration: -1.0\n")
+    proc = subprocess.run([sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(bad),
+                           "--mode", "offline", "--out", str(tmp_path / "x")], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2
+    assert "duration" in proc.stderr

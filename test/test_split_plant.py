@@ -1,0 +1,257 @@
+"""The split plant (satellite part 250 Hz + arm part 1 kHz, momentum split) against the monolithic reference.
+
+Also the facility effects (friction, saturation, noise, delay) and the coupling messages.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from satellite_sim.effects import FacilityEffects
+from satellite_sim.plant import ArmToSatellite, SatelliteToArm, SplitPlant
+from satellite_sim.reference import ReferencePlant
+
+AMP = 0.5 * np.array([0.6, 0.5, 0.6, 0.5, 0.7, 0.6, 0.8])  # rad
+OMEGA = np.array([1.3, 1.7, 2.1, 2.9, 3.3, 4.1, 5.0])  # rad/s
+KP = np.array([300.0, 300.0, 200.0, 200.0, 100.0, 50.0, 50.0])
+KD = 0.1 * KP
+PUSH = np.array([40.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # N at the ee, world axes: 40 N x 0.5 s = 20 N s
+
+
+def _pd(home: np.ndarray, t: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    return KP * (home + AMP * np.sin(OMEGA * t) - q) + KD * (AMP * OMEGA * np.cos(OMEGA * t) - qd)
+
+
+def _damping(twist: np.ndarray) -> np.ndarray:
+    """A base controller: damp the base twist (N, N m in base_link)."""
+    return np.concatenate([-50.0 * twist[:3], -20.0 * twist[3:]])
+
+
+class _Geometry:
+    """ee position, CoM and base attitude from q with private Pinocchio data (independent of robot.state)."""
+
+    def __init__(self, robot) -> None:
+        self.model, self.data, self.fid = robot.model, robot.model.createData(), robot.ee_frame_id
+
+    def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, pin.Quaternion]:
+        com = pin.centerOfMass(self.model, self.data, q).copy()
+        pin.framesForwardKinematics(self.model, self.data, q)
+        ee = self.data.oMf[self.fid].translation.copy()
+        return ee, com, pin.Quaternion(q[6], q[3], q[4], q[5])
+
+
+def _start(robot, home):
+    quat = pin.Quaternion(pin.rpy.rpyToMatrix(0.3, -0.2, 0.5)).coeffs()  # base rotated in 3-D
+    return robot.configuration(home, np.array([0.1, 0.2, 0.3]), quat)
+
+
+def _run_against_reference(robot, home, latency_ms: float = 0.0) -> dict[str, float]:
+    """10 s: sinusoidal PD joint motion, base damping from the satellite's odometry, 20 N s ee impulse at 2 s."""
+    q0 = _start(robot, home)
+    ref = ReferencePlant(robot, 1e-3, q0)
+    sp = SplitPlant(robot, q0, latency_ms=latency_ms)
+    geo = _Geometry(robot)
+    err = {"ee": 0.0, "com": 0.0, "att": 0.0}
+    wb_ref = wb_sp = np.zeros(6)
+    com0 = geo(q0)[1]
+    for k in range(10_000):
+        t = k * 1e-3
+        contact = PUSH if 2.0 <= t < 2.5 else None
+        if k % 4 == 0:  # the base controller runs at the satellite rate on what each plant publishes
+            wb_ref = _damping(ref.v[:6])
+            assert sp.satellite_tick
+            wb_sp = _damping(sp.odometry.twist)
+        ref.step(_pd(home, t, ref.q[7:], ref.v[6:]), wb_ref, contact)
+        js = sp.joint_state
+        sp.step(_pd(home, t, js.position, js.velocity), wb_sp, contact)
+        if k % 20 == 19:
+            a, b = geo(ref.q), geo(sp.q)
+            err["ee"] = max(err["ee"], float(np.linalg.norm(a[0] - b[0])))
+            err["com"] = max(err["com"], float(np.linalg.norm(a[1] - b[1])))
+            err["att"] = max(err["att"], a[2].angularDistance(b[2]))
+    err["com_travel"] = float(np.linalg.norm(geo(ref.q)[1] - com0))
+    return err
+
+
+def test_split_matches_reference(robot, home):
+    err = _run_against_reference(robot, home)
+    assert err["com_travel"] > 0.1  # the impulse really moved the system (~0.4 m)
+    # Measured: ee 3.0e-5 mm, CoM 1.3e-5 mm, attitude 2e-5 mrad. Spec: 0.05 mm, 0.005 mm, 0.02 mrad.
+    assert err["ee"] < 0.05e-3
+    assert err["com"] < 0.005e-3
+    assert err["att"] < 0.02e-3
+
+
+def test_split_with_one_ms_message_latency(robot, home):
+    # Latency: the satellite's frontier trails by 1 ms (joints extrapolated for the published odometry only),
+    # the arm re-anchors through its history. Measured: ee 0.009 mm, CoM 0.0005 mm, attitude 0.004 mrad
+    # (2 ms: 0.020 mm, 0.0011 mm, 0.007 mrad; DESIGN.md prototype: 0.04 mm).
+    err = _run_against_reference(robot, home, latency_ms=1.0)
+    assert err["ee"] < 0.05e-3
+    assert err["com"] < 0.005e-3
+    assert err["att"] < 0.02e-3
+
+
+def test_free_floating_com_drift(robot, home):
+    q0 = _start(robot, home)
+    sp = SplitPlant(robot, q0)
+    geo = _Geometry(robot)
+    c0 = geo(q0)[1]
+    drift = 0.0
+    for k in range(10_000):
+        sp.step(_pd(home, k * 1e-3, sp.joint_state.position, sp.joint_state.velocity))
+        if k % 50 == 49:
+            drift = max(drift, float(np.linalg.norm(geo(sp.q)[1] - c0)))
+    assert drift <= 0.001e-3  # measured 2e-6 mm
+    # Momentum is the satellite's by construction: it stays exactly zero with no external wrench.
+    assert np.all(sp.satellite.momentum == 0.0)
+
+
+def test_contact_impulse_enters_the_momentum_exactly(robot, home):
+    sp = SplitPlant(robot, _start(robot, home))
+    for _ in range(500):
+        sp.step(np.zeros(7), None, PUSH)
+    sp.step(np.zeros(7))
+    while not sp.satellite_tick:
+        sp.step(np.zeros(7))
+    np.testing.assert_allclose(sp.satellite.momentum[:3], [20.0, 0.0, 0.0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sp.true_state().momentum[:3], [20.0, 0.0, 0.0], rtol=0, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------------- effects
+def _hold_pose_error(robot, home, effects: FacilityEffects) -> list[float]:
+    """Cartesian spring k = 1000 N/m (J^T k e) holding the ee 4 cm from its start; error (m) every 0.5 s."""
+    model, data, fid = robot.model, robot.model.createData(), robot.ee_frame_id
+    q0 = robot.configuration(home)
+    pin.framesForwardKinematics(model, data, q0)
+    target = data.oMf[fid].translation + np.array([0.03, -0.02, 0.02])
+    sp = SplitPlant(robot, q0, effects=effects)
+    errs = []
+    for k in range(4000):
+        q, v = sp.q, sp.v
+        jac = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+        pin.updateFramePlacement(model, data, fid)
+        e = target - data.oMf[fid].translation
+        sp.step(jac[:3, 6:].T @ (1000.0 * e) - 3.0 * v[6:])
+        if k % 500 == 499:
+            errs.append(float(np.linalg.norm(e)))
+    return errs
+
+
+def test_friction_produces_a_steady_error_in_a_held_pose(robot, home):
+    fac = FacilityEffects.facility()
+    stuck = _hold_pose_error(robot, home, FacilityEffects(friction_static=fac.friction_static,
+                                                          friction_viscous=fac.friction_viscous))
+    free = _hold_pose_error(robot, home, FacilityEffects())
+    # Stiction holds the arm: the error stops changing (measured 8.1 mm, the paper's order of 1.5 cm).
+    assert stuck[-1] > 3e-3
+    assert max(stuck[-4:]) - min(stuck[-4:]) < 1e-6
+    # Without friction the spring pulls the error down (measured 0.4 mm at 4 s, still decaying).
+    assert free[-1] < 1e-3
+
+
+def test_torque_and_base_wrench_saturation(robot, home):
+    eff = FacilityEffects(torque_limit=robot.effort_limit, base_force_limit=100.0, base_torque_limit=20.0)
+    sp = SplitPlant(robot, robot.configuration(home), effects=eff)
+    h0 = sp.satellite.momentum
+    tau = np.array([500.0, -500.0, 50.0, 0.0, 0.0, -100.0, 10.0])
+    sp.step(tau, base_wrench=np.array([1000.0, -5.0, 0.0, 0.0, 0.0, -300.0]))
+    np.testing.assert_array_equal(sp.joint_state.effort, [176.0, -176.0, 50.0, 0.0, 0.0, -38.0, 10.0])
+    np.testing.assert_array_equal(sp.satellite.base_wrench, [100.0, -5.0, 0.0, 0.0, 0.0, -20.0])
+    for _ in range(3):
+        sp.step(tau)
+    # The linear momentum grew by the clipped force over the 4 ms step: the force is fixed in base_link and the
+    # base turns a little (the 500 N m torques spin it), which changes the direction, not the magnitude (to ~1e-8).
+    dp = sp.satellite.momentum[:3] - h0[:3]
+    assert np.linalg.norm(dp) == pytest.approx(np.hypot(100.0, 5.0) * 4e-3, rel=1e-6)  # unclipped: 4.0 N s
+
+
+def test_noise_only_on_measurements_and_reproducible(robot, home):
+    noisy = FacilityEffects(joint_position_noise=1e-3, joint_velocity_noise=1e-2, base_position_noise=1e-3,
+                            base_attitude_noise=1e-3, base_linear_velocity_noise=1e-3,
+                            base_angular_velocity_noise=1e-3, seed=7)
+    q0 = robot.configuration(home)
+    plants = [SplitPlant(robot, q0, effects=e) for e in (FacilityEffects(), noisy, noisy,
+                                                          noisy.with_changes(seed=8))]
+    meas = [[] for _ in plants]
+    for k in range(200):
+        tau = 5.0 * np.sin(OMEGA * k * 1e-3)  # open loop: the measurement does not feed back
+        for p, m in zip(plants, meas, strict=True):
+            p.step(tau, base_wrench=np.ones(6))
+            m.append(np.concatenate([p.joint_state.position, p.joint_state.velocity, p.odometry.position,
+                                     p.odometry.quaternion, p.odometry.twist]))
+    clean, a, b, c = (np.array(m) for m in meas)
+    for p in plants[1:]:  # the true state is untouched by noise
+        np.testing.assert_array_equal(p.q, plants[0].q)
+        np.testing.assert_array_equal(p.v, plants[0].v)
+    np.testing.assert_array_equal(a, b)  # same seed: identical measurements
+    assert not np.array_equal(a, c)  # another seed: other noise
+    d = a - clean
+    assert 0.7e-3 < np.std(d[:, :7]) < 1.3e-3  # joint positions: std 1e-3 rad
+    assert 0.7e-2 < np.std(d[:, 7:14]) < 1.3e-2
+    assert 0.5e-3 < np.std(d[::4, 14:17]) < 1.5e-3  # base position (50 odometry samples x 3)
+
+
+def test_command_delay_shifts_by_whole_steps(robot, home):
+    eff = FacilityEffects(torque_delay=3e-3, wrench_delay=8e-3)
+    sp = SplitPlant(robot, robot.configuration(home), effects=eff)
+    efforts, wrenches = [], []
+    for k in range(12):
+        sp.step(np.full(7, float(k + 1)), base_wrench=np.full(6, float(k + 1)))
+        efforts.append(sp.joint_state.effort[0])
+        if k % 4 == 0:
+            wrenches.append(sp.satellite.base_wrench[0])
+    assert efforts == [0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]  # 3 arm steps late
+    assert wrenches == [0.0, 0.0, 1.0]  # commands at t = 0, 4, 8 ms; two satellite steps late
+    with pytest.raises(ValueError, match="torque_delay"):
+        SplitPlant(robot, effects=FacilityEffects(torque_delay=1.5e-3))
+
+
+@pytest.mark.parametrize("field", ["joint_position_noise", "friction_static", "torque_delay", "base_force_limit"])
+@pytest.mark.parametrize("value", [-1.0, float("nan")])
+def test_effects_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        FacilityEffects(**{field: value})
+
+
+def test_effects_default_off_and_facility_preset():
+    e = FacilityEffects()
+    assert not e.has_friction and not e.has_joint_noise and not e.has_base_noise
+    assert e.torque_limit is None and e.torque_delay == 0.0
+    f = FacilityEffects.facility()
+    assert f.has_friction and f.has_joint_noise and f.has_base_noise
+    np.testing.assert_array_equal(f.torque_limit, [176, 176, 100, 100, 100, 38, 38])
+
+
+# ---------------------------------------------------------------------------------------------------- messages, API
+def test_messages_round_trip_through_flat_arrays(robot, home):
+    sp = SplitPlant(robot, _start(robot, home))
+    s2a = sp.satellite.message()
+    a2s = sp.arm.message()
+    for msg in (s2a, a2s):
+        arr = msg.to_array()
+        assert arr.dtype == np.float64 and arr.shape == (type(msg).SIZE,)
+        back = type(msg).from_array(arr)
+        np.testing.assert_array_equal(back.to_array(), arr)
+    with pytest.raises(ValueError, match="SatelliteToArm"):
+        SatelliteToArm.from_array(np.zeros(5))
+    with pytest.raises(ValueError, match="non-finite"):
+        ArmToSatellite.from_array(np.full(ArmToSatellite.SIZE, np.nan))
+
+
+def test_bad_input_raises_and_changes_nothing(robot, home):
+    sp = SplitPlant(robot, robot.configuration(home))
+    sp.step(np.ones(7))
+    q, t = sp.q, sp.t
+    with pytest.raises(ValueError, match="tau"):
+        sp.step(np.ones(6))
+    with pytest.raises(ValueError, match="contact_wrench"):
+        sp.step(np.ones(7), contact_wrench=np.array([np.inf, 0, 0, 0, 0, 0]))
+    with pytest.raises(ValueError, match="base_wrench"):
+        sp.step(np.ones(7), base_wrench=np.full(6, np.nan))
+    with pytest.raises(ValueError, match="latency_ms"):
+        SplitPlant(robot, latency_ms=-1.0)
+    np.testing.assert_array_equal(sp.q, q)
+    assert sp.t == t
