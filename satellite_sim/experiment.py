@@ -66,29 +66,8 @@ STRATEGIES = ("com_control", "momentum_dumping", "free_floating")
 
 
 def effects_from_scenario(scenario: Scenario) -> FacilityEffects:
-    """The plant's :class:`FacilityEffects` for a scenario's ``effects`` (``ideal``, ``facility`` or a mapping)."""
-    e = scenario.effects
-    if e.ideal:
-        return FacilityEffects.ideal()
-    if scenario.effects_name == "facility":
-        return FacilityEffects.facility(seed=e.seed)
-    return FacilityEffects(
-        friction_static=e.joint_static_friction,
-        friction_viscous=e.joint_viscous_friction,
-        torque_limit=None,
-        base_force_limit=e.max_base_force or None,
-        base_torque_limit=e.max_base_torque or None,
-        joint_position_noise=e.joint_position_noise,
-        joint_velocity_noise=e.joint_velocity_noise,
-        base_position_noise=e.base_position_noise,
-        base_attitude_noise=e.base_attitude_noise,
-        base_linear_velocity_noise=e.base_velocity_noise,
-        base_angular_velocity_noise=e.base_velocity_noise,
-        torque_delay=round(e.command_delay / ARM_DT) * ARM_DT,
-        wrench_delay=round(e.command_delay / SATELLITE_DT) * SATELLITE_DT,
-        seed=e.seed,
-    ).with_changes(torque_limit=np.array(SpaceRobotModel.default().effort_limit) if e.joint_torque_saturation
-                   else None)
+    """The plant's facility effects of a scenario (``ideal``, ``facility`` or a mapping; see its schema)."""
+    return scenario.effects
 
 
 def initial_configuration(robot: SpaceRobotModel, scenario: Scenario) -> np.ndarray:

@@ -20,11 +20,12 @@ origin, expressed in ``world`` axes, constant while it lasts, on the half-open i
 impulse is ``force * duration``). Contacts must not overlap (they may touch: one may start where the previous
 ends); they are stored sorted by start time.
 
-``effects``: ``ideal`` switches every facility effect off; ``facility`` turns on the set of :data:`FACILITY`
-(joint friction, sensor noise, a command delay, torque and base actuator saturation: the effects the paper's
-hardware run shows, e.g. the 1.5 cm end-effector error from joint static friction, Sec. V-B). A mapping selects
-``base: ideal|facility`` (default ideal) and overrides any field of :class:`Effects`; the numbers of
-``facility`` are rough, plausible values for the OOS-Sim facility, not identified ones.
+``effects``: ``ideal`` switches every facility effect off; ``facility`` turns on the set of
+:meth:`satellite_sim.effects.FacilityEffects.facility` (joint friction, sensor noise, command delays, torque and
+base actuator saturation: the effects the paper's hardware run shows, e.g. the 1.5 cm end-effector error from
+joint static friction, Sec. V-B). A mapping selects ``base: ideal|facility`` (default ideal) and overrides any
+field of :class:`satellite_sim.effects.FacilityEffects` (e.g. ``friction_static: 2.0``, ``wrench_delay:
+0.004``); the numbers of ``facility`` are rough, plausible values for the OOS-Sim facility, not identified ones.
 
 Errors: :func:`load_scenario` and :meth:`Scenario.from_dict` raise ``ValueError`` naming the file, the key and
 the problem (unknown key, missing key, wrong type, negative or zero duration, wrong vector length, a contact
@@ -37,62 +38,26 @@ import itertools
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
-__all__ = ["FACILITY", "IDEAL", "Contact", "Effects", "Scenario", "load_scenario"]
+from satellite_sim.effects import FacilityEffects
+
+__all__ = ["FACILITY", "IDEAL", "Contact", "Scenario", "load_scenario"]
 
 N_JOINTS = 7
 #: LWR 4+ joint limits (rad), FACTS.md (CentroEPiaggio kuka-lwr URDF): +-170, +-120, ... deg alternating.
 JOINT_LIMITS = tuple(math.radians(d) for d in (170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 170.0))
-#: LWR 4+ maximum joint torques (N m), FACTS.md.
-JOINT_TORQUE_LIMITS = (176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0)
 
 
-@dataclass(frozen=True)
-class Effects:
-    """Facility effects applied by the emulator (all zero / off = ideal). Units SI.
-
-    - ``joint_static_friction`` (N m): Coulomb/static friction torque magnitude at every joint.
-    - ``joint_viscous_friction`` (N m s/rad): viscous friction coefficient at every joint.
-    - ``joint_position_noise`` (rad), ``joint_velocity_noise`` (rad/s): std of white noise on the measured joints.
-    - ``base_position_noise`` (m), ``base_attitude_noise`` (rad), ``base_velocity_noise`` (m/s and rad/s): std of
-      white noise on the measured satellite state.
-    - ``command_delay`` (s): transport delay of the commands (rounded to whole steps by the emulator).
-    - ``joint_torque_saturation`` (bool): clip joint torques to the LWR 4+ limits (:data:`JOINT_TORQUE_LIMITS`).
-    - ``max_base_force`` (N), ``max_base_torque`` (N m): thruster saturation per axis (0 = none).
-    - ``seed`` (int): seed of the noise generators.
-    """
-
-    joint_static_friction: float = 0.0
-    joint_viscous_friction: float = 0.0
-    joint_position_noise: float = 0.0
-    joint_velocity_noise: float = 0.0
-    base_position_noise: float = 0.0
-    base_attitude_noise: float = 0.0
-    base_velocity_noise: float = 0.0
-    command_delay: float = 0.0
-    joint_torque_saturation: bool = False
-    max_base_force: float = 0.0
-    max_base_torque: float = 0.0
-    seed: int = 0
-
-    @property
-    def ideal(self) -> bool:
-        """True if no effect is on."""
-        return self == IDEAL
-
-
-IDEAL = Effects()
-#: The ``facility`` preset (rough values: LWR joint friction of a few N m gives centimetre errors at k_e = 1000 N/m).
-FACILITY = Effects(joint_static_friction=1.0, joint_viscous_friction=0.5, joint_position_noise=1e-4,
-                   joint_velocity_noise=1e-3, base_position_noise=1e-4, base_attitude_noise=1e-4,
-                   base_velocity_noise=1e-4, command_delay=0.002, joint_torque_saturation=True,
-                   max_base_force=150.0, max_base_torque=30.0, seed=1)
+IDEAL = FacilityEffects.ideal()
+"""Every facility effect off."""
+FACILITY = FacilityEffects.facility()
+"""The documented facility preset of :meth:`satellite_sim.effects.FacilityEffects.facility`."""
 
 
 @dataclass(frozen=True)
@@ -136,7 +101,7 @@ class Scenario:
     duration: float
     contacts: tuple[Contact, ...] = ()
     initial_joint_positions: tuple[float, ...] | None = None
-    effects: Effects = field(default_factory=Effects)
+    effects: FacilityEffects = field(default_factory=FacilityEffects.ideal)
     effects_name: str = "ideal"
     description: str = ""
     source: str = "<dict>"
@@ -174,7 +139,7 @@ class Scenario:
         if self.effects_name in ("ideal", "facility"):
             out["effects"] = self.effects_name
         else:
-            out["effects"] = {f.name: getattr(self.effects, f.name) for f in fields(Effects)}
+            out["effects"] = {f.name: _plain(getattr(self.effects, f.name)) for f in fields(FacilityEffects)}
         return out
 
     @classmethod
@@ -265,7 +230,12 @@ def _vector(value: Any, n: int, key: str, err: Any) -> tuple[float, ...]:
     return tuple(_number(v, f"{key}[{i}]", err) for i, v in enumerate(value))
 
 
-def _effects(value: Any, err: Any) -> tuple[Effects, str]:
+def _plain(value: Any) -> Any:
+    """A YAML/JSON friendly copy of an effects field (arrays become lists)."""
+    return value.tolist() if isinstance(value, np.ndarray) else value
+
+
+def _effects(value: Any, err: Any) -> tuple[FacilityEffects, str]:
     presets = {"ideal": IDEAL, "facility": FACILITY}
     if isinstance(value, str):
         if value not in presets:
@@ -278,28 +248,22 @@ def _effects(value: Any, err: Any) -> tuple[Effects, str]:
     base_name = value.get("base", "ideal")
     if base_name not in presets:
         raise err("effects.base", f"must be 'ideal' or 'facility', got {base_name!r}")
-    types = {f.name: f.type for f in fields(Effects)}
+    allowed = [f.name for f in fields(FacilityEffects)]
     changes: dict[str, Any] = {}
     for key, v in value.items():
         if key == "base":
             continue
-        if key not in types:
-            raise err(f"effects.{key}", f"unknown key (allowed: base, {', '.join(types)})")
-        t = types[key]
-        if t == "bool":
-            if not isinstance(v, bool):
-                raise err(f"effects.{key}", f"must be true or false, got {v!r}")
-            changes[key] = v
-        elif t == "int":
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise err(f"effects.{key}", f"must be an integer >= 0, got {v!r}")
-            changes[key] = v
-        else:
-            x = _number(v, f"effects.{key}", err)
-            if x < 0.0:
-                raise err(f"effects.{key}", f"must be >= 0, got {x} (negative)")
-            changes[key] = x
-    return replace(presets[base_name], **changes), "custom"
+        if key not in allowed:
+            raise err(f"effects.{key}", f"unknown key (allowed: base, {', '.join(allowed)})")
+        if isinstance(v, bool):
+            raise err(f"effects.{key}", f"must be a number, a list of numbers or null, got {v!r}")
+        changes[key] = v
+    try:
+        effects = presets[base_name].with_changes(**changes)
+    except (TypeError, ValueError) as exc:
+        key = next((k for k in changes if k in str(exc)), next(iter(changes), "effects"))
+        raise err(f"effects.{key}", str(exc)) from exc
+    return effects, "custom"
 
 
 def load_scenario(path: str | os.PathLike[str]) -> Scenario:

@@ -64,14 +64,17 @@ def test_contacts_sorted_and_may_touch():
 def test_effects_presets_and_mapping():
     d = base()
     d["effects"] = "facility"
-    assert Scenario.from_dict(d).effects == FACILITY
-    d["effects"] = {"base": "facility", "command_delay": 0.004}
+    assert Scenario.from_dict(d).effects is FACILITY
+    d["effects"] = {"base": "facility", "wrench_delay": 0.008}
     e = Scenario.from_dict(d).effects
-    assert e.command_delay == 0.004 and e.joint_static_friction == FACILITY.joint_static_friction
-    d["effects"] = {"joint_static_friction": 2.0}
+    assert e.wrench_delay == 0.008
+    assert np.array_equal(e.friction_static, FACILITY.friction_static)
+    d["effects"] = {"friction_static": 2.0}
     e = Scenario.from_dict(d).effects
-    assert e.joint_static_friction == 2.0 and e.command_delay == 0.0
-    assert Scenario.from_dict(Scenario.from_dict(base()).to_dict()) == Scenario.from_dict(base())
+    assert np.array_equal(e.friction_static, np.full(7, 2.0)) and e.wrench_delay == 0.0
+    round_trip = Scenario.from_dict(Scenario.from_dict(d).to_dict())
+    assert round_trip.to_dict() == Scenario.from_dict(d).to_dict()
+    assert Scenario.from_dict(base()).effects is IDEAL
 
 
 def test_scenario_is_frozen():
@@ -105,8 +108,9 @@ def test_scenario_is_frozen():
      r"initial_joint_positions\[1\]: .* beyond the joint limit"),
     (lambda d: d.update(effects="realistic"), r"effects: must be 'ideal', 'facility' or a mapping"),
     (lambda d: d.update(effects={"friction": 1.0}), r"effects\.friction: unknown key"),
-    (lambda d: d.update(effects={"command_delay": -0.1}), r"effects\.command_delay: must be >= 0"),
-    (lambda d: d.update(effects={"joint_torque_saturation": 1}), r"effects\.joint_torque_saturation: must be true"),
+    (lambda d: d.update(effects={"wrench_delay": -0.1}), r"effects\.wrench_delay: .*wrench_delay"),
+    (lambda d: d.update(effects={"friction_static": True}), r"effects\.friction_static: must be a number"),
+    (lambda d: d.update(effects={"friction_static": [1.0, 2.0]}), r"effects\.friction_static: .*friction_static"),
 ])
 def test_validation_errors_name_key_and_problem(mutate, match):
     d = base()
