@@ -8,8 +8,12 @@ a folder ``<path>/`` holding
   depth first in sorted order as rosbag2's ``LocalMessageDefinitionSource`` does, a line of 80 ``=``, a line
   ``MSG: pkg/Type`` and that type's ``.msg`` text); one channel per topic, message encoding ``cdr``, channel
   metadata ``offered_qos_profiles`` (a YAML string, as rosbag2_storage_mcap writes it) and ``topic_type_hash``;
-  messages in uncompressed chunks with message indexes, a summary (schemas, channels, statistics, chunk indexes)
-  and a ``rosbag2`` metadata record carrying the serialized bag metadata, as rosbag2_storage_mcap writes.
+  messages in uncompressed chunks (with their CRC-32) followed by their message indexes, schema and channel records
+  in the data section before the chunks that use them, a summary (schemas, channels, statistics, chunk indexes,
+  metadata index, summary offsets) and a ``rosbag2`` metadata record carrying the serialized bag metadata, as
+  rosbag2_storage_mcap writes. :class:`BagWriter` builds Message/Chunk/MessageIndex records itself (about 2 us
+  per message instead of about 10-40 us through ``mcap.writer.Writer``; bench/bag_writer.py) and serialises the
+  other records with the ``mcap`` library's record classes.
 - ``metadata.yaml``: root key ``rosbag2_bagfile_information``, ``version: 9`` (Jazzy), ``storage_identifier:
   mcap``, duration and starting time in ns, message counts in total and per topic, per topic its name, type
   ``pkg/msg/Type``, ``serialization_format: cdr``, ``offered_qos_profiles`` (in version 9 rosbag2 writes them as
@@ -51,6 +55,7 @@ import re
 import struct
 import sys
 import time
+import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
@@ -58,8 +63,23 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
@@ -317,7 +337,7 @@ def _qos_yaml_string(profiles: list[dict[str, Any]]) -> str:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-@dataclass
+@dataclass(slots=True)
 class _Topic:
     name: str
     msg_type: str
@@ -325,6 +345,31 @@ class _Topic:
     qos: list[dict[str, Any]]
     serialization_format: str = "cdr"
     count: int = 0
+    """Messages in closed chunks (plus, for the reference writer, every message); see :meth:`BagWriter._count`."""
+    index: list[int] = field(default_factory=list)
+    """Message index of the open chunk, flat: ``[log_time, offset in the chunk's records, log_time, ...]``."""
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_LIBRARY = "satellite_sim.bag (rosbag2 Jazzy compatible)"
+# MCAP records written directly (little endian; "record length" excludes the 9-byte opcode + length prefix):
+# Message (0x05): channel_id u16, sequence u32, log_time u64, publish_time u64, data (the rest of the record)
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+# Chunk (0x06): message_start_time u64, message_end_time u64, uncompressed_size u64, uncompressed_crc u32,
+# compression (u32-prefixed string, "" = none), records (u64-prefixed bytes)
+_CHUNK_HEAD = struct.Struct("<BQQQQIIQ")
+_CHUNK_FIXED = 8 + 8 + 8 + 4 + 4 + 8
+# MessageIndex (0x07): channel_id u16, records (u32 byte length, then (log_time u64, offset u64) pairs)
+_INDEX_HEAD = struct.Struct("<BQHI")
+_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
+
+
+def _record_bytes(record: Any) -> bytes:
+    """One MCAP record (an ``mcap.records`` instance) serialised by the ``mcap`` library's own writer code."""
+    rb = RecordBuilder()
+    record.write(rb)
+    return rb.end()
 
 
 class BagWriter:
@@ -334,6 +379,16 @@ class BagWriter:
     file (default: the folder's name), which is ``<name>_0.mcap``. ``chunk_size`` (bytes) and ``flush_period``
     (wall s) bound what a SIGKILL can lose (see the module docstring). Use it as a context manager; ``close()``
     is idempotent and writes the MCAP summary and indexes, then ``metadata.yaml``.
+
+    The MCAP data section is written here, not by ``mcap.writer.Writer`` (whose pure-Python per-message path
+    costs about 40 us): each :meth:`write` appends one Message record (opcode 0x05, one ``struct`` pack) to the
+    open chunk's buffer and one (log_time, offset) pair to its channel's message index; a full or due chunk is
+    written as one uncompressed Chunk record (opcode 0x06, CRC-32 of its records) followed by one MessageIndex
+    record (0x07) per channel in it, and flushed to the OS. Header, Schema, Channel, Metadata, DataEnd, the
+    summary (schemas, channels, Statistics, ChunkIndex, Metadata index, summary offsets) and the Footer are
+    serialised by the ``mcap`` library's record classes, in the layout ``mcap.writer.Writer`` uses. Schema and
+    Channel records are written in the data section outside chunks, before the first chunk that needs them (as
+    the C++ MCAP writer used by rosbag2 does).
 
     Not thread safe: call it from one thread (the recorder's single-threaded executor).
     """
@@ -353,19 +408,126 @@ class BagWriter:
         self.name = stem
         self.path.mkdir(parents=True, exist_ok=True)
         self.mcap_path = self.path / f"{stem}_0.mcap"
-        self._file = open(self.mcap_path, "wb")  # closed in close()
-        self._mcap = McapWriter(self._file, chunk_size=int(chunk_size), compression=CompressionType.NONE,
-                                index_types=IndexType.ALL, use_chunking=True)
-        self._mcap.start(profile="ros2", library="satellite_sim.bag (rosbag2 Jazzy compatible)")
+        self._chunk_size = int(chunk_size)
         self._flush_period = float(flush_period)
         self._schemas: dict[str, int] = {}
         self._topics: dict[str, _Topic] = {}
-        self._pending = False
-        self._pending_since = 0.0
-        self._min_t: int | None = None
+        self._min_t: int | None = None  # log time range of the messages in closed chunks
         self._max_t: int | None = None
-        self.message_count = 0
         self.closed = False
+        # MCAP state (the reference writer subclass keeps an mcap.writer.Writer instead)
+        self._buf = bytearray()  # records of the open chunk
+        self._chunk_since = 0.0  # time.monotonic() of the open chunk's first message
+        self._schema_records: list[Schema] = []
+        self._channel_records: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._file = open(self.mcap_path, "wb")  # closed in close()
+        self._start()
+
+    # -- MCAP primitives (overridden by the mcap-library reference writer) -----------------------------------------
+
+    def _start(self) -> None:
+        self._file.write(MCAP_MAGIC + _record_bytes(Header(profile="ros2", library=_LIBRARY)))
+
+    def _register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        rec = Schema(id=len(self._schema_records) + 1, name=name, encoding=encoding, data=data)
+        self._schema_records.append(rec)
+        self._file.write(_record_bytes(rec))  # precedes (in the file) every chunk written after it
+        return rec.id
+
+    def _register_channel(self, topic: str, schema_id: int, metadata: dict[str, str]) -> int:
+        rec = Channel(id=len(self._channel_records) + 1, topic=topic, message_encoding="cdr", schema_id=schema_id,
+                      metadata=metadata)
+        self._channel_records.append(rec)
+        self._file.write(_record_bytes(rec))
+        return rec.id
+
+    def _close_chunk(self) -> None:
+        """Write the open chunk (Chunk record + its MessageIndex records) and flush the file to the OS."""
+        records = self._buf
+        size = len(records)
+        if not size:
+            return
+        f = self._file
+        chunk_start = f.tell()
+        chunk_length = 9 + _CHUNK_FIXED + size
+        index_start = chunk_start + chunk_length
+        index_parts: list[bytes] = []
+        index_offsets: dict[int, int] = {}
+        index_length = 0
+        lo = hi = -1
+        for t in self._topics.values():
+            idx = t.index
+            if not idx:
+                continue
+            n = len(idx) // 2
+            times = idx[0::2]
+            t_lo, t_hi = min(times), max(times)
+            if lo < 0 or t_lo < lo:
+                lo = t_lo
+            if t_hi > hi:
+                hi = t_hi
+            index_offsets[t.channel_id] = index_start + index_length
+            part = _INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 16 * n, t.channel_id, 16 * n) + \
+                struct.pack(f"<{2 * n}Q", *idx)
+            index_parts.append(part)
+            index_length += len(part)
+            t.count += n
+            t.index = []
+        f.write(_CHUNK_HEAD.pack(_OP_CHUNK, _CHUNK_FIXED + size, lo, hi, size, zlib.crc32(records), 0, size))
+        f.write(records)
+        f.write(b"".join(index_parts))
+        f.flush()
+        self._buf = bytearray()
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=lo, message_end_time=hi, chunk_start_offset=chunk_start, chunk_length=chunk_length,
+            message_index_offsets=index_offsets, message_index_length=index_length, compression="",
+            compressed_size=size, uncompressed_size=size))
+        if self._min_t is None or lo < self._min_t:
+            self._min_t = lo
+        if self._max_t is None or hi > self._max_t:
+            self._max_t = hi
+
+    def _finish(self, rosbag2_metadata: dict[str, str]) -> None:
+        """Close the open chunk; write the rosbag2 Metadata record, DataEnd, the summary, Footer and magic."""
+        self._close_chunk()
+        f = self._file
+        offset = f.tell()
+        meta = _record_bytes(Metadata(name="rosbag2", metadata=rosbag2_metadata))
+        f.write(meta)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(meta), name="rosbag2"))
+        f.write(_record_bytes(DataEnd(data_section_crc=0)))  # 0: not computed (as mcap.writer.Writer)
+        summary_start = f.tell()
+        counts = {t.channel_id: self._count(t) for t in self._topics.values() if t.channel_id >= 0}
+        total = sum(counts.values())
+        stats = Statistics(
+            message_count=total, schema_count=len(self._schema_records), channel_count=len(self._channel_records),
+            attachment_count=0, metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=self._min_t or 0, message_end_time=self._max_t or 0,
+            channel_message_counts={cid: n for cid, n in sorted(counts.items()) if n})
+        groups: list[tuple[int, Sequence[Any]]] = [
+            (Opcode.SCHEMA, self._schema_records), (Opcode.CHANNEL, self._channel_records),
+            (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes), (Opcode.ATTACHMENT_INDEX, []),
+            (Opcode.METADATA_INDEX, self._metadata_indexes)]
+        summary = bytearray()
+        offsets = []
+        for opcode, records in groups:
+            group_start = len(summary)
+            for rec in records:
+                summary += _record_bytes(rec)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + group_start,
+                                         group_length=len(summary) - group_start))
+        summary_offset_start = summary_start + len(summary)
+        for rec in offsets:
+            summary += _record_bytes(rec)
+        # the footer CRC covers the summary and the footer up to (not including) its crc field
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start),
+                         zlib.crc32(summary))
+        f.write(summary)
+        f.write(_record_bytes(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
+                                     summary_crc=crc)))
+        f.write(MCAP_MAGIC)
 
     # -- setup ---------------------------------------------------------------------------------------------------
 
@@ -394,15 +556,13 @@ class BagWriter:
             return
         if mtype not in self._schemas:
             text = message_definition(mtype)
-            self._schemas[mtype] = self._mcap.register_schema(name=mtype, encoding="ros2msg",
-                                                              data=text.encode("utf-8"))
+            self._schemas[mtype] = self._register_schema(mtype, "ros2msg", text.encode("utf-8"))
         self._topics[name] = _Topic(name, mtype, -1, profiles, serialization_format)
 
     def _register(self, t: _Topic) -> int:
-        t.channel_id = self._mcap.register_channel(
-            topic=t.name, message_encoding="cdr", schema_id=self._schemas[t.msg_type],
-            metadata={"offered_qos_profiles": _qos_yaml_string(t.qos),
-                      "topic_type_hash": type_description_hash(t.msg_type)})
+        t.channel_id = self._register_channel(
+            t.name, self._schemas[t.msg_type],
+            {"offered_qos_profiles": _qos_yaml_string(t.qos), "topic_type_hash": type_description_hash(t.msg_type)})
         return t.channel_id
 
     def set_offered_qos(self, name: str, qos: Iterable[Any]) -> bool:
@@ -425,33 +585,40 @@ class BagWriter:
 
     def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
               sequence: int = 0) -> None:
-        """Append one serialised (CDR) message of ``topic`` with message time ``log_time_ns`` (ns, >= 0)."""
+        """Append one serialised (CDR) message of ``topic`` with message time ``log_time_ns`` (ns, >= 0).
+
+        ``publish_time_ns`` defaults to ``log_time_ns``; ``sequence`` is stored modulo 2**32. The message goes
+        into the open chunk, which is written out when it holds ``chunk_size`` bytes or its first message is
+        ``flush_period`` wall seconds old. ValueError (and nothing written) for an unknown topic, a closed bag,
+        a time outside [0, 2**64) or data that is not bytes-like.
+        """
         t = self._topics.get(topic)
         if t is None or self.closed:
             self._check_open()
             raise ValueError(f"unknown topic {topic!r}: add_topic() it first")
-        if log_time_ns < 0:
-            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
-        cid = t.channel_id if t.channel_id >= 0 else self._register(t)
-        self._mcap.add_message(channel_id=cid, log_time=log_time_ns, data=data,
-                               publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-                               sequence=sequence & 0xFFFFFFFF)
-        t.count += 1
-        self.message_count += 1
-        if self._min_t is None or log_time_ns < self._min_t:
-            self._min_t = log_time_ns
-        if self._max_t is None or log_time_ns > self._max_t:
-            self._max_t = log_time_ns
-        now = time.monotonic()
-        if not self._pending:
-            self._pending = True
-            self._pending_since = now
-        elif now - self._pending_since >= self._flush_period:
-            self.flush()
+        if type(data) is not bytes:
+            data = _as_bytes(data)
+        cid = t.channel_id
+        if cid < 0:
+            cid = self._register(t)
+        buf = self._buf
+        offset = len(buf)
+        try:
+            buf += _MESSAGE_HEAD.pack(_OP_MESSAGE, _MESSAGE_FIXED + len(data), cid, sequence & 0xFFFFFFFF, log_time_ns,
+                                      log_time_ns if publish_time_ns is None else publish_time_ns)
+            buf += data
+        except (struct.error, TypeError) as exc:
+            del buf[offset:]
+            raise _write_error(log_time_ns, publish_time_ns, sequence, exc) from exc
+        t.index += (log_time_ns, offset)
+        if not offset:
+            self._chunk_since = time.monotonic()
+        elif len(buf) >= self._chunk_size or time.monotonic() - self._chunk_since >= self._flush_period:
+            self._close_chunk()
 
     def flush_if_due(self) -> bool:
         """Close the current chunk if its oldest message is ``flush_period`` old; return True if it did."""
-        if self._pending and not self.closed and time.monotonic() - self._pending_since >= self._flush_period:
+        if self._buf and not self.closed and time.monotonic() - self._chunk_since >= self._flush_period:
             self.flush()
             return True
         return False
@@ -459,15 +626,35 @@ class BagWriter:
     def flush(self) -> None:
         """Close the current chunk (if it holds messages) and hand everything written so far to the OS."""
         self._check_open()
-        self._mcap.flush()
-        self._pending = False
+        self._close_chunk()
+        self._file.flush()
 
     # -- finalisation --------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _count(t: _Topic) -> int:
+        return t.count + len(t.index) // 2
+
+    def _time_range(self) -> tuple[int | None, int | None]:
+        """(min, max) log time of every message written so far (closed chunks and the open one)."""
+        lo, hi = self._min_t, self._max_t
+        for t in self._topics.values():
+            if t.index:
+                times = t.index[0::2]
+                a, b = min(times), max(times)
+                lo = a if lo is None or a < lo else lo
+                hi = b if hi is None or b > hi else hi
+        return lo, hi
+
+    @property
+    def message_count(self) -> int:
+        """Messages written so far (all topics)."""
+        return sum(self._count(t) for t in self._topics.values())
 
     @property
     def topic_counts(self) -> dict[str, int]:
         """Messages written per topic so far."""
-        return {n: t.count for n, t in self._topics.items()}
+        return {n: self._count(t) for n, t in self._topics.items()}
 
     @property
     def topics(self) -> dict[str, str]:
@@ -476,12 +663,13 @@ class BagWriter:
 
     def metadata(self) -> dict[str, Any]:
         """The ``metadata.yaml`` content (as a dict) for what has been written so far."""
-        start = self._min_t or 0
-        duration = (self._max_t - self._min_t) if self._min_t is not None and self._max_t is not None else 0
+        lo, hi = self._time_range()
+        start = lo or 0
+        duration = (hi - lo) if lo is not None and hi is not None else 0
         fname = self.mcap_path.name
         return {"rosbag2_bagfile_information": _metadata_dict(
             start, duration, self.message_count,
-            [(t.name, t.msg_type, t.serialization_format, t.qos, type_description_hash(t.msg_type), t.count)
+            [(t.name, t.msg_type, t.serialization_format, t.qos, type_description_hash(t.msg_type), self._count(t))
              for t in self._topics.values()], fname)}
 
     def close(self) -> None:
@@ -494,10 +682,8 @@ class BagWriter:
                 if t.channel_id < 0:
                     self._register(t)
             info = self.metadata()
-            self._mcap.add_metadata("rosbag2", {
-                "serialized_metadata": yaml.safe_dump(info["rosbag2_bagfile_information"], sort_keys=False),
-                "ROS_DISTRO": ROS_DISTRO})
-            self._mcap.finish()
+            self._finish({"serialized_metadata": yaml.safe_dump(info["rosbag2_bagfile_information"], sort_keys=False),
+                          "ROS_DISTRO": ROS_DISTRO})
             self._file.flush()
             os.fsync(self._file.fileno())
         finally:
@@ -513,6 +699,93 @@ class BagWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _as_bytes(data: Any) -> bytes:
+    """``data`` (a bytes-like object: bytearray, memoryview, array) as ``bytes``; ValueError for anything else."""
+    try:
+        return memoryview(data).tobytes()
+    except TypeError:
+        raise ValueError(f"data must be the serialised message as bytes, got {type(data).__name__}") from None
+
+
+def _write_error(log_time_ns: Any, publish_time_ns: Any, sequence: Any, exc: Exception) -> ValueError:
+    """The ValueError for a :meth:`BagWriter.write` whose arguments could not be packed (names the argument)."""
+    for name, value in (("log_time_ns", log_time_ns), ("publish_time_ns", publish_time_ns)):
+        if value is None and name == "publish_time_ns":
+            continue
+        if not isinstance(value, int):
+            return ValueError(f"{name} must be an integer number of ns, got {value!r}")
+        if value < 0:
+            return ValueError(f"{name} must be >= 0, got {value}")
+        if value >= 1 << 64:
+            return ValueError(f"{name} must be < 2**64, got {value}")
+    if not isinstance(sequence, int):
+        return ValueError(f"sequence must be an integer, got {sequence!r}")
+    return ValueError(f"cannot write message: {exc}")
+
+
+class _McapLibraryBagWriter(BagWriter):
+    """The reference writer: the same bag written through ``mcap.writer.Writer`` (the pre-optimisation path).
+
+    Kept for bench/bag_writer.py (speed comparison) and the tests (the fast writer's output must read back the
+    same). Schemas and channels go inside chunks here (that library's choice); otherwise the files are alike.
+    """
+
+    def _start(self) -> None:
+        self._mcap = McapWriter(self._file, chunk_size=self._chunk_size, compression=CompressionType.NONE,
+                                index_types=IndexType.ALL, use_chunking=True)
+        self._mcap.start(profile="ros2", library=_LIBRARY)
+        self._pending = False
+
+    def _register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        return int(self._mcap.register_schema(name=name, encoding=encoding, data=data))
+
+    def _register_channel(self, topic: str, schema_id: int, metadata: dict[str, str]) -> int:
+        return int(self._mcap.register_channel(topic=topic, message_encoding="cdr", schema_id=schema_id,
+                                               metadata=metadata))
+
+    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
+              sequence: int = 0) -> None:
+        """As :meth:`BagWriter.write`, through ``mcap.writer.Writer.add_message``."""
+        t = self._topics.get(topic)
+        if t is None or self.closed:
+            self._check_open()
+            raise ValueError(f"unknown topic {topic!r}: add_topic() it first")
+        if log_time_ns < 0:
+            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        cid = t.channel_id if t.channel_id >= 0 else self._register(t)
+        self._mcap.add_message(channel_id=cid, log_time=log_time_ns, data=data,
+                               publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                               sequence=sequence & 0xFFFFFFFF)
+        t.count += 1
+        if self._min_t is None or log_time_ns < self._min_t:
+            self._min_t = log_time_ns
+        if self._max_t is None or log_time_ns > self._max_t:
+            self._max_t = log_time_ns
+        now = time.monotonic()
+        if not self._pending:
+            self._pending = True
+            self._chunk_since = now
+        elif now - self._chunk_since >= self._flush_period:
+            self.flush()
+
+    def flush_if_due(self) -> bool:
+        """As :meth:`BagWriter.flush_if_due`."""
+        if self._pending and not self.closed and time.monotonic() - self._chunk_since >= self._flush_period:
+            self.flush()
+            return True
+        return False
+
+    def flush(self) -> None:
+        """As :meth:`BagWriter.flush`."""
+        self._check_open()
+        self._mcap.flush()
+        self._pending = False
+
+    def _finish(self, rosbag2_metadata: dict[str, str]) -> None:
+        self._mcap.add_metadata("rosbag2", rosbag2_metadata)
+        self._mcap.finish()
 
 
 def _metadata_dict(start: int, duration: int, count: int,

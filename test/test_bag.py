@@ -6,8 +6,11 @@ differently from rclpy's serializer (wrong offset, alignment or definition text)
 
 from __future__ import annotations
 
+import io
+import re
 import shutil
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +18,9 @@ import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, WrenchStamped
+from mcap.data_stream import ReadDataStream
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
 from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
@@ -377,3 +383,337 @@ def test_writer_refuses_bad_input(tmp_path):
     with pytest.raises(ValueError, match="closed"):
         bag.write("/x", serialize_message(Float64()), 0)
     assert bag_info(tmp_path / "b")["message_count"] == 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The direct chunk writer: many chunks, out-of-order log times, summary and indexes, killed writers
+# ---------------------------------------------------------------------------------------------------------------
+
+STRING_TOPICS = ["/s/a", "/s/b", "/s/c", "/late", "/shuffled"]
+
+
+def make_unordered(rng: np.random.Generator, n_rounds: int = 600) -> list[tuple[str, int, int, int, bytes]]:
+    """(topic, log time, publish time, sequence, CDR bytes) in write order: std_msgs/String of 0-200 chars.
+
+    ``/s/*`` are in time order (equal times across topics); ``/late`` runs 0-5 ms behind the others (its times go
+    back across chunk boundaries); ``/shuffled`` has its times permuted within blocks of 40 rounds.
+    """
+    from std_msgs.msg import String
+
+    shuffled = []
+    for b in range(0, n_rounds, 40):
+        block = list(range(b, min(b + 40, n_rounds)))
+        rng.shuffle(block)
+        shuffled += block
+    out = []
+    seq = 0
+    for k in range(n_rounds):
+        t = 1_000_000 * k + 50 * NS  # 1 ms rounds from 50 s
+        for topic in STRING_TOPICS:
+            if topic == "/late":
+                lt = t - int(rng.integers(0, 5_000_001))
+            elif topic == "/shuffled":
+                lt = 1_000_000 * shuffled[k] + 50 * NS
+            else:
+                lt = t
+            text = "".join(chr(c) for c in rng.integers(32, 127, size=int(rng.integers(0, 201))))
+            seq += 1
+            out.append((topic, lt, lt + 7 * seq, seq, serialize_message(String(data=text))))
+    return out
+
+
+def write_raw(cls: type[BagWriter], path: Path, msgs, chunk_size: int = 4096) -> dict[str, int]:
+    counts = {"/silent": 0}  # declared, never written: a channel with no message
+    with cls(path, chunk_size=chunk_size) as bag:
+        bag.add_topic("/silent", "std_msgs/msg/Float64")
+        for topic in STRING_TOPICS:
+            bag.add_topic(topic, "std_msgs/msg/String")
+            counts[topic] = 0
+        for topic, t, pub, seq, data in msgs:
+            bag.write(topic, data, t, publish_time_ns=pub, sequence=seq)
+            counts[topic] += 1
+            assert bag.message_count == sum(counts.values())  # includes the open chunk
+        assert bag.topic_counts == counts
+    return counts
+
+
+def log_time_sorted(msgs):
+    """The order every indexed reader yields: by log time, ties in write order (sorted() is stable)."""
+    return sorted(msgs, key=lambda m: m[1])
+
+
+@pytest.fixture(scope="module")
+def big_bag(tmp_path_factory):
+    msgs = make_unordered(np.random.default_rng(11))
+    path = tmp_path_factory.mktemp("big") / "big"
+    counts = write_raw(BagWriter, path, msgs)
+    return path, msgs, counts
+
+
+def chunk_messages(data: bytes, ci) -> tuple[Chunk, list[Message]]:
+    """The Chunk record at a ChunkIndex's offset and the Message records in it (file order)."""
+    assert data[ci.chunk_start_offset] == 0x06
+    length = int.from_bytes(data[ci.chunk_start_offset + 1: ci.chunk_start_offset + 9], "little")
+    assert 9 + length == ci.chunk_length
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(data[ci.chunk_start_offset + 9: ci.chunk_start_offset + 9 + length])))
+    return chunk, [r for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)]
+
+
+def test_many_chunks_read_back_identical_through_every_reader(big_bag):
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    path, msgs, counts = big_bag
+    in_time = log_time_sorted(msgs)
+    assert in_time != msgs  # the workload really is out of order
+    with open(path / "big_0.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        assert len(reader.get_summary().chunk_indexes) > 40  # 3000 messages of ~100 B in 4 KiB chunks
+        got = [(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+               for _, c, m in reader.iter_messages(log_time_order=True)]
+        assert got == in_time
+        got = [(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+               for _, c, m in reader.iter_messages(log_time_order=False)]
+        assert got == msgs  # file order is write order
+        # a topic filter goes through the chunk indexes' message index offsets
+        late = [(m.log_time, m.data) for _, _, m in reader.iter_messages(topics=["/late"])]
+        assert late == [(t, d) for topic, t, _, _, d in in_time if topic == "/late"]
+    with Reader(path) as r:  # rosbags: metadata.yaml + its own MCAP index parser
+        assert {c.topic: c.msgcount for c in r.connections} == counts
+        got = [(c.topic, t, raw) for c, t, raw in r.messages()]
+    assert got == [(topic, t, d) for topic, t, _, _, d in in_time]
+    assert [(topic, t, d) for topic, _, t, d in read_messages(path, raw=True)] == \
+        [(topic, t, d) for topic, t, _, _, d in in_time]
+    assert [(topic, t, d) for topic, _, t, d in read_messages(path, raw=True, log_time_order=False)] == \
+        [(topic, t, d) for topic, t, _, _, d in msgs]
+
+
+def test_summary_statistics_and_metadata_counts(big_bag):
+    from mcap.reader import make_reader
+
+    path, msgs, counts = big_bag
+    with open(path / "big_0.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    st = summary.statistics
+    topic_of = {cid: ch.topic for cid, ch in summary.channels.items()}
+    assert set(topic_of.values()) == set(counts)
+    assert st.message_count == len(msgs)
+    assert {topic_of[cid]: n for cid, n in st.channel_message_counts.items()} == \
+        {t: n for t, n in counts.items() if n}
+    assert st.message_start_time == min(m[1] for m in msgs) and st.message_end_time == max(m[1] for m in msgs)
+    assert st.chunk_count == len(summary.chunk_indexes)
+    assert st.schema_count == len(summary.schemas) == 2 and st.channel_count == len(summary.channels) == 6
+    assert st.metadata_count == 1 and st.attachment_count == 0
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]} == counts
+    assert meta["message_count"] == len(msgs)
+    assert meta["starting_time"]["nanoseconds_since_epoch"] == st.message_start_time
+    assert meta["duration"]["nanoseconds"] == st.message_end_time - st.message_start_time
+
+
+def test_chunk_indexes_point_at_chunks_and_message_indexes(big_bag):
+    from mcap.reader import make_reader
+
+    path, msgs, _ = big_bag
+    data = (path / "big_0.mcap").read_bytes()
+    with open(path / "big_0.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    seen = []
+    end_prev = 0
+    for ci in summary.chunk_indexes:
+        assert ci.chunk_start_offset >= end_prev  # in file order, not overlapping
+        end_prev = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
+        chunk, messages = chunk_messages(data, ci)
+        assert chunk.compression == "" and ci.compression == ""
+        assert ci.compressed_size == ci.uncompressed_size == chunk.uncompressed_size == len(chunk.data)
+        assert chunk.uncompressed_crc == zlib.crc32(chunk.data)
+        times = [m.log_time for m in messages]
+        assert (ci.message_start_time, ci.message_end_time) == (chunk.message_start_time, chunk.message_end_time) \
+            == (min(times), max(times))
+        # MessageIndex records follow the chunk back to back, one per channel in it, each where the index says
+        pos = ci.chunk_start_offset + ci.chunk_length
+        entries = {}
+        for cid, off in sorted(ci.message_index_offsets.items(), key=lambda kv: kv[1]):
+            assert off == pos and data[off] == 0x07
+            length = int.from_bytes(data[off + 1: off + 9], "little")
+            assert int.from_bytes(data[off + 9: off + 11], "little") == cid
+            n_bytes = int.from_bytes(data[off + 11: off + 15], "little")
+            assert n_bytes == length - 6 and n_bytes % 16 == 0
+            pairs = np.frombuffer(data[off + 15: off + 15 + n_bytes], dtype="<u8").reshape(-1, 2)
+            entries[cid] = [(int(t), int(o)) for t, o in pairs]
+            pos = off + 9 + length
+        assert pos == ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
+        # every index entry points at a Message record of that channel and log time inside the chunk records
+        for cid, pairs in entries.items():
+            for t, o in pairs:
+                assert chunk.data[o] == 0x05
+                assert int.from_bytes(chunk.data[o + 9: o + 11], "little") == cid
+                assert int.from_bytes(chunk.data[o + 15: o + 23], "little") == t
+        assert sorted(cid for cid in entries for _ in entries[cid]) == sorted(m.channel_id for m in messages)
+        seen += messages
+    assert len(seen) == len(msgs)
+    assert [(m.log_time, m.data) for m in seen] == [(t, d) for _, t, _, _, d in msgs]
+
+
+@pytest.mark.parametrize("where", ["after_indexes", "mid_chunk", "mid_index"])
+def test_killed_writer_keeps_every_complete_chunk(big_bag, tmp_path, where):
+    """Truncate the file as a SIGKILL would: the scan recovers exactly the chunks that reached the disk."""
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    path, msgs, _ = big_bag
+    with open(path / "big_0.mcap", "rb") as f:
+        cis = make_reader(f).get_summary().chunk_indexes
+    k = len(cis) // 3  # chunks 0..k survive
+    ci, nxt = cis[k], cis[k + 1]
+    cut = {"after_indexes": ci.chunk_start_offset + ci.chunk_length + ci.message_index_length,
+           "mid_chunk": nxt.chunk_start_offset + nxt.chunk_length // 2,
+           "mid_index": nxt.chunk_start_offset + nxt.chunk_length + 20}[where]
+    if where == "mid_index":
+        k += 1  # chunk k+1's record is complete, only its message indexes are cut: the scan still reads it
+    data = (path / "big_0.mcap").read_bytes()
+    n_kept = sum(len(chunk_messages(data, c)[1]) for c in cis[: k + 1])
+    copy = tmp_path / "killed"
+    copy.mkdir()
+    (copy / "big_0.mcap").write_bytes(data[:cut])
+    info = bag_info(copy)
+    assert info["source"] == "mcap scan" and not info["complete"]
+    assert info["message_count"] == n_kept
+    got = [(topic, t, d) for topic, _, t, d in read_messages(copy, raw=True)]
+    assert got == [(topic, t, d) for topic, t, _, _, d in msgs[:n_kept]]  # an exact prefix in write order
+    meta = reindex(copy)["rosbag2_bagfile_information"]
+    assert meta["message_count"] == n_kept
+    with Reader(copy) as r:
+        # /silent's channel is registered only by close(), so a killed writer's file has no trace of it
+        kept = {t: sum(1 for m in msgs[:n_kept] if m[0] == t) for t in STRING_TOPICS}
+        assert {c.topic: c.msgcount for c in r.connections} == kept
+        assert [(c.topic, t, raw) for c, t, raw in r.messages()] == \
+            [(topic, t, d) for topic, t, _, _, d in log_time_sorted(msgs[:n_kept])]
+
+
+def test_direct_writer_matches_the_mcap_library_writer(big_bag, tmp_path):
+    """The pre-optimisation path (messages through mcap.writer.Writer) reads back the same, with the same summary."""
+    from mcap.reader import make_reader
+
+    from satellite_sim.bag import _McapLibraryBagWriter
+
+    path, msgs, counts = big_bag
+    ref = tmp_path / "big"
+    assert write_raw(_McapLibraryBagWriter, ref, msgs) == counts
+    out = []
+    for p in (path, ref):
+        with open(p / "big_0.mcap", "rb") as f:
+            reader = make_reader(f)
+            s = reader.get_summary()
+            out.append((
+                [(c.topic, m.log_time, m.publish_time, m.sequence, m.data) for _, c, m in reader.iter_messages()],
+                {c.topic: (s.schemas[c.schema_id].name, s.schemas[c.schema_id].data, c.metadata)
+                 for c in s.channels.values()},
+                (s.statistics.message_count, s.statistics.message_start_time, s.statistics.message_end_time),
+                {s.channels[cid].topic: n for cid, n in s.statistics.channel_message_counts.items()},
+                [dict(m.metadata) for m in reader.iter_metadata()],
+                reader.get_header()))
+    assert out[0] == out[1]
+    assert (path / "metadata.yaml").read_text() == (ref / "metadata.yaml").read_text()
+
+
+def test_bad_write_raises_and_changes_nothing(tmp_path):
+    path = tmp_path / "bad"
+    good = serialize_message(Float64(data=2.5))
+    with BagWriter(path) as bag:
+        bag.add_topic("/x", "std_msgs/msg/Float64")
+        bag.write("/x", good, 10)
+        for kwargs, match in [({"data": "not bytes"}, "data must be the serialised message as bytes"),
+                              ({"data": 12}, "data must be the serialised message as bytes, got int"),
+                              ({"log_time_ns": 1.5}, "log_time_ns must be an integer"),
+                              ({"log_time_ns": 1 << 64}, r"log_time_ns must be < 2\*\*64"),
+                              ({"publish_time_ns": -3}, "publish_time_ns must be >= 0"),
+                              ({"sequence": "7"}, "sequence must be an integer")]:
+            args = {"topic": "/x", "data": good, "log_time_ns": 20} | kwargs
+            with pytest.raises(ValueError, match=match):
+                bag.write(**args)
+            assert bag.message_count == 1
+        bag.write("/x", good, 30)
+        # other bytes-like objects are stored byte for byte (len() of a uint32 array is 3, its size 12 bytes)
+        bag.write("/x", bytearray(good), 40)
+        bag.write("/x", np.frombuffer(good, dtype="<u4"), 50)
+    assert [(t, m.data) for _, _, t, m in read_messages(path)] == [(10, 2.5), (30, 2.5), (40, 2.5), (50, 2.5)]
+    assert bag_info(path)["message_count"] == 4
+
+
+KILL_CHILD = """
+import sys, time
+from satellite_sim.bag import BagWriter
+bag = BagWriter(sys.argv[1], chunk_size=1 << 20, flush_period=0.2)
+bag.add_topic("/x", "std_msgs/msg/String")
+n = 0
+end = time.monotonic() + 0.6
+while time.monotonic() < end:  # ~1 kHz for 0.6 s: chunks closed by age while writing
+    bag.write("/x", bytes([0, 1, 0, 0, 5, 0, 0, 0]) + b"%04d" % (n % 10000) + b"\\0", n)
+    n += 1
+    time.sleep(0.001)
+print("WRITTEN", n, flush=True)
+while True:  # the recorder's housekeeping timer
+    bag.flush_if_due()
+    time.sleep(0.02)
+"""
+
+
+def test_sigkilled_writer_process_loses_nothing_older_than_flush_period(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    path = tmp_path / "sigkill"
+    proc = subprocess.Popen([sys.executable, "-c", KILL_CHILD, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline().split()
+        assert line[:1] == ["WRITTEN"], line
+        n = int(line[1])
+        time.sleep(0.5)  # > flush_period (0.2 s) + the 20 ms timer
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    info = bag_info(path)
+    assert info["source"] == "mcap scan" and not info["complete"]
+    assert info["message_count"] == n > 100
+    got = list(read_messages(path))
+    assert [t for *_, t, _ in got] == list(range(n))
+    assert [m.data for *_, m in got] == [f"{k % 10000:04d}" for k in range(n)]
+
+
+def test_file_layout_summary_offsets_and_footer_crc(big_bag):
+    """Record sequence of the whole file, the summary offset groups and the footer's summary CRC (spec layout)."""
+    from mcap.records import Footer, SummaryOffset
+    from mcap.stream_reader import StreamReader
+
+    path, msgs, _ = big_bag
+    data = (path / "big_0.mcap").read_bytes()
+    assert data[:8] == data[-8:] == b"\x89MCAP0\r\n"
+    # walk the records by their length prefixes (the layout a C++/Go reader sees)
+    pos, ops, offsets = 8, [], []
+    while pos < len(data) - 8:
+        ops.append(data[pos])
+        offsets.append(pos)
+        pos += 9 + int.from_bytes(data[pos + 1: pos + 9], "little")
+    assert pos == len(data) - 8
+    seq = "".join({1: "H", 2: "F", 3: "S", 4: "C", 6: "K", 7: "i", 8: "I", 10: "A", 11: "T", 12: "M", 13: "m",
+                   14: "O", 15: "D"}[op] for op in ops)
+    # header, schemas, (channels, chunk, message indexes)*, rosbag2 metadata, data end, summary, footer
+    assert re.fullmatch(r"HS+(C*Ki+)+C*MD" r"S+C+TI+m" r"O+F", seq), seq
+    recs = list(StreamReader(io.BytesIO(data), validate_crcs=True, emit_chunks=True).records)
+    footer = recs[-1]
+    assert isinstance(footer, Footer)
+    groups = [r for r in recs if isinstance(r, SummaryOffset)]
+    assert [g.group_opcode for g in groups] == [0x03, 0x04, 0x0B, 0x08, 0x0A, 0x0D]
+    assert footer.summary_offset_start == footer.summary_start + sum(g.group_length for g in groups)
+    for g in groups:  # each group is a run of records of its opcode
+        p = g.group_start
+        while p < g.group_start + g.group_length:
+            assert data[p] == g.group_opcode
+            p += 9 + int.from_bytes(data[p + 1: p + 9], "little")
+        assert p == g.group_start + g.group_length
+    footer_at = offsets[-1]
+    assert footer.summary_crc == zlib.crc32(data[footer.summary_start: footer_at + 9 + 8 + 8])
+    assert sum(isinstance(r, Message) for r in StreamReader(io.BytesIO(data)).records) == len(msgs)
