@@ -51,6 +51,7 @@ setup(
         "console_scripts": [
             "space-robot = satellite_sim.cli:main",
             "recorder_node = satellite_sim.recorder_node:main",
+            "controller_node = space_robot_control.controller_node:main",
         ],
     },
 )

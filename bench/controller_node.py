@@ -1,0 +1,215 @@
+"""Benchmark: microseconds per control step of the controller node's whole callback, per strategy.
+
+Run: ``/tmp/venv/bin/python bench/controller_node.py [--steps 4000]``. The node runs in this process.
+
+Two measurements:
+
+* ``callback`` (the issue's figure): the node's subscription callbacks are called directly with deserialized
+  messages, as the executor would call them, in the lockstep order (a joint state every 1 ms step, an odometry
+  every 4th, the odometry first at half of the boundaries). The node itself times each control step with
+  ``perf_counter`` from entering the callback that completes the step to the commands published (``commands``)
+  and to the telemetry published (``total``); these are the numbers its ``/diagnostics`` report
+  (``callback_commands_median_us`` ...). The published messages have no subscriber here (a publish is ~7 us).
+  The state moves (joint rates, base twist) so the base-state estimator propagates with a non-zero base wrench.
+  A breakdown by part (estimator, model state, control laws, publishing) is measured by wrapping those calls.
+* ``round trip``: a simulator node in the same process publishes the joint state (and odometry) over Fast DDS
+  and spins one SingleThreadedExecutor until the effort command comes back: publish to effort received, which
+  adds serialization, DDS delivery and executor dispatch both ways to the callback time.
+
+Timings on the shared 2-core machine are noisy: the load average is printed with the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from collections import defaultdict
+
+import numpy as np
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import JointState
+
+from space_robot_control.control import STRATEGIES
+from space_robot_control.controller_node import ControllerNode
+from space_robot_control.model import SpaceRobotModel
+from space_robot_control.ros_util import QOS_PUB, QOS_SUB, ns_to_stamp, stamp_to_ns
+
+HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
+MS = 1_000_000
+PARTS = ("add_joints", "add_base", "state", "compute", "_publish_effort", "_publish_wrench", "_publish_telemetry")
+"""Wrapped calls of the breakdown: the estimator, the model state, the laws, the publications."""
+
+
+def stats(a_us: np.ndarray) -> str:
+    return f"median {np.median(a_us):7.1f} us   p99 {np.percentile(a_us, 99):7.1f} us"
+
+
+def messages(robot: SpaceRobotModel, n: int, t0_ns: int = 0) -> list[tuple[JointState, Odometry | None]]:
+    rng = np.random.default_rng(1)
+    qd = rng.normal(scale=0.05, size=robot.n)
+    vb = rng.normal(scale=0.01, size=6)
+    quat = np.array([0.1, -0.2, 0.3, 0.9])
+    quat /= np.linalg.norm(quat)
+    out = []
+    for k in range(n):
+        t = t0_ns + k * MS
+        js = JointState()
+        js.header.stamp = ns_to_stamp(t)
+        js.name = list(robot.joint_names)
+        js.position = (HOME + qd * k * 1e-3).tolist()
+        js.velocity = qd.tolist()
+        js.effort = [0.0] * robot.n
+        od = None
+        if k % 4 == 0:
+            od = Odometry()
+            od.header.stamp = ns_to_stamp(t)
+            od.header.frame_id = "world"
+            od.child_frame_id = "base_link"
+            p, o = od.pose.pose.position, od.pose.pose.orientation
+            p.x, p.y, p.z = 0.3, -0.2, 0.1 + 1e-5 * k
+            o.x, o.y, o.z, o.w = quat.tolist()
+            lin, ang = od.twist.twist.linear, od.twist.twist.angular
+            lin.x, lin.y, lin.z, ang.x, ang.y, ang.z = vb.tolist()
+        out.append((js, od))
+    return out
+
+
+def wrap(obj: object, name: str, acc: dict[str, float]) -> None:
+    """Replace ``obj.name`` by a wrapper that adds its wall time to ``acc[name]``."""
+    fn = getattr(obj, name)
+    clock = time.perf_counter
+
+    def timed(*args, **kwargs):
+        t0 = clock()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            acc[name] += clock() - t0
+
+    setattr(obj, name, timed)
+
+
+def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown: bool) -> dict[str, np.ndarray]:
+    node = ControllerNode(robot=robot, parameter_overrides=[rclpy.parameter.Parameter("strategy", value=strategy)])
+    try:
+        msgs = messages(robot, steps + 200)
+        acc: dict[str, float] = defaultdict(float)
+        parts: dict[str, list[float]] = defaultdict(list)
+        if breakdown:
+            wrap(node.est, "add_joints", acc)
+            wrap(node.est, "add_base", acc)
+            wrap(node.robot, "state", acc)
+            wrap(node.ctl, "compute", acc)
+            wrap(node, "_publish_effort", acc)
+            wrap(node, "_publish_wrench", acc)
+            wrap(node, "_publish_telemetry", acc)
+        for k, (js, od) in enumerate(msgs):
+            if k == 200:
+                node._timing_n = 0  # warm-up done
+            acc.clear()
+            if od is not None and (k // 4) % 2 == 0:
+                node._on_odom(od)
+                node._on_joint_state(js)
+            else:
+                node._on_joint_state(js)
+                if od is not None:
+                    node._on_odom(od)
+            if k >= 200 and breakdown:
+                for key in PARTS:
+                    parts[key].append(acc.get(key, 0.0))
+        assert node.watchdog == "ok", node.watchdog
+        n = min(node._timing_n, len(node._timing_cmd))
+        out = {"commands": node._timing_cmd[:n] * 1e6, "total": node._timing_total[:n] * 1e6}
+        for key, v in parts.items():
+            out[key] = np.array(v) * 1e6
+        return out
+    finally:
+        if breakdown:
+            robot.__dict__.pop("state", None)  # the wrapper was an instance attribute
+        node.destroy_node()
+
+
+def bench_round_trip(robot: SpaceRobotModel, strategy: str, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    node = ControllerNode(robot=robot, parameter_overrides=[rclpy.parameter.Parameter("strategy", value=strategy)])
+    sim = rclpy.create_node("bench_sim")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    ex.add_node(sim)
+    got: dict[int, float] = {}
+    sim.create_subscription(JointState, "/arm/effort_cmd",
+                            lambda m: got.__setitem__(stamp_to_ns(m.header.stamp), time.perf_counter()), QOS_SUB)
+    jpub = sim.create_publisher(JointState, "/arm/joint_states", QOS_PUB)
+    opub = sim.create_publisher(Odometry, "/satellite/odom", QOS_PUB)
+    try:
+        deadline = time.monotonic() + 10.0
+        while sim.count_subscribers("/arm/joint_states") == 0 or sim.count_publishers("/arm/effort_cmd") == 0:
+            ex.spin_once(timeout_sec=0.01)
+            if time.monotonic() > deadline:
+                raise RuntimeError("discovery failed")
+        for _ in range(50):
+            ex.spin_once(timeout_sec=0.01)
+        msgs = messages(robot, steps + 200)
+        rt = []
+        for k, (js, od) in enumerate(msgs):
+            t = stamp_to_ns(js.header.stamp)
+            if k == 200:
+                node._timing_n = 0
+            t0 = time.perf_counter()
+            if od is not None:
+                opub.publish(od)
+            jpub.publish(js)
+            end = time.monotonic() + 2.0
+            while t not in got and time.monotonic() < end:
+                ex.spin_once(timeout_sec=0.01)
+            if t not in got:
+                raise RuntimeError(f"no effort command for stamp {t}")
+            if k >= 200:
+                rt.append(got[t] - t0)
+        n = min(node._timing_n, len(node._timing_cmd))
+        return np.array(rt) * 1e6, node._timing_cmd[:n] * 1e6
+    finally:
+        ex.shutdown()
+        sim.destroy_node()
+        node.destroy_node()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--round-trip-steps", type=int, default=2000)
+    args = parser.parse_args()
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))  # do not disturb other ROS processes
+    rclpy.init()
+    robot = SpaceRobotModel.default()
+    check = os.environ.get('ROS_PYTHON_CHECK_FIELDS')
+    print(f"load average before: {os.getloadavg()}; ROS_PYTHON_CHECK_FIELDS={check}")
+    try:
+        print("callback (perf_counter inside the node, callbacks called directly, lockstep order):")
+        for strategy in STRATEGIES:
+            r = bench_callback(robot, strategy, args.steps, breakdown=False)
+            print(f"  {strategy:17s} in -> commands out: {stats(r['commands'])}   in -> telemetry out: "
+                  f"{stats(r['total'])}")
+        print("breakdown per 1 ms step, com_control (wrapped calls; sum over the step, incl. 0 where not called):")
+        r = bench_callback(robot, "com_control", args.steps, breakdown=True)
+        for key in PARTS:
+            print(f"  {key:20s} mean {np.mean(r[key]):7.1f} us   median {np.median(r[key]):7.1f} us")
+        core = sum(r[key] for key in PARTS[:4])
+        glue = r["commands"][: len(core)] - core - r["_publish_effort"] - r["_publish_wrench"]
+        print(f"  {'core (est+state+laws)':20s} {stats(core)}")
+        print(f"  {'node glue (parse, bookkeeping, message fill)':20s}: {stats(glue)}")
+        print(f"  {'whole (commands)':20s} {stats(r['commands'])}")
+        print("round trip in one process (sim publishes -> Fast DDS -> executor -> node -> effort received):")
+        for strategy in STRATEGIES:
+            rt, cb = bench_round_trip(robot, strategy, args.round_trip_steps)
+            print(f"  {strategy:17s} round trip: {stats(rt)}   callback (same run): {stats(cb)}")
+    finally:
+        rclpy.try_shutdown()
+    print(f"load average after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
