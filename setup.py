@@ -52,6 +52,9 @@ setup(
             "space-robot = satellite_sim.cli:main",
             "recorder_node = satellite_sim.recorder_node:main",
             "controller_node = space_robot_control.controller_node:main",
+            "satellite_node = satellite_sim.satellite_node:main",
+            "arm_node = satellite_sim.arm_node:main",
+            "contact_node = satellite_sim.contact_node:main",
         ],
     },
 )

@@ -84,6 +84,7 @@ TOPIC_TYPES: dict[str, str] = {
     "/satellite/wrench_cmd": "geometry_msgs/msg/WrenchStamped",
     "/arm/effort_cmd": "sensor_msgs/msg/JointState",
     "/controller/target_pose": "geometry_msgs/msg/PoseStamped",
+    "/controller/target": "geometry_msgs/msg/PoseStamped",
     "/contact/wrench": "geometry_msgs/msg/WrenchStamped",
     "/controller/com": "geometry_msgs/msg/PointStamped",
     "/controller/com_velocity": "geometry_msgs/msg/Vector3Stamped",

@@ -17,12 +17,13 @@ Contents
 QoS design (DESIGN.md "QoS"; FACTS.md: a BEST_EFFORT publisher never reaches a RELIABLE subscriber)
 ----------------------------------------------------------------------------------------------------
 Every publisher of the project is RELIABLE: a reliable writer matches both reliable and best-effort readers,
-so a user's best-effort subscriber still gets data. Publishers keep a deep history (KEEP_LAST 100 = 100 ms at
-1 kHz) so that a slow reliable reader (the recorder) is not overrun by a KEEP_LAST 1 writer overwriting a sample
-before it is acknowledged. Control-path subscribers are RELIABLE with a short history (KEEP_LAST 10): the
-lockstep protocol must not lose a state or a command (a lost command is a miss and changes the trajectory),
-and in real-time mode the node uses the newest sample only. Consequence for users: commands to the simulator
-(``/satellite/wrench_cmd``, ``/arm/effort_cmd``) and ``/contact/wrench`` must be published RELIABLE.
+so a user's best-effort subscriber still gets data. Publishers keep a deep history (KEEP_LAST 1000 = 1 s at
+1 kHz) so that a slow reliable reader (the recorder, a busy Python client) is not overrun by a writer
+overwriting a sample before it is acknowledged. Control-path subscribers are RELIABLE with a short history
+(KEEP_LAST 10): the lockstep protocol must not lose a state or a command (a lost command is a miss and
+changes the trajectory), and in real-time mode the node uses the newest sample only. Consequence for users:
+commands to the simulator (``/satellite/wrench_cmd``, ``/arm/effort_cmd``) and ``/contact/wrench`` must be
+published RELIABLE.
 ``/clock`` is published RELIABLE, KEEP_LAST 1 (rclpy's time source subscribes BEST_EFFORT depth 1; compatible).
 ``/sim/contact_schedule`` is RELIABLE + TRANSIENT_LOCAL (latched), so a node that starts later still gets it.
 """
@@ -31,12 +32,14 @@ from __future__ import annotations
 
 import math
 import signal
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -51,14 +54,21 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 # QoS
 # --------------------------------------------------------------------------------------------------------------
 
-#: Publishers of states, commands, coupling and telemetry: RELIABLE, KEEP_LAST 100, VOLATILE.
+#: Publishers of states, commands and telemetry: RELIABLE, KEEP_LAST 1000, VOLATILE.
 QOS_PUB = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+    history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
 #: Control-path subscribers (states, commands, coupling, contact): RELIABLE, KEEP_LAST 10, VOLATILE.
 QOS_SUB = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+#: ``/sim/`` coupling publishers and subscribers: RELIABLE, KEEP_LAST 1000. Every coupling sample is needed (a
+#: lost joint sample stalls the satellite's integration frontier), and a KEEP_LAST history silently drops the
+#: oldest sample when the reader is busy for longer than depth / rate (10 samples = 10 ms at 1 kHz: too few).
+QOS_COUPLING = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
 #: Recorder subscribers: RELIABLE, KEEP_LAST 1000 (1 s at 1 kHz: the worst pause of a slow reader).
@@ -90,8 +100,8 @@ TOPIC_QOS: dict[str, tuple[QoSProfile, QoSProfile]] = {
     "/arm/effort_cmd": (QOS_PUB, QOS_SUB),
     "/contact/wrench": (QOS_PUB, QOS_SUB),
     "/controller/target_pose": (QOS_PUB, QOS_SUB),
-    "/sim/arm_to_satellite": (QOS_PUB, QOS_SUB),
-    "/sim/satellite_to_arm": (QOS_PUB, QOS_SUB),
+    "/sim/arm_to_satellite": (QOS_COUPLING, QOS_COUPLING),
+    "/sim/satellite_to_arm": (QOS_COUPLING, QOS_COUPLING),
     "/sim/contact_schedule": (QOS_LATCHED, QOS_LATCHED),
     "/clock": (QOS_CLOCK, QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)),
     "/diagnostics": (QOS_DIAGNOSTICS, QOS_DIAGNOSTICS),
@@ -396,8 +406,6 @@ def _exception_reason(exc: Exception, spec: ParamSpec) -> str:
 
 def check_positive_definite(values: Sequence[float]) -> str | None:
     """Inertia: 3 values (Ixx, Iyy, Izz) or 6 (Ixx, Iyy, Izz, Ixy, Ixz, Iyz), positive definite."""
-    import numpy as np
-
     v = [float(x) for x in values]
     if len(v) == 3:
         mat = np.diag(v)
@@ -416,8 +424,6 @@ def check_positive_definite(values: Sequence[float]) -> str | None:
 
 def inertia_matrix(values: Sequence[float]) -> Any:
     """3x3 inertia matrix from 3 (diagonal) or 6 (Ixx, Iyy, Izz, Ixy, Ixz, Iyz) values (kg m^2)."""
-    import numpy as np
-
     v = [float(x) for x in values]
     if len(v) == 3:
         return np.diag(v)
@@ -491,7 +497,8 @@ class Diagnostics:
         st.level = DiagnosticStatus.WARN if grew else DiagnosticStatus.OK
         st.message = ("increasing: " + ", ".join(sorted(grew))) if grew else "ok"
         kv = [KeyValue(key="rate_achieved_hz", value=f"{self.last_rate:.3f}"),
-              KeyValue(key="steps", value=str(self._ticks))]
+              KeyValue(key="steps", value=str(self._ticks)),
+              KeyValue(key="monotonic_s", value=f"{now:.6f}")]  # CLOCK_MONOTONIC, comparable across processes
         if self._expected is not None:
             kv.append(KeyValue(key="rate_expected_hz", value=f"{self._expected:.3f}"))
         kv += [KeyValue(key=k, value=str(v)) for k, v in sorted(self._counters.items())]
@@ -513,6 +520,116 @@ def parse_diagnostics(msg: DiagnosticArray, node_name: str) -> dict[str, str] | 
         if st.name == node_name or st.name.endswith("/" + node_name):
             return {kv.key: kv.value for kv in st.values}
     return None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Deterministic serialization
+# --------------------------------------------------------------------------------------------------------------
+
+
+class CdrWriter:
+    """A minimal little-endian CDR (XCDR1, the ROS 2 ``cdr`` encoding) writer with ZEROED alignment padding.
+
+    Why: rmw_fastrtps leaves the alignment padding bytes of a serialized message uninitialised (measured: two
+    serializations of the same nav_msgs/Odometry differ in the 2 + 6 padding bytes after ``frame_id`` and
+    ``child_frame_id``), so the bytes on the wire, and in a bag, differ from run to run even when every field is
+    identical. Publishing bytes written by this class (``publisher.publish(bytes)``) makes the wire bytes a
+    function of the field values only. Alignment is relative to the end of the 4-byte encapsulation header.
+    """
+
+    def __init__(self) -> None:
+        self.buf = bytearray(b"\x00\x01\x00\x00")  # CDR_LE encapsulation, options 0
+
+    def _align(self, n: int) -> None:
+        pad = (-(len(self.buf) - 4)) % n
+        if pad:
+            self.buf += b"\x00" * pad
+
+    def u32(self, x: int) -> None:
+        """An unsigned 32-bit integer."""
+        self._align(4)
+        self.buf += struct.pack("<I", x)
+
+    def i32(self, x: int) -> None:
+        """A signed 32-bit integer."""
+        self._align(4)
+        self.buf += struct.pack("<i", x)
+
+    def f64(self, x: float) -> None:
+        """A double."""
+        self._align(8)
+        self.buf += struct.pack("<d", x)
+
+    def f64_array(self, values: Any) -> None:
+        """A fixed-size array of doubles (no length prefix), e.g. a covariance[36] or a Vector3's x, y, z."""
+        a = np.ascontiguousarray(values, dtype="<f8")
+        if a.size:
+            self._align(8)
+            self.buf += a.tobytes()
+
+    def f64_seq(self, values: Any) -> None:
+        """A sequence of doubles (uint32 length, then the elements)."""
+        a = np.ascontiguousarray(values, dtype="<f8")
+        self.u32(a.size)
+        self.f64_array(a)
+
+    def string(self, text: str) -> None:
+        """A string (uint32 length including the NUL, the bytes, the NUL)."""
+        b = text.encode() + b"\x00"
+        self.u32(len(b))
+        self.buf += b
+
+    def string_seq(self, texts: Sequence[str]) -> None:
+        """A sequence of strings."""
+        self.u32(len(texts))
+        for t in texts:
+            self.string(t)
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        """A std_msgs/Header (builtin_interfaces/Time sec, nanosec; frame_id)."""
+        self.i32(stamp_ns // NS_PER_S)
+        self.u32(stamp_ns % NS_PER_S)
+        self.string(frame_id)
+
+    def bytes(self) -> bytes:
+        """The serialized message."""
+        return bytes(self.buf)
+
+
+def serialize_joint_state(stamp_ns: int, frame_id: str, names: Sequence[str], position: Any, velocity: Any,
+                          effort: Any) -> bytes:
+    """CDR bytes of a sensor_msgs/JointState with zeroed padding (see :class:`CdrWriter`)."""
+    w = CdrWriter()
+    w.header(stamp_ns, frame_id)
+    w.string_seq(names)
+    w.f64_seq(position)
+    w.f64_seq(velocity)
+    w.f64_seq(effort)
+    return w.bytes()
+
+
+_ZERO36 = np.zeros(36)
+
+
+def serialize_odometry(stamp_ns: int, frame_id: str, child_frame_id: str, position: Any, quaternion: Any,
+                       twist: Any, pose_covariance: Any = _ZERO36, twist_covariance: Any = _ZERO36) -> bytes:
+    """CDR bytes of a nav_msgs/Odometry with zeroed padding: pose (position, quaternion x y z w), twist [v; w]."""
+    w = CdrWriter()
+    w.header(stamp_ns, frame_id)
+    w.string(child_frame_id)
+    w.f64_array(np.concatenate([position, quaternion]))
+    w.f64_array(pose_covariance)
+    w.f64_array(twist)
+    w.f64_array(twist_covariance)
+    return w.bytes()
+
+
+def serialize_wrench_stamped(stamp_ns: int, frame_id: str, wrench: Any) -> bytes:
+    """CDR bytes of a geometry_msgs/WrenchStamped ``[f; tau]`` with zeroed padding."""
+    w = CdrWriter()
+    w.header(stamp_ns, frame_id)
+    w.f64_array(wrench)
+    return w.bytes()
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -565,6 +682,22 @@ class StampedInbox:
         self.latest_ns, self.latest_value, self.latest_wall = None, None, -math.inf
 
 
+def drain(executor: Any, progress: Callable[[], int], max_callbacks: int = 1000) -> int:
+    """Run the callbacks that are ready now, without blocking; return how many made ``progress``.
+
+    ``progress()`` is a counter the node's callbacks increment (e.g. messages received). rclpy's ``spin_once``
+    runs at most one callback, so this loops until a non-blocking ``spin_once`` ran nothing that counted. A loop
+    that is behind its schedule must still take its messages (a zero ``spin_until`` timeout would not).
+    """
+    start = progress()
+    for _ in range(max_callbacks):
+        before = progress()
+        executor.spin_once(timeout_sec=0.0)
+        if progress() == before:
+            break
+    return progress() - start
+
+
 def spin_until(executor: Any, done: Callable[[], bool], timeout: float) -> bool:
     """Spin ``executor`` until ``done()`` is true or ``timeout`` wall seconds passed; return ``done()``.
 
@@ -612,6 +745,10 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
             rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM shut the context down under a running loop (e.g. mid-publish): a clean stop
     finally:
         if node is not None:
             try:

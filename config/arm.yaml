@@ -1,0 +1,17 @@
+# arm_node defaults (DESIGN.md "Parameters"). Floats are written with a decimal point (a YAML 5 is an int).
+# mode, rate, initial_*, effects, wait_for and contact_source are read-only (start-up).
+/**:
+  ros__parameters:
+    mode: lockstep              # lockstep (this node publishes /clock) | realtime
+    lockstep_timeout: 0.5       # wall s to wait for /arm/effort_cmd stamped t before a miss (zero torque)
+    command_timeout: 0.1        # real time: wall s without a valid command (or contact) -> zero
+    coupling_timeout: 2.0       # lockstep: wall s to wait for the satellite's message of a tick
+    rate: 1000.0                # Hz (OOS-Sim: 1 ms)
+    initial_joint_positions: [0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1]  # rad, lwr_joint_1..7
+    initial_joint_velocities: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]    # rad/s
+    effects: ideal              # ideal | facility
+    effects_seed: 0
+    wait_for: [satellite, controller]   # start-up: satellite, controller, contact
+    startup_timeout: 10.0
+    start_delay: 0.5
+    contact_source: auto        # auto | schedule | topic

@@ -1,0 +1,18 @@
+# contact_node defaults (DESIGN.md "Parameters"). Floats are written with a decimal point (a YAML 5 is an int).
+# A schedule of contacts at the ee_link origin, world axes: contact i acts on [start_i, start_i + duration_i).
+# Empty arrays = no contact. In lockstep (use_sim_time: true) times are simulated seconds since t = 0; in
+# real time they count from the node's start-up. Example, the paper's 20 N s push along x at t = 5 s:
+#   contact_start: [5.0]   contact_duration: [0.1]   contact_force_x: [200.0]   contact_force_y: [0.0]
+#   contact_force_z: [0.0]
+/**:
+  ros__parameters:
+    contact_start: []
+    contact_duration: []
+    contact_force_x: []
+    contact_force_y: []
+    contact_force_z: []
+    contact_torque_x: []
+    contact_torque_y: []
+    contact_torque_z: []
+    rate: 1000.0
+    frame_id: world

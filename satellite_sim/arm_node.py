@@ -1,0 +1,397 @@
+"""Arm node: the facility's arm computer, a thin ROS adapter around :class:`ArmPart` (1 kHz); owns ``/clock``.
+
+Publishes ``/arm/joint_states`` (sensor_msgs/JointState: ``name``, measured ``position`` and ``velocity``,
+``effort`` = the torque applied over the step that ends at the stamp, after delay and saturation) every step;
+takes ``/arm/effort_cmd`` (JointState with ``name`` and ``effort``, stamped), the contact (see below) and the
+satellite's coupling messages (the ``/sim/`` topics are listed in :mod:`satellite_sim.satellite_node`).
+
+Lockstep (DESIGN.md protocol; this node is the clock master and publishes ``/clock`` after every step): at step
+``t`` (1 ms grid)
+
+1. at a satellite tick (``t`` a multiple of the satellite period, when a satellite node takes part) wait for
+   ``/sim/satellite_to_arm`` stamped ``t`` and re-anchor on it (``coupling_timeout``: then go on without it,
+   counted);
+2. wait up to ``lockstep_timeout`` wall seconds for ``/arm/effort_cmd`` stamped ``t`` (a miss: zero torque,
+   counted; no wait when nobody publishes effort commands, so the simulation advances without a controller);
+3. ``ArmPart.step(tau, contact(t))``, then publish ``/sim/arm_to_satellite``, ``/arm/joint_states`` and
+   ``/clock``, all stamped ``t + 1 ms``.
+
+This is :class:`satellite_sim.plant.SplitPlant`'s order, so the trajectory equals the offline split plant's.
+The contact wrench of step ``t`` is the latched schedule of the contact node evaluated at ``t``
+(``contact_source: schedule``, the lockstep default; see :mod:`satellite_sim.contact_node`): deterministic and
+free of an extra process hop. A run starts when the participants listed in ``wait_for`` are seen (then
+``start_delay`` for discovery to settle); the first ``/sim/arm_to_satellite`` (t = 0) is the start signal.
+
+Real time: a 1 ms wall-clock schedule; the newest valid effort command is held (zero-order hold), zero after
+``command_timeout``; the newest ``/contact/wrench`` is held likewise (``contact_source: topic``, the real-time
+default); satellite messages are applied when they come (the plant carries late corrections forward). A step
+that starts more than one period late is a deadline miss: it is integrated but its joint state is not
+published, so the misses equal the gaps in the ``/arm/joint_states`` stamps. A node more than
+``MAX_CATCH_UP`` steps behind (an overloaded machine) re-anchors its schedule instead of trying to catch up:
+simulated time then runs slower than the wall clock, counted as ``overruns``/``overrun_steps``.
+
+Bad input (never raises): an effort command with NaN/inf, a wrong number of joints, unknown or repeated names,
+or efforts not matching the names is dropped, counted (``dropped_effort_cmd``) and logged (throttled); likewise a
+``/contact/wrench`` with NaN/inf or a frame other than ``world`` (``dropped_contact``).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import WrenchStamped
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from satellite_sim.contact_node import CONTACT_TOPIC, SCHEDULE_TOPIC, ContactSchedule
+from satellite_sim.plant import ArmPart, SatelliteToArm
+from satellite_sim.satellite_node import (
+    ARM_TO_SAT_TOPIC,
+    CONFIG_FIELDS,
+    SAT_CONFIG_TOPIC,
+    SAT_TO_ARM_TOPIC,
+    PublisherCount,
+    array_msg,
+    build_robot,
+    common_param_specs,
+    finite_vector,
+    make_effects,
+    wait_for_graph,
+    wrench_of,
+)
+from space_robot_control.ros_util import (
+    QOS_CLOCK,
+    QOS_COUPLING,
+    QOS_LATCHED,
+    QOS_PUB,
+    QOS_SUB,
+    Diagnostics,
+    ParamSpec,
+    StampedInbox,
+    declare_parameters,
+    drain,
+    ns_to_stamp,
+    run_node,
+    serialize_joint_state,
+    spin_until,
+    stamp_to_ns,
+)
+
+JOINT_STATES_TOPIC = "/arm/joint_states"
+EFFORT_CMD_TOPIC = "/arm/effort_cmd"
+HOME = [0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1]  # rad, a 3-D home pose (PREAMBLE)
+MAX_CATCH_UP = 20  # real time: steps behind the wall clock beyond which the schedule is re-anchored (counted)
+
+
+def _arm_specs() -> list[ParamSpec]:
+    return [
+        *common_param_specs(1000.0, 10.0, 10000.0),
+        ParamSpec("initial_joint_positions", list(HOME), "initial joint angles lwr_joint_1..7", lengths=(7,),
+                  lo=-3.2, hi=3.2, read_only=True, unit="rad"),
+        ParamSpec("initial_joint_velocities", [0.0] * 7, "initial joint rates", lengths=(7,), lo=-10.0, hi=10.0,
+                  read_only=True, unit="rad/s"),
+        ParamSpec("wait_for", ["satellite", "controller"], "start-up: wait for these participants (satellite: "
+                  "the satellite node's /sim/ topics and config; controller: an /arm/effort_cmd publisher and a "
+                  "joint_states subscriber; contact: the contact schedule; none: do not wait)",
+                  choices=("satellite", "controller", "contact", "none"), read_only=True),
+        ParamSpec("coupling_timeout", 2.0, "lockstep: wall seconds to wait for the satellite's message of a tick "
+                  "before going on without it (counted)", lo=1e-3, hi=600.0, unit="s"),
+        ParamSpec("contact_source", "auto", "auto (schedule in lockstep, topic in real time), schedule (the "
+                  "latched /sim/contact_schedule evaluated at the plant time) or topic (newest /contact/wrench)",
+                  choices=("auto", "schedule", "topic"), read_only=True),
+    ]
+
+
+class ArmNode(Node):
+    """``/arm/joint_states`` at 1 kHz from :class:`ArmPart`; lockstep (clock master) or real time."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("arm_node", **kwargs)
+        self.params = declare_parameters(self, _arm_specs())
+        p = self.params
+        self.lockstep = p["mode"] == "lockstep"
+        self.dt_ns = round(1e9 / p["rate"])
+        self.effects = make_effects(p["effects"], p["effects_seed"])
+        self.effects.delay_steps("torque_delay", self.dt_ns * 1e-9)
+        source = p["contact_source"]
+        self.contact_from_schedule = source == "schedule" or (source == "auto" and self.lockstep)
+        self.robot = build_robot()
+        self.joint_names = list(self.robot.joint_names)
+        self._index = {n: i for i, n in enumerate(self.joint_names)}
+        q = np.asarray(p["initial_joint_positions"], dtype=float)
+        lo, hi = self.robot.position_lower, self.robot.position_upper
+        if np.any(q < lo) or np.any(q > hi):
+            raise ValueError(f"initial_joint_positions {q.tolist()} outside the joint limits "
+                             f"[{lo.round(3).tolist()}, {hi.round(3).tolist()}]")
+        self.part: ArmPart | None = None
+        self.sat_config: np.ndarray | None = None
+        self.schedule = ContactSchedule()
+        self.schedule_received = False
+        self.sat_period_ns = 0
+        self.satellite_present = False
+
+        self.js_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, QOS_PUB)
+        self.a2s_pub = self.create_publisher(Float64MultiArray, ARM_TO_SAT_TOPIC, QOS_COUPLING)
+        self.clock_pub = self.create_publisher(Clock, "/clock", QOS_CLOCK) if self.lockstep else None
+        self.create_subscription(JointState, EFFORT_CMD_TOPIC, self._on_effort, QOS_SUB)
+        self.create_subscription(Float64MultiArray, SAT_TO_ARM_TOPIC, self._on_satellite, QOS_COUPLING)
+        self.create_subscription(Float64MultiArray, SAT_CONFIG_TOPIC, self._on_config, QOS_LATCHED)
+        self.create_subscription(Float64MultiArray, SCHEDULE_TOPIC, self._on_schedule, QOS_LATCHED)
+        self.create_subscription(WrenchStamped, CONTACT_TOPIC, self._on_contact, QOS_SUB)
+        self.cmd_inbox = StampedInbox()
+        self.sat_inbox = StampedInbox()
+        self.contact_inbox = StampedInbox(maxlen=4)
+        self.cmd_publishers = PublisherCount(self, EFFORT_CMD_TOPIC)
+        self.received = 0  # messages taken by the callbacks (for drain())
+        self.diag = Diagnostics(self, expected_rate=p["rate"],
+                                warn_keys=("misses", "dropped_effort_cmd", "dropped_contact", "dropped_coupling",
+                                           "coupling_misses", "command_timeouts"))
+        self.executor_ = SingleThreadedExecutor()
+        self.executor_.add_node(self)
+        self._clock_msg = Clock()
+        self._was_timed_out = False
+        self.stamp_base_ns = 0
+        self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, effects {p['effects']}, contact from "
+                               f"{'schedule' if self.contact_from_schedule else 'topic'}")
+
+    # ------------------------------------------------------------------ callbacks (never raise)
+    def _drop(self, key: str, reason: str) -> None:
+        self.diag.count(key)
+        self.get_logger().warning(f"dropped: {reason}", throttle_duration_sec=1.0)
+
+    def parse_effort(self, msg: JointState) -> tuple[np.ndarray | None, str]:
+        """Joint torques in model order from an effort command, or ``(None, reason)``."""
+        names = list(msg.name)
+        effort = list(msg.effort)
+        n = len(self.joint_names)
+        if len(names) != n:
+            return None, f"effort_cmd with {len(names)} joint names, expected {n}"
+        if len(effort) != n:
+            return None, f"effort_cmd with {len(effort)} efforts for {n} names"
+        tau = finite_vector(effort)
+        if tau is None:
+            return None, "effort_cmd with NaN/inf"
+        if names == self.joint_names:
+            return tau, ""
+        unknown = [x for x in names if x not in self._index]
+        if unknown:
+            return None, f"effort_cmd with unknown joint names {unknown}"
+        if len(set(names)) != n:
+            return None, "effort_cmd with repeated joint names"
+        out = np.empty(n)
+        for name, value in zip(names, tau, strict=True):
+            out[self._index[name]] = value
+        return out, ""
+
+    def _on_effort(self, msg: JointState) -> None:
+        self.received += 1
+        try:
+            tau, reason = self.parse_effort(msg)
+            if tau is None:
+                self._drop("dropped_effort_cmd", reason)
+                return
+            self.cmd_inbox.put(stamp_to_ns(msg.header.stamp), tau)
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("dropped_effort_cmd", f"malformed effort_cmd ({exc})")
+
+    def _on_satellite(self, msg: Float64MultiArray) -> None:
+        self.received += 1
+        try:
+            m = SatelliteToArm.from_array(np.asarray(msg.data, dtype=float))
+            self.sat_inbox.put(round(m.t * 1e9), m)
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("dropped_coupling", f"bad {SAT_TO_ARM_TOPIC} message ({exc})")
+
+    def _on_config(self, msg: Float64MultiArray) -> None:
+        a = np.asarray(msg.data, dtype=float)
+        if a.shape != (len(CONFIG_FIELDS),) or not np.all(np.isfinite(a)):
+            self._drop("dropped_coupling", f"bad {SAT_CONFIG_TOPIC} message")
+            return
+        self.sat_config = a
+
+    def _on_schedule(self, msg: Float64MultiArray) -> None:
+        try:
+            self.schedule = ContactSchedule.from_msg(msg)
+            self.schedule_received = True
+            self.diag.set("contacts", len(self.schedule))
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("dropped_contact", f"bad contact schedule ({exc})")
+
+    def _on_contact(self, msg: WrenchStamped) -> None:
+        self.received += 1
+        try:
+            if msg.header.frame_id not in ("world", ""):
+                self._drop("dropped_contact", f"contact wrench in frame '{msg.header.frame_id}', expected world")
+                return
+            w = finite_vector(wrench_of(msg))
+            if w is None:
+                self._drop("dropped_contact", "contact wrench with NaN/inf")
+                return
+            self.contact_inbox.put(stamp_to_ns(msg.header.stamp), w)
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("dropped_contact", f"malformed contact wrench ({exc})")
+
+    # ------------------------------------------------------------------ set-up
+    def _build_part(self) -> None:
+        p = self.params
+        pose = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+        twist = np.zeros(6)
+        if self.sat_config is not None:
+            c = self.sat_config
+            self.robot = build_robot(float(c[1]), c[2:8].tolist())
+            pose, twist = c[8:15], c[15:21]
+            self.sat_period_ns = round(c[0] * 1e9)
+            self.satellite_present = True
+        q0 = self.robot.configuration(np.asarray(p["initial_joint_positions"], dtype=float), pose[:3], pose[3:])
+        v0 = np.concatenate([twist, np.asarray(p["initial_joint_velocities"], dtype=float)])
+        self.part = ArmPart(self.robot, q0, v0, dt=self.dt_ns * 1e-9, effects=self.effects)
+        self.ratio = self.sat_period_ns // self.dt_ns if self.satellite_present else 0
+
+    def _wait_participants(self) -> None:
+        checks: dict[str, Any] = {}
+        wait_for = self.params["wait_for"]
+        if "satellite" in wait_for:
+            checks["satellite"] = lambda: (self.sat_config is not None
+                                           and self.count_subscribers(ARM_TO_SAT_TOPIC) > 0
+                                           and self.count_publishers(SAT_TO_ARM_TOPIC) > 0)
+        if "controller" in wait_for:
+            checks["controller"] = lambda: (self.count_publishers(EFFORT_CMD_TOPIC) > 0
+                                            and self.count_subscribers(JOINT_STATES_TOPIC) > 0)
+        if "contact" in wait_for:
+            checks["contact"] = lambda: self.schedule_received
+        wait_for_graph(self, self.executor_, checks, self.params["startup_timeout"], self.params["start_delay"])
+
+    # ------------------------------------------------------------------ stepping
+    def _t_ns(self) -> int:
+        assert self.part is not None
+        return self.part.steps * self.dt_ns
+
+    def _publish(self, coupling: Any, joint_state: bool = True) -> None:
+        part = self.part
+        assert part is not None
+        self.a2s_pub.publish(array_msg(coupling.to_array()))
+        stamp_ns = self.stamp_base_ns + self._t_ns()
+        if joint_state:
+            m = part.measure()
+            # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
+            self.js_pub.publish(serialize_joint_state(stamp_ns, "", self.joint_names, m.position, m.velocity,
+                                                      m.effort))
+        if self.clock_pub is not None:
+            self._clock_msg.clock = ns_to_stamp(stamp_ns)
+            self.clock_pub.publish(self._clock_msg)
+
+    def _contact(self, t_ns: int) -> np.ndarray | None:
+        if self.contact_from_schedule:
+            return self.schedule.wrench_at_ns(t_ns) if self.schedule.contacts else None
+        inbox = self.contact_inbox
+        if inbox.latest_value is None or time.monotonic() - inbox.latest_wall > self.params["command_timeout"]:
+            return None
+        return inbox.latest_value
+
+    def _lockstep_command(self, t_ns: int) -> np.ndarray | None:
+        if self.cmd_publishers() == 0:
+            self.cmd_inbox.take(t_ns)
+            return None
+        spin_until(self.executor_, lambda: self.cmd_inbox.has(t_ns), self.params["lockstep_timeout"])
+        tau = self.cmd_inbox.take(t_ns)
+        if tau is None:
+            self.diag.count("misses")
+            self.get_logger().warning(f"no effort_cmd stamped {t_ns * 1e-9:.3f} s within lockstep_timeout: zero "
+                                      "torque", throttle_duration_sec=1.0)
+        return tau
+
+    def _realtime_command(self) -> np.ndarray | None:
+        inbox = self.cmd_inbox
+        if inbox.latest_value is None or time.monotonic() - inbox.latest_wall > self.params["command_timeout"]:
+            if inbox.latest_value is not None and not self._was_timed_out:
+                self.diag.count("command_timeouts")
+                self.get_logger().warning("no valid effort_cmd within command_timeout: zero torque")
+            self._was_timed_out = inbox.latest_value is not None
+            return None
+        self._was_timed_out = False
+        return inbox.latest_value
+
+    def _update_diag(self) -> None:
+        assert self.part is not None
+        self.diag.set("sim_time_s", f"{self._t_ns() * 1e-9:.3f}")
+        self.diag.set("stale_satellite_messages", self.part.stale_messages)
+        self.diag.set("satellite_present", self.satellite_present)
+
+    def run(self) -> None:
+        """The node's main loop (called by :func:`run_node`)."""
+        self._wait_participants()
+        self._build_part()
+        assert self.part is not None
+        if not self.lockstep:
+            self.stamp_base_ns = self.get_clock().now().nanoseconds
+        self._publish(self.part.message())  # t = 0: the start signal of the satellite node
+        if self.lockstep:
+            self._run_lockstep()
+        else:
+            self._run_realtime()
+
+    def _run_lockstep(self) -> None:
+        part = self.part
+        assert part is not None
+        ex = self.executor_
+        params = self.params
+        while self.context.ok():
+            t = self._t_ns()
+            if self.satellite_present and part.steps % self.ratio == 0:
+                spin_until(ex, lambda t=t: self.sat_inbox.has(t), params["coupling_timeout"])
+                m = self.sat_inbox.take(t)
+                if m is None:
+                    self.diag.count("coupling_misses")
+                    self.get_logger().error(f"no satellite message for t = {t * 1e-9:.3f} s within coupling_timeout; "
+                                            "going on without the satellite node")
+                    self.satellite_present = False
+                else:
+                    part.receive(m)
+            tau = self._lockstep_command(t)
+            coupling = part.step(tau, self._contact(t))
+            self._publish(coupling)
+            self.diag.tick()
+            if part.steps % 256 == 0:
+                self._update_diag()
+
+    def _run_realtime(self) -> None:
+        part = self.part
+        assert part is not None
+        ex = self.executor_
+        wall0 = time.monotonic()
+        dt = self.dt_ns * 1e-9
+        while self.context.ok():
+            k = part.steps + 1
+            deadline = wall0 + k * dt
+            spin_until(ex, lambda: False, max(0.0, deadline - time.monotonic()))
+            drain(ex, lambda: self.received)  # take what arrived even when behind the schedule
+            late = int((time.monotonic() - wall0) / dt) - k
+            if late > MAX_CATCH_UP:  # too far behind to catch up: re-anchor the schedule, honestly counted
+                wall0 += late * dt
+                self.diag.count("overruns")
+                self.diag.count("overrun_steps", late)
+            for _, m in self.sat_inbox.pop_until(self._t_ns()):
+                part.receive(m)
+            coupling = part.step(self._realtime_command(), self._contact(self._t_ns()))
+            if late >= 1:
+                self.diag.count("misses")
+                self._publish(coupling, joint_state=False)
+            else:
+                self._publish(coupling)
+            self.diag.tick()
+            if part.steps % 256 == 0:
+                self._update_diag()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console-script entry point: ``arm_node [--ros-args ...]``."""
+    return run_node(ArmNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

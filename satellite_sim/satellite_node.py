@@ -1,0 +1,492 @@
+"""Satellite node: the facility's satellite computer, a thin ROS adapter around :class:`SatellitePart` (250 Hz).
+
+Publishes ``/satellite/odom`` (nav_msgs/Odometry: pose of ``base_link`` in ``world``, twist ``[v_b; w_b]`` in
+``base_link`` = ``child_frame_id``) every satellite step; takes ``/satellite/wrench_cmd`` (geometry_msgs/
+WrenchStamped, ``[f_b; tau_b]`` at the base origin, ``base_link`` axes) and the arm node's coupling messages.
+It never samples ``/contact/wrench`` itself: the arm node applies the contact at 1 kHz and reports the exact
+impulse in every ``/sim/arm_to_satellite`` message (see :mod:`satellite_sim.plant`, "Who applies each input").
+
+``/sim/`` coupling topics (all std_msgs/Float64MultiArray, flat layouts of :mod:`satellite_sim.plant`; the
+plant time ``t`` travels in the data, so the coupling is independent of the ROS clock):
+
+=============================  ==========================  =======================================  ==========
+topic                          publisher -> subscriber     content                                   QoS
+=============================  ==========================  =======================================  ==========
+``/sim/arm_to_satellite``      arm -> satellite, 1 kHz     :class:`ArmToSatellite` (flat float64)     QOS_PUB/SUB
+``/sim/satellite_to_arm``      satellite -> arm, 250 Hz    :class:`SatelliteToArm` (flat float64)     QOS_PUB/SUB
+``/sim/satellite_config``      satellite -> arm, latched   :data:`CONFIG_FIELDS` (21 float64)        QOS_LATCHED
+``/sim/contact_schedule``      contact -> arm, latched     see :mod:`satellite_sim.contact_node`     QOS_LATCHED
+=============================  ==========================  =======================================  ==========
+
+The momentum split needs the full mass properties in both nodes: the satellite node owns the satellite's mass,
+inertia and initial base state (its parameters) and publishes them latched on ``/sim/satellite_config``; the arm
+node builds its model from them. The satellite builds its part when the arm's first coupling message (t = 0,
+the arm's initial joint state) arrives: that message is also the start signal of a run.
+
+Lockstep (the protocol of DESIGN.md; the arm node owns ``/clock``) at each satellite tick ``t``:
+``advance()`` once the arm's sample stamped ``t`` is in (it integrates ``[t - 4 ms, t]``) -> publish
+``/satellite/odom`` stamped ``t`` -> wait up to ``lockstep_timeout`` wall seconds for ``/satellite/wrench_cmd``
+stamped ``t`` (a miss: zero wrench, counted; no wait at all when nobody publishes wrench commands) ->
+``command()`` -> publish ``/sim/satellite_to_arm`` stamped ``t``. This is exactly :class:`SplitPlant`'s order, so
+a lockstep run over ROS reproduces the offline split plant bit for bit.
+
+Real time: a 4 ms wall-clock schedule anchored at the start signal; at each tick the newest valid command is
+held (zero after ``command_timeout``), joint samples that have not arrived within one arm step of the tick are
+extrapolated by the plant (counted), and a tick that starts more than one period late is a deadline miss (its
+odometry is not published, so the misses equal the gaps in the ``/satellite/odom`` stamps).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from geometry_msgs.msg import WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from satellite_sim.effects import FacilityEffects
+from satellite_sim.plant import ArmToSatellite, SatellitePart
+from space_robot_control.model import SpaceRobotModel
+from space_robot_control.ros_util import (
+    QOS_COUPLING,
+    QOS_LATCHED,
+    QOS_PUB,
+    QOS_SUB,
+    Diagnostics,
+    ParamSpec,
+    StampedInbox,
+    check_positive_definite,
+    declare_parameters,
+    drain,
+    inertia_matrix,
+    run_node,
+    serialize_odometry,
+    spin_until,
+    stamp_to_ns,
+)
+
+ODOM_TOPIC = "/satellite/odom"
+WRENCH_CMD_TOPIC = "/satellite/wrench_cmd"
+ARM_TO_SAT_TOPIC = "/sim/arm_to_satellite"
+SAT_TO_ARM_TOPIC = "/sim/satellite_to_arm"
+SAT_CONFIG_TOPIC = "/sim/satellite_config"
+
+#: Layout of ``/sim/satellite_config``.
+CONFIG_FIELDS = ("period", "mass", "ixx", "iyy", "izz", "ixy", "ixz", "iyz", "px", "py", "pz", "qx", "qy", "qz", "qw",
+                 "vx", "vy", "vz", "wx", "wy", "wz")
+MODES = ("lockstep", "realtime")
+MAX_CATCH_UP = 5  # real time: ticks behind the wall clock beyond which the schedule is re-anchored (counted)
+SAMPLE_WAIT = 0.02  # s, real time: longest wait for the arm's sample of a tick before predicting it
+EFFECTS = ("ideal", "facility")
+
+
+# ----------------------------------------------------------------------------------------------- shared helpers
+def common_param_specs(rate: float, rate_lo: float, rate_hi: float) -> list[ParamSpec]:
+    """Parameters shared by the satellite and arm nodes (DESIGN.md "Parameters")."""
+    return [
+        ParamSpec("mode", "lockstep", "lockstep (deterministic, waits for commands) or realtime (wall clock)",
+                  choices=MODES, read_only=True),
+        ParamSpec("lockstep_timeout", 0.5, "wall seconds to wait for a command stamped t before counting a miss "
+                  "(lockstep)", lo=1e-4, hi=60.0, unit="s"),
+        ParamSpec("command_timeout", 0.1, "wall seconds without a valid command after which the command is zero "
+                  "(real time)", lo=1e-4, hi=60.0, unit="s"),
+        ParamSpec("rate", rate, "step rate of the part", lo=rate_lo, hi=rate_hi, read_only=True, unit="Hz"),
+        ParamSpec("effects", "ideal", "facility effects preset: ideal (all off) or facility "
+                  "(FacilityEffects.facility(): friction, saturation, noise, delay)", choices=EFFECTS,
+                  read_only=True),
+        ParamSpec("effects_seed", 0, "seed of the measurement noise", lo=0, hi=2**31 - 1, read_only=True),
+        ParamSpec("startup_timeout", 10.0, "wall seconds to wait at start-up for the participants in wait_for "
+                  "(then start anyway)", lo=0.0, hi=600.0, read_only=True, unit="s"),
+        ParamSpec("start_delay", 0.5, "wall seconds to let discovery settle once the participants are seen",
+                  lo=0.0, hi=60.0, read_only=True, unit="s"),
+    ]
+
+
+def make_effects(name: str, seed: int) -> FacilityEffects:
+    """The FacilityEffects of a preset name (``ideal`` or ``facility``)."""
+    if name == "facility":
+        return FacilityEffects.facility(seed=int(seed))
+    if name == "ideal":
+        return FacilityEffects(seed=int(seed))
+    raise ValueError(f"unknown effects preset {name!r}; use one of {list(EFFECTS)}")
+
+
+def build_robot(mass: float | None = None, inertia: Sequence[float] | None = None) -> SpaceRobotModel:
+    """The packaged robot, with the satellite body's mass (kg) and inertia about base_link (kg m^2) replaced."""
+    robot = SpaceRobotModel.default()
+    if mass is None and inertia is None:
+        return robot
+    model = robot.model
+    old = model.inertias[1]
+    m = float(old.mass if mass is None else mass)
+    inertia_mat = np.array(old.inertia) if inertia is None else inertia_matrix(inertia)
+    model.inertias[1] = pin.Inertia(m, np.array(old.lever), inertia_mat)
+    return SpaceRobotModel(model, ee_frame=robot.ee_frame, source=robot.source + " (satellite mass properties "
+                           "from parameters)")
+
+
+def array_msg(values: np.ndarray) -> Float64MultiArray:
+    """A Float64MultiArray carrying a flat float64 array."""
+    msg = Float64MultiArray()
+    msg.data = values.tolist()
+    return msg
+
+
+def finite_vector(values: Sequence[float]) -> np.ndarray | None:
+    """``values`` as a float array, or ``None`` if any entry is NaN/inf."""
+    a = np.asarray(values, dtype=float)
+    return a if bool(np.all(np.isfinite(a))) else None
+
+
+def wrench_of(msg: WrenchStamped) -> np.ndarray:
+    """``[f; tau]`` of a WrenchStamped (6,)."""
+    f, t = msg.wrench.force, msg.wrench.torque
+    return np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)
+
+
+class PublisherCount:
+    """Cached ``count_publishers(topic)`` (a graph query costs tens of microseconds; refresh every 0.2 s)."""
+
+    def __init__(self, node: Node, topic: str, period: float = 0.2) -> None:
+        self._node, self._topic, self._period = node, topic, period
+        self._next = -math.inf
+        self._value = 0
+
+    def __call__(self) -> int:
+        """The number of publishers on the topic (at most ``period`` old)."""
+        now = time.monotonic()
+        if now >= self._next:
+            self._value = self._node.count_publishers(self._topic)
+            self._next = now + self._period
+        return self._value
+
+
+def wait_for_graph(node: Node, executor: SingleThreadedExecutor, checks: dict[str, Any], timeout: float,
+                   settle: float) -> list[str]:
+    """Spin until every ``checks[name]()`` is true (or ``timeout``), then ``settle`` s more; return the missing."""
+    deadline = time.monotonic() + timeout
+    missing = [k for k, f in checks.items() if not f()]
+    while missing and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+        missing = [k for k, f in checks.items() if not f()]
+    if missing:
+        node.get_logger().warning(f"starting without {missing} after {timeout} s")
+    end = time.monotonic() + settle
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=max(0.0, end - time.monotonic()))
+    return missing
+
+
+# ----------------------------------------------------------------------------------------------- node
+def _satellite_specs() -> list[ParamSpec]:
+    return [
+        *common_param_specs(250.0, 1.0, 1000.0),
+        ParamSpec("mass", 150.0, "satellite body mass (paper: 150 kg)", lo=1e-3, hi=1e6, read_only=True, unit="kg"),
+        ParamSpec("inertia", [21.8, 15.0, 18.88], "satellite inertia about base_link (its CoM), base_link axes: "
+                  "[Ixx, Iyy, Izz] or [Ixx, Iyy, Izz, Ixy, Ixz, Iyz] (paper values)", lengths=(3, 6),
+                  check=check_positive_definite, read_only=True, unit="kg m^2"),
+        ParamSpec("initial_position", [0.0, 0.0, 0.0], "initial base_link origin in world", lengths=(3,),
+                  lo=-1e6, hi=1e6, read_only=True, unit="m"),
+        ParamSpec("initial_orientation", [0.0, 0.0, 0.0, 1.0], "initial base attitude quaternion x, y, z, w "
+                  "(normalised; must not be zero)", lengths=(4,), check=_check_quaternion, read_only=True),
+        ParamSpec("initial_twist", [0.0] * 6, "initial base twist [v_b; w_b] in base_link", lengths=(6,),
+                  lo=-1e3, hi=1e3, read_only=True, unit="m/s, rad/s"),
+        ParamSpec("wait_for", ["controller"], "lockstep start-up: wait for these participants (controller; none: "
+                  "do not wait)",
+                  choices=("controller", "none"), read_only=True),
+    ]
+
+
+def _check_quaternion(values: list[float]) -> str | None:
+    """Quaternion: finite, norm within 1e-6 of 1 after the user's rounding (we normalise), not zero."""
+    n = math.sqrt(sum(float(x) ** 2 for x in values))
+    if not n > 1e-9:
+        return "quaternion must not be zero"
+    return None
+
+
+class SatelliteNode(Node):
+    """``/satellite/odom`` at 250 Hz from :class:`SatellitePart`; lockstep or real time (module docstring)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("satellite_node", **kwargs)
+        self.params = declare_parameters(self, _satellite_specs())
+        p = self.params
+        self.dt_ns = round(1e9 / p["rate"])
+        self.lockstep = p["mode"] == "lockstep"
+        self.effects = make_effects(p["effects"], p["effects_seed"])
+        self.effects.delay_steps("wrench_delay", self.dt_ns * 1e-9)  # refuse a delay off the grid now
+        self.robot = build_robot(p["mass"], p["inertia"])
+        quat = np.asarray(p["initial_orientation"], dtype=float)
+        self.initial_pose = np.concatenate([p["initial_position"], quat / np.linalg.norm(quat)])
+        self.initial_twist = np.asarray(p["initial_twist"], dtype=float)
+        self.part: SatellitePart | None = None
+        self._run_id = 0  # incremented by every start signal (t = 0 from the arm)
+        self._start_wall = 0.0
+        self._start_stamp_ns = 0
+        self._started_run = 0
+        self._sample_stamps: set[int] = set()
+
+        self.odom_pub = self.create_publisher(Odometry, ODOM_TOPIC, QOS_PUB)
+        self.s2a_pub = self.create_publisher(Float64MultiArray, SAT_TO_ARM_TOPIC, QOS_COUPLING)
+        self.config_pub = self.create_publisher(Float64MultiArray, SAT_CONFIG_TOPIC, QOS_LATCHED)
+        self.create_subscription(WrenchStamped, WRENCH_CMD_TOPIC, self._on_wrench, QOS_SUB)
+        self.create_subscription(Float64MultiArray, ARM_TO_SAT_TOPIC, self._on_arm, QOS_COUPLING)
+        self.cmd_inbox = StampedInbox()
+        self.cmd_publishers = PublisherCount(self, WRENCH_CMD_TOPIC)
+        self.received = 0  # messages taken by the callbacks (for drain())
+        self.diag = Diagnostics(self, expected_rate=p["rate"],
+                                warn_keys=("misses", "dropped_wrench_cmd", "dropped_coupling", "command_timeouts",
+                                           "interpolated_samples"))
+        self.executor_ = SingleThreadedExecutor()
+        self.executor_.add_node(self)
+        self._set_covariance()
+        self.stamp_base_ns = 0  # lockstep: stamps are the plant time; real time: system time at the start
+        inertia = inertia_matrix(p["inertia"])
+        cfg = np.concatenate([[self.dt_ns * 1e-9, p["mass"]], np.diag(inertia), [inertia[0, 1], inertia[0, 2],
+                              inertia[1, 2]], self.initial_pose, self.initial_twist])
+        self.config_pub.publish(array_msg(cfg))
+        self._was_timed_out = False
+        self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, mass {p['mass']} kg, effects {p['effects']}")
+
+    # ------------------------------------------------------------------ callbacks (never raise)
+    def _set_covariance(self) -> None:
+        e = self.effects
+        pc = [0.0] * 36
+        tc = [0.0] * 36
+        for i, s in enumerate([e.base_position_noise] * 3 + [e.base_attitude_noise] * 3):
+            pc[7 * i] = s * s
+        for i, s in enumerate([e.base_linear_velocity_noise] * 3 + [e.base_angular_velocity_noise] * 3):
+            tc[7 * i] = s * s
+        self._pose_cov = np.array(pc)
+        self._twist_cov = np.array(tc)
+
+    def _drop(self, key: str, reason: str) -> None:
+        self.diag.count(key)
+        self.get_logger().warning(f"dropped: {reason}", throttle_duration_sec=1.0)
+
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        self.received += 1
+        try:
+            if msg.header.frame_id not in ("base_link", ""):
+                self._drop("dropped_wrench_cmd", f"wrench_cmd in frame '{msg.header.frame_id}', expected base_link")
+                return
+            w = finite_vector(wrench_of(msg))
+            if w is None:
+                self._drop("dropped_wrench_cmd", "wrench_cmd with NaN/inf")
+                return
+            self.cmd_inbox.put(stamp_to_ns(msg.header.stamp), w)
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("dropped_wrench_cmd", f"malformed wrench_cmd ({exc})")
+
+    def _on_arm(self, msg: Float64MultiArray) -> None:
+        self.received += 1
+        try:
+            m = ArmToSatellite.from_array(np.asarray(msg.data, dtype=float))
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("dropped_coupling", f"bad {ARM_TO_SAT_TOPIC} message ({exc})")
+            return
+        t_ns = round(m.t * 1e9)
+        if t_ns == 0:  # the start signal of a run (the arm's initial joint state)
+            if self.part is not None:
+                self.get_logger().warning("the arm restarted at t = 0: restarting the satellite part")
+                self.diag.count("restarts")
+            # build the part now, so that the samples that follow are not lost; the loops see the new run id.
+            # Real time: the schedule is anchored at the arrival of the start signal (the arm's t = 0)
+            self._start_wall = time.monotonic()
+            self._start_stamp_ns = self.get_clock().now().nanoseconds
+            self._build_part(m)
+            return
+        if self.part is None:
+            self.diag.count("ignored_before_start")
+            return
+        self.part.receive(m)
+        self._sample_stamps.add(t_ns)
+        self._recent[t_ns] = m
+
+    def _fill_gap(self) -> None:
+        """Real time: if a joint sample never came (the frontier is stuck behind newer samples), interpolate it.
+
+        The satellite integrates only as far as it has consecutive samples; a sample lost for good would stall it
+        and make every later step predict further. The interpolated sample carries no contact impulse: counted.
+        """
+        part = self.part
+        assert part is not None
+        jf_ns = round(part.frontier_t * 1e9)
+        missing = jf_ns + self.arm_dt_ns
+        for k in [k for k in self._recent if k < jf_ns]:
+            del self._recent[k]  # keep the frontier sample and what follows
+        later = [k for k in self._recent if k > missing]
+        if missing in self._recent or len(later) < 2 * (self.dt_ns // self.arm_dt_ns):
+            return  # not lost (yet): it may still be on its way
+        prev = self._recent.get(jf_ns)
+        if prev is None:
+            return
+        nxt_ns = min(later)
+        nxt = self._recent[nxt_ns]
+        for k_ns in range(missing, nxt_ns, self.arm_dt_ns):  # fill the whole gap, linearly
+            a = (k_ns - jf_ns) / (nxt_ns - jf_ns)
+            fill = ArmToSatellite(k_ns * 1e-9, (1 - a) * prev.joint_position + a * nxt.joint_position,
+                                  (1 - a) * prev.joint_velocity + a * nxt.joint_velocity, np.zeros(6), prev.dt)
+            part.receive(fill)
+            self._recent[k_ns] = fill
+            self.diag.count("interpolated_samples")
+        # one gap per tick: the plant moves its frontier in advance()
+
+    # ------------------------------------------------------------------ stepping
+    def _build_part(self, m: ArmToSatellite) -> None:
+        q0 = self.robot.configuration(m.joint_position, self.initial_pose[:3], self.initial_pose[3:])
+        v0 = np.concatenate([self.initial_twist, m.joint_velocity])
+        self.part = SatellitePart(self.robot, q0, v0, dt=self.dt_ns * 1e-9, arm_dt=m.dt, effects=self.effects)
+        self.arm_dt_ns = round(m.dt * 1e9)
+        self._sample_stamps = set()
+        self._recent: dict[int, ArmToSatellite] = {0: m}
+        self.cmd_inbox.clear()
+        self._run_id += 1
+
+    def _t_ns(self) -> int:
+        assert self.part is not None
+        return self.part.steps * self.dt_ns
+
+    def _publish_odom(self) -> None:
+        assert self.part is not None
+        o = self.part.odometry()
+        # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
+        self.odom_pub.publish(serialize_odometry(self.stamp_base_ns + self._t_ns(), "world", "base_link",
+                                                 o.position, o.quaternion, o.twist, self._pose_cov, self._twist_cov))
+
+    def _command_and_send(self, wrench: np.ndarray | None) -> None:
+        assert self.part is not None
+        if self._run_id != self._started_run:
+            return  # a new run started while this step waited: leave its part untouched
+        m = self.part.command(wrench)
+        self.s2a_pub.publish(array_msg(m.to_array()))
+        self.diag.tick()
+
+    def _lockstep_command(self) -> np.ndarray | None:
+        """The wrench_cmd stamped t (waiting for it), or None (a miss) if it does not come in time."""
+        t = self._t_ns()
+        if self.cmd_publishers() == 0:
+            self.cmd_inbox.take(t)
+            return None
+        spin_until(self.executor_, lambda: self.cmd_inbox.has(t), self.params["lockstep_timeout"])
+        w = self.cmd_inbox.take(t)
+        if w is None:
+            self.diag.count("misses")
+            self.get_logger().warning(f"no wrench_cmd stamped {t * 1e-9:.3f} s within lockstep_timeout: zero wrench",
+                                      throttle_duration_sec=1.0)
+        return w
+
+    def _realtime_command(self) -> np.ndarray | None:
+        inbox = self.cmd_inbox
+        if inbox.latest_value is None or time.monotonic() - inbox.latest_wall > self.params["command_timeout"]:
+            if inbox.latest_value is not None and not self._was_timed_out:
+                self.diag.count("command_timeouts")
+                self.get_logger().warning("no valid wrench_cmd within command_timeout: zero wrench")
+            self._was_timed_out = inbox.latest_value is not None
+            return None
+        self._was_timed_out = False
+        return inbox.latest_value
+
+    def _wait_start(self) -> bool:
+        while self.context.ok():
+            if self._run_id > self._started_run:
+                self._started_run = self._run_id
+                return True
+            self.executor_.spin_once(timeout_sec=0.1)
+        return False
+
+    def _update_diag(self) -> None:
+        if self.part is not None:
+            self.diag.set("sim_time_s", f"{self._t_ns() * 1e-9:.3f}")
+            for key in ("predicted_samples", "extrapolated_samples", "late_impulses"):
+                if hasattr(self.part, key):
+                    self.diag.set(key, getattr(self.part, key))
+
+    def run(self) -> None:
+        """The node's main loop (called by :func:`run_node`)."""
+        ex = self.executor_
+        if self.lockstep and "controller" in self.params["wait_for"]:
+            # the controller must be matched both ways before odom(0) goes out (a VOLATILE sample published
+            # before the reader is matched is lost, and the run would start with a miss)
+            wait_for_graph(self, ex, {"controller": lambda: (self.count_publishers(WRENCH_CMD_TOPIC) > 0
+                                                             and self.count_subscribers(ODOM_TOPIC) > 0)},
+                           self.params["startup_timeout"], self.params["start_delay"])
+        while self.context.ok():
+            if not self._wait_start():
+                return
+            if self.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+
+    def _run_lockstep(self) -> None:
+        ex = self.executor_
+        self._publish_odom()
+        self._command_and_send(self._lockstep_command())
+        while self.context.ok() and self._run_id == self._started_run:
+            part = self.part
+            assert part is not None
+            need = (part.steps + 1) * self.dt_ns  # the arm's sample at the end of the step
+            if need not in self._sample_stamps:
+                ex.spin_once(timeout_sec=0.1)
+                continue
+            part.advance()
+            self._sample_stamps = {s for s in self._sample_stamps if s > need}
+            self._publish_odom()
+            self._command_and_send(self._lockstep_command())
+            if part.steps % 64 == 0:
+                self._update_diag()
+
+    def _run_realtime(self) -> None:
+        ex = self.executor_
+        self.stamp_base_ns = self._start_stamp_ns
+        wall0 = self._start_wall
+        dt = self.dt_ns * 1e-9
+        grace = self.arm_dt_ns * 1e-9
+        self._publish_odom()
+        self._command_and_send(self._realtime_command())
+        while self.context.ok() and self._run_id == self._started_run:
+            part = self.part
+            assert part is not None
+            j = part.steps + 1
+            deadline = wall0 + j * dt
+            need = j * self.dt_ns
+            # wait for the tick; then for the arm's sample of the tick: one arm step past the deadline, or, when
+            # the arm itself is behind (the satellite follows the arm, the wall-clock master), up to
+            # SAMPLE_WAIT: predicting joints the arm has not computed yet only costs work and accuracy
+            spin_until(ex, lambda: False, max(0.0, deadline - time.monotonic()))
+            spin_until(ex, lambda need=need: need in self._sample_stamps,
+                       max(deadline + grace - time.monotonic(), SAMPLE_WAIT))
+            drain(ex, lambda: self.received)  # take what arrived even when behind the schedule
+            late = int((time.monotonic() - wall0) / dt) - j  # whole periods behind the schedule
+            if late > MAX_CATCH_UP:  # too far behind to catch up: re-anchor the schedule, honestly counted
+                wall0 += late * dt
+                self.diag.count("overruns")
+                self.diag.count("overrun_steps", late)
+            self._fill_gap()
+            part.advance()
+            self._sample_stamps = {s for s in self._sample_stamps if s > need}
+            if late >= 1:
+                self.diag.count("misses")  # this tick's odometry is not published: a gap in the stamps
+            else:
+                self._publish_odom()
+            self._command_and_send(self._realtime_command())
+            if part.steps % 64 == 0:
+                self._update_diag()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console-script entry point: ``satellite_node [--ros-args ...]``."""
+    return run_node(SatelliteNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

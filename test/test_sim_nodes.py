@@ -1,0 +1,516 @@
+"""The simulator nodes over ROS (real rclpy, nodes as subprocesses, this test process as the controller).
+
+- lockstep: arm + satellite + contact nodes and a test client that answers each state with a command reproduce
+  the offline SplitPlant exactly (same floats: the nodes run the same objects in the same order), 1000 joint
+  states and 250 odometry messages per simulated second, byte-identical on a second run;
+- real time: the step rates follow the wall clock, misses are reported and equal the gaps in the stamps;
+- bad input is dropped and counted, a missing command becomes zero after command_timeout;
+- bad parameters are refused at start-up (exit code 2 and the reason) and at run time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config"
+MS = 1_000_000
+HOME = [0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1]
+NAMES = [f"lwr_joint_{i}" for i in range(1, 8)]
+KP, KD = 40.0, 4.0  # the test client's joint PD (N m/rad, N m s/rad)
+CONTACT_ARGS = ("-p", "contact_start:=[0.1]", "-p", "contact_duration:=[0.05]", "-p", "contact_force_x:=[40.0]",
+                "-p", "contact_force_y:=[-10.0]", "-p", "contact_force_z:=[5.0]", "-p", "contact_torque_z:=[1.0]",
+                "-p", "contact_torque_x:=[0.0]", "-p", "contact_torque_y:=[0.0]")
+
+
+def joint_law(t_ns: int, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """The test controller: PD to a moving joint target (vigorous enough to couple arm and base)."""
+    t = t_ns * 1e-9
+    target = np.asarray(HOME) + 0.3 * np.sin(2 * np.pi * 2.0 * t + np.arange(7))
+    return KP * (target - q) - KD * qd
+
+
+def base_law(t_ns: int, twist: np.ndarray) -> np.ndarray:
+    """The test controller's base wrench: damping of the base twist plus a push (N, N m in base_link)."""
+    return np.array([5.0, -3.0, 2.0, 0.5, 0.0, -0.4]) - np.array([50.0, 50.0, 50.0, 20.0, 20.0, 20.0]) * twist
+
+
+# ----------------------------------------------------------------------------------------------- processes
+def start(module: str, config: str | None, *ros_args: str) -> subprocess.Popen:
+    args = [sys.executable, "-m", f"satellite_sim.{module}", "--ros-args"]
+    if config:
+        args += ["--params-file", str(CONFIG / config)]
+    return subprocess.Popen([*args, *ros_args], cwd=ROOT, env=dict(os.environ), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def stop(*procs: subprocess.Popen) -> list[str]:
+    errs = []
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+        errs.append(p.stderr.read() if p.stderr else "")
+        assert "Traceback" not in errs[-1], errs[-1]
+    return errs
+
+
+@pytest.fixture(scope="module")
+def ros():
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    rclpy.init()
+    node = rclpy.create_node("test_sim_client")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    yield node, ex
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def spin(ex, seconds: float, until=None) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.005)
+        if until is not None and until():
+            return True
+    return until() if until is not None else True
+
+
+class Client:
+    """The test process as a ROS participant: records states, answers them (lockstep) if asked."""
+
+    def __init__(self, node, answer: bool = True, effort_hook=None, coupling: bool = False):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import WrenchStamped
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+
+        from space_robot_control.ros_util import QOS_DIAGNOSTICS, QOS_PUB, QOS_RECORD, parse_diagnostics
+
+        self.node = node
+        self.answer = answer
+        self.effort_hook = effort_hook
+        self.raw_js: dict[int, bytes] = {}
+        self.raw_odom: dict[int, bytes] = {}
+        self._types = (JointState, Odometry)
+        self.js: dict[int, object] = {}
+        self.odom: dict[int, object] = {}
+        self.js_order: list[int] = []
+        self.js_wall: list[float] = []
+        self.odom_wall: list[tuple[int, float]] = []
+        self.diag: dict[str, list[dict[str, str]]] = {"arm_node": [], "satellite_node": []}
+        self.s2a: list[np.ndarray] = []
+        self.answered: set[int] = set()
+        self._parse = parse_diagnostics
+        self.subs = [
+            # raw: the bytes as they travelled (the determinism test compares them)
+            node.create_subscription(JointState, "/arm/joint_states", self._on_js, QOS_RECORD, raw=True),
+            node.create_subscription(Odometry, "/satellite/odom", self._on_odom, QOS_RECORD, raw=True),
+            node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, QOS_DIAGNOSTICS),
+        ]
+        if coupling:
+            self.subs.append(node.create_subscription(Float64MultiArray, "/sim/satellite_to_arm",
+                                                      lambda m: self.s2a.append(np.array(m.data)), QOS_RECORD))
+        self.effort_pub = node.create_publisher(JointState, "/arm/effort_cmd", QOS_PUB)
+        self.wrench_pub = node.create_publisher(WrenchStamped, "/satellite/wrench_cmd", QOS_PUB)
+        self.contact_pub = node.create_publisher(WrenchStamped, "/contact/wrench", QOS_PUB)
+        self._JointState, self._Wrench = JointState, WrenchStamped
+
+    def close(self):
+        for s in self.subs:
+            self.node.destroy_subscription(s)
+        for p in (self.effort_pub, self.wrench_pub, self.contact_pub):
+            self.node.destroy_publisher(p)
+
+    def _on_diag(self, msg):
+        for name in self.diag:
+            kv = self._parse(msg, name)
+            if kv is not None:
+                self.diag[name].append(kv)
+
+    def _on_js(self, raw):
+        from rclpy.serialization import deserialize_message
+
+        from space_robot_control.ros_util import stamp_to_ns
+
+        msg = deserialize_message(raw, self._types[0])
+        t = stamp_to_ns(msg.header.stamp)
+        self.raw_js[t] = bytes(raw)
+        self.js[t] = msg
+        self.js_order.append(t)
+        self.js_wall.append(time.monotonic())
+        self._try(t)
+
+    def _on_odom(self, raw):
+        from rclpy.serialization import deserialize_message
+
+        from space_robot_control.ros_util import stamp_to_ns
+
+        msg = deserialize_message(raw, self._types[1])
+        t = stamp_to_ns(msg.header.stamp)
+        self.raw_odom[t] = bytes(raw)
+        self.odom[t] = msg
+        self.odom_wall.append((t, time.monotonic()))
+        self._try(t)
+
+    def _try(self, t: int) -> None:
+        if not self.answer or t in self.answered or t not in self.js:
+            return
+        if t % (4 * MS) == 0 and t not in self.odom:
+            return  # a satellite tick: the commands of t need both states of t
+        self.answered.add(t)
+        js = self.js[t]
+        tau = joint_law(t, np.array(js.position), np.array(js.velocity))
+        if t % (4 * MS) == 0:
+            o = self.odom[t]
+            tw = o.twist.twist
+            w = base_law(t, np.array([tw.linear.x, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y,
+                                      tw.angular.z]))
+            self.send_wrench(t, w)
+        if self.effort_hook is not None:
+            self.effort_hook(self, t, tau)
+        else:
+            self.send_effort(t, NAMES, tau.tolist())
+
+    def send_effort(self, t: int, names, effort) -> None:
+        from space_robot_control.ros_util import ns_to_stamp
+
+        m = self._JointState()
+        m.header.stamp = ns_to_stamp(t)
+        m.name = list(names)
+        m.effort = [float(x) for x in effort]
+        self.effort_pub.publish(m)
+
+    def send_wrench(self, t: int, w, frame: str = "base_link", pub=None) -> None:
+        from space_robot_control.ros_util import ns_to_stamp
+
+        m = self._Wrench()
+        m.header.stamp = ns_to_stamp(t)
+        m.header.frame_id = frame
+        f, tq = m.wrench.force, m.wrench.torque
+        f.x, f.y, f.z, tq.x, tq.y, tq.z = (float(x) for x in w)
+        (pub or self.wrench_pub).publish(m)
+
+    def last_diag(self, name: str) -> dict[str, str]:
+        return self.diag[name][-1] if self.diag[name] else {}
+
+
+# ----------------------------------------------------------------------------------------------- lockstep
+T_END_MS = 400  # simulated ms per lockstep run (0.4 s: 400 joint states, 100 odometry messages)
+
+
+def lockstep_run(ros) -> tuple[dict[int, bytes], dict[int, bytes], Client, list[str]]:
+    node, ex = ros
+    client = Client(node)
+    procs = [
+        start("contact_node", "contact.yaml", "-p", "use_sim_time:=true", *CONTACT_ARGS),
+        start("satellite_node", "satellite.yaml", "-p", "lockstep_timeout:=5.0"),
+        start("arm_node", "arm.yaml", "-p", "wait_for:=[satellite, controller, contact]", "-p",
+              "lockstep_timeout:=5.0"),
+    ]
+    try:
+        ok = spin(ex, 90.0, until=lambda: (T_END_MS * MS in client.js and T_END_MS * MS in client.odom))
+        client.answer = False
+        if not ok:
+            errs = stop(*procs)
+            raise AssertionError(f"lockstep run did not reach {T_END_MS} ms: got {len(client.js)} joint states, "
+                                 f"{len(client.odom)} odometry; {errs}")
+        client.answer = False
+        js = {t: b for t, b in client.raw_js.items() if t <= T_END_MS * MS}
+        od = {t: b for t, b in client.raw_odom.items() if t <= T_END_MS * MS}
+        js_msgs = {t: client.js[t] for t in js}
+        od_msgs = {t: client.odom[t] for t in od}
+        client.js, client.odom = js_msgs, od_msgs
+    finally:
+        errs = stop(*procs)
+        client.close()
+    return js, od, client, errs
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(ros):
+    first = lockstep_run(ros)
+    second = lockstep_run(ros)
+    return first, second
+
+
+def offline_reference():
+    from satellite_sim.contact_node import ContactSchedule
+    from satellite_sim.plant import SplitPlant
+    from space_robot_control.model import SpaceRobotModel
+
+    robot = SpaceRobotModel.default()
+    plant = SplitPlant(robot, robot.configuration(np.array(HOME)))
+    sched = ContactSchedule.from_arrays([0.1], [0.05], [40.0], [-10.0], [5.0], [0.0], [0.0], [1.0])
+    js, od = {}, {}
+    for k in range(T_END_MS + 1):
+        t = k * MS
+        m = plant.joint_state
+        js[t] = (m.position.copy(), m.velocity.copy(), m.effort.copy())
+        w = None
+        if plant.satellite_tick:
+            o = plant.odometry
+            od[t] = (o.position.copy(), o.quaternion.copy(), o.twist.copy())
+            w = base_law(t, o.twist)
+        if k == T_END_MS:
+            break
+        plant.step(joint_law(t, m.position, m.velocity), w, sched.wrench_at_ns(t))
+    return js, od
+
+
+def test_lockstep_counts_and_grid(lockstep_runs):
+    (js, od, client, _), _ = lockstep_runs
+    # exactly one joint state per simulated ms and one odometry per 4 ms, none missing, none repeated
+    assert sorted(js) == [k * MS for k in range(T_END_MS + 1)]
+    assert sorted(od) == [k * 4 * MS for k in range(T_END_MS // 4 + 1)]
+    assert len(client.js_order) >= T_END_MS + 1
+    # 1000 joint states and 250 odometry messages per simulated second
+    assert len([t for t in js if t < 200 * MS]) == 200 and len([t for t in od if t < 200 * MS]) == 50
+    js0 = client.js[0]
+    assert list(js0.name) == NAMES
+    o = client.odom[0]
+    assert o.header.frame_id == "world" and o.child_frame_id == "base_link"
+
+
+def test_lockstep_matches_offline_split_plant(lockstep_runs):
+    (_, _, client, errs), _ = lockstep_runs
+    ref_js, ref_od = offline_reference()
+    worst = 0.0
+    for t, (p, v, e) in ref_js.items():
+        m = client.js[t]
+        for a, b in ((m.position, p), (m.velocity, v), (m.effort, e)):
+            worst = max(worst, float(np.max(np.abs(np.array(a) - b))))
+    for t, (p, q, tw) in ref_od.items():
+        m = client.odom[t]
+        pose, twist = m.pose.pose, m.twist.twist
+        got = np.array([pose.position.x, pose.position.y, pose.position.z, pose.orientation.x, pose.orientation.y,
+                        pose.orientation.z, pose.orientation.w, twist.linear.x, twist.linear.y, twist.linear.z,
+                        twist.angular.x, twist.angular.y, twist.angular.z])
+        worst = max(worst, float(np.max(np.abs(got - np.concatenate([p, q, tw])))))
+    # the nodes run the same objects on the same inputs in the same order: agreement to rounding (1e-12)
+    assert worst <= 1e-12, (worst, errs)
+    # and the run did move: the base is pushed and the contact acted
+    assert np.linalg.norm(np.array(ref_od[T_END_MS * MS][2])) > 1e-3
+
+
+def test_lockstep_is_byte_identical_on_a_second_run(lockstep_runs):
+    (js1, od1, c1, _), (js2, od2, c2, _) = lockstep_runs
+    assert js1.keys() == js2.keys() and od1.keys() == od2.keys()
+    diff_js = [t // MS for t in js1 if js1[t] != js2[t]]
+    diff_od = [t // MS for t in od1 if od1[t] != od2[t]]
+    assert not diff_js, f"joint states differ at {diff_js[:10]} ms"
+    assert not diff_od, f"odometry differs at {diff_od[:10]} ms: {c1.odom[diff_od[0] * MS]} {c2.odom[diff_od[0] * MS]}"
+    # no miss in either run (the client answered every state)
+    for c in (c1, c2):
+        for name in ("arm_node", "satellite_node"):
+            assert c.diag[name], f"no diagnostics from {name}"
+            assert c.last_diag(name).get("misses", "0") == "0", (name, c.last_diag(name))
+
+
+# ----------------------------------------------------------------------------------------------- real time
+def test_realtime_rates_and_misses_match_stamp_gaps(ros):
+    node, ex = ros
+    client = Client(node, answer=False)
+    procs = [start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false"),
+             start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite, controller]")]
+    try:
+        assert spin(ex, 30.0, until=lambda: len(client.js) > 0), "no joint states"
+        spin(ex, 8.5)
+        t_arm = len(client.diag["arm_node"])
+        spin(ex, 3.0, until=lambda: len(client.diag["arm_node"]) > t_arm and len(client.diag["satellite_node"]) > 0)
+        snapshot = {name: client.last_diag(name) for name in client.diag}
+        spin(ex, 1.0)  # take the states published before the snapshot that are still in flight
+    finally:
+        stop(*procs)
+        client.close()
+    base = min(client.js)
+    arm_idx = sorted((t - base) // MS for t in client.js)
+    assert all((t - base) % MS == 0 for t in client.js), "stamps on the 1 ms grid"
+    sat_base = min(client.odom)
+    sat_idx = sorted((t - sat_base) // (4 * MS) for t in client.odom)
+    assert all((t - sat_base) % (4 * MS) == 0 for t in client.odom), "stamps on the 4 ms grid"
+    # step rate over >= 5 s of the nodes' own monotonic clock (from their diagnostics), within 2 % of nominal
+    for name, nominal in (("arm_node", 1000.0), ("satellite_node", 250.0)):
+        d = [x for x in client.diag[name] if int(x["steps"]) > 0]
+        first = d[0]
+        last = d[-1]
+        span = float(last["monotonic_s"]) - float(first["monotonic_s"])
+        assert span >= 5.0 - 1e-3, (name, span)
+        steps = int(last["steps"]) - int(first["steps"])
+        overrun = int(last.get("overrun_steps", "0")) - int(first.get("overrun_steps", "0"))
+        # the schedule holds the nominal rate to 2 %, except for steps an overloaded machine could not compute,
+        # which the node must report (overrun_steps): what it did plus what it reported fills the wall clock
+        assert abs((steps + overrun) / span / nominal - 1.0) < 0.02, (name, steps, overrun, span)
+        assert steps / span > 0.5 * nominal, (name, steps / span)  # generous: the mode runs (machine-dependent)
+    # misses honestly counted: every step up to the diagnostics' snapshot either published or counted a miss
+    for name, idx in (("arm_node", arm_idx), ("satellite_node", sat_idx)):
+        d = snapshot[name]
+        steps, misses = int(d["steps"]), int(d.get("misses", "0"))
+        published = len([k for k in idx if 1 <= k <= steps])
+        absent = sorted(set(range(1, steps + 1)) - set(idx))
+        assert published == steps - misses, (name, steps, misses, published, absent[:20])
+        upto = [k for k in idx if k <= steps]
+        gaps = sum(b - a - 1 for a, b in itertools.pairwise(upto)) + (steps - upto[-1])  # with trailing misses
+        assert gaps == misses, (name, gaps, misses)
+
+
+def test_realtime_command_timeout_gives_zero(ros):
+    from satellite_sim.plant import SatelliteToArm
+
+    node, ex = ros
+    client = Client(node, answer=False, coupling=True)
+    procs = [start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false",
+                   "-p", "command_timeout:=0.2"),
+             start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite]",
+                   "-p", "command_timeout:=0.2")]
+    try:
+        assert spin(ex, 30.0, until=lambda: len(client.js) > 100 and len(client.s2a) > 25), (len(client.js),
+                                                                                          len(client.s2a))
+        t_end = time.monotonic() + 0.6
+        while time.monotonic() < t_end:
+            client.send_effort(0, list(reversed(NAMES)), [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0])
+            client.send_wrench(0, [1.0, 2.0, 3.0, 0.1, 0.2, 0.3])
+            spin(ex, 0.01)
+        held = client.js[max(client.js)]
+        held_s2a = client.s2a[-1]
+        spin(ex, 0.6)
+        after = client.js[max(client.js)]
+        after_s2a = client.s2a[-1]
+        n = len(client.diag["arm_node"])
+        spin(ex, 2.5, until=lambda: len(client.diag["arm_node"]) > n)  # a report after the timeout
+    finally:
+        stop(*procs)
+        client.close()
+    # the names were given reversed: the arm reorders them into its joint order
+    np.testing.assert_array_equal(held.effort, [7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0])
+    np.testing.assert_array_equal(SatelliteToArm.from_array(held_s2a).base_wrench, [1.0, 2.0, 3.0, 0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(after.effort, np.zeros(7))
+    np.testing.assert_array_equal(SatelliteToArm.from_array(after_s2a).base_wrench, np.zeros(6))
+    assert int(client.last_diag("arm_node").get("command_timeouts", "0")) >= 1
+
+
+# ----------------------------------------------------------------------------------------------- bad input
+def test_bad_commands_are_dropped_counted_and_replaced_by_zero(ros):
+    node, ex = ros
+    bad = {
+        10: (NAMES, [float("nan")] + [0.0] * 6),
+        11: (NAMES[:6], [0.0] * 6),
+        12: ([*NAMES[:6], "elbow"], [0.0] * 7),
+        13: (NAMES, [1.0] * 6),
+        14: (NAMES, [float("inf")] * 7),
+        15: ([NAMES[0]] * 7, [1.0] * 7),
+    }
+
+    def hook(client: Client, t: int, tau: np.ndarray) -> None:
+        k = t // MS
+        if k in bad:
+            client.send_effort(t, *bad[k])
+        else:
+            client.send_effort(t, NAMES, [0.5] * 7)
+        if k == 5:  # bad wrench commands and contacts: dropped, counted
+            client.send_wrench(4 * MS, [float("nan")] * 6)
+            client.send_wrench(4 * MS, [1.0] * 6, frame="ee_link")
+            client.send_wrench(t, [float("nan")] * 6, frame="world", pub=client.contact_pub)
+            client.send_wrench(t, [1.0] * 6, frame="base_link", pub=client.contact_pub)
+
+    client = Client(node, effort_hook=hook)
+    procs = [start("satellite_node", "satellite.yaml", "-p", "lockstep_timeout:=0.05"),
+             start("arm_node", "arm.yaml", "-p", "lockstep_timeout:=0.05", "-p", "contact_source:=topic")]
+    try:
+        assert spin(ex, 60.0, until=lambda: 60 * MS in client.js), len(client.js)
+        client.answer = False
+        n, m = len(client.diag["arm_node"]), len(client.diag["satellite_node"])
+        spin(ex, 3.0, until=lambda: len(client.diag["arm_node"]) > n and len(client.diag["satellite_node"]) > m)
+        d_arm, d_sat = client.last_diag("arm_node"), client.last_diag("satellite_node")
+        alive = [p.poll() is None for p in procs]
+    finally:
+        stop(*procs)
+        client.close()
+    assert all(alive), "a node died on bad input"
+    assert int(d_arm["dropped_effort_cmd"]) == len(bad)
+    assert int(d_arm["dropped_contact"]) == 2
+    assert int(d_sat["dropped_wrench_cmd"]) == 2
+    # the step of each bad command applied zero (the effort of the joint state one step later) ...
+    for k in bad:
+        np.testing.assert_array_equal(client.js[(k + 1) * MS].effort, np.zeros(7))
+    # ... and the good ones their torque
+    np.testing.assert_array_equal(client.js[20 * MS].effort, [0.5] * 7)
+    assert int(d_arm["misses"]) >= len(bad)
+
+
+# ----------------------------------------------------------------------------------------------- parameters
+@pytest.mark.parametrize(
+    ("module", "config", "args", "needle"),
+    [
+        ("satellite_node", "satellite.yaml", ("-p", "mass:=-5.0"), "out of range"),
+        ("satellite_node", "satellite.yaml", ("-p", "mass:=.nan"), "mass"),
+        ("satellite_node", "satellite.yaml", ("-p", "mass:=150"), "write a float"),
+        ("satellite_node", "satellite.yaml", ("-p", "inertia:=[1.0, 1.0, 1.0, 5.0, 0.0, 0.0]"),
+         "not positive definite"),
+        ("satellite_node", "satellite.yaml", ("-p", "inertia:=[1.0, 2.0]"), "3 or 6 values"),
+        ("satellite_node", "satellite.yaml", ("-p", "mode:=fast"), "mode must be one of"),
+        ("arm_node", "arm.yaml", ("-p", "initial_joint_positions:=[0.0, 0.0, 0.0]"), "7 values"),
+        ("arm_node", "arm.yaml", ("-p", "initial_joint_positions:=[0.0, 2.5, 0.0, 0.0, 0.0, 0.0, 0.0]"),
+         "joint limits"),
+        ("arm_node", "arm.yaml", ("-p", "lockstep_timeout:=.inf"), "lockstep_timeout"),
+    ],
+)
+def test_bad_parameters_refused_at_start_up(module, config, args, needle):
+    p = start(module, config, *args)
+    try:
+        code = p.wait(timeout=30)
+    finally:
+        err = stop(p)[0]
+    assert code == 2, err
+    assert "refused" in err and needle in err, err
+
+
+def test_bad_parameters_refused_at_run_time(ros):
+    from rcl_interfaces.srv import GetParameters, SetParameters
+    from rclpy.parameter import Parameter
+
+    node, ex = ros
+    p = start("satellite_node", "satellite.yaml", "-p", "wait_for:=[none]")
+    try:
+        cli = node.create_client(SetParameters, "/satellite_node/set_parameters")
+        get = node.create_client(GetParameters, "/satellite_node/get_parameters")
+        assert spin(ex, 20.0, until=lambda: cli.service_is_ready() and get.service_is_ready())
+
+        def call(param: Parameter):
+            fut = cli.call_async(SetParameters.Request(parameters=[param.to_parameter_msg()]))
+            assert spin(ex, 10.0, until=fut.done)
+            return fut.result().results[0]
+
+        for param, needle in ((Parameter("lockstep_timeout", value=-1.0), "lockstep_timeout"),
+                              (Parameter("lockstep_timeout", value=float("nan")), "lockstep_timeout"),
+                              (Parameter("command_timeout", value=3), "type"),
+                              (Parameter("mass", value=-1.0), "read-only"),
+                              (Parameter("inertia", value=[1.0, 1.0, 1.0, 5.0, 0.0, 0.0]), "read-only")):
+            r = call(param)
+            assert not r.successful and needle in r.reason, (param.name, r.reason)
+        assert call(Parameter("lockstep_timeout", value=0.25)).successful
+        fut = get.call_async(GetParameters.Request(names=["lockstep_timeout", "mass"]))
+        assert spin(ex, 10.0, until=fut.done)
+        vals = fut.result().values
+        assert vals[0].double_value == 0.25 and vals[1].double_value == 150.0  # old value kept where refused
+        node.destroy_client(cli)
+        node.destroy_client(get)
+    finally:
+        stop(p)
