@@ -9,6 +9,7 @@
       - /satellite/wrench_cmd
       - /arm/effort_cmd
       - /controller/target_pose
+      - /controller/target
       - /contact/wrench
       - /controller/com
       - /controller/com_velocity

@@ -57,6 +57,14 @@ Saturation: the base force and torque are limited in magnitude (direction kept) 
 by inverting the first two rows of (27), and the third row compensates *those*, so the end-effector internal
 dynamics stays decoupled from the thrusters even while they saturate. Joint torques are then clipped to the
 arm's limits (``robot.effort_limit``). Each active saturation is counted.
+
+Evaluation (the same equations, fewer operations): :meth:`WorkspaceFixationController.compute` reads only the
+quantities :class:`~space_robot_control.model.SpaceRobotState` computes eagerly. The triangular map (27) is
+``Gamma^T [f_c; I_C^-1 tau_c; w_e,int]`` and the first two block rows of Gamma (eq. 10) are ``A_g[:3] / m`` and
+``A_g[3:]``, so ``[f_b; tau_b; tau] = A_g^T [f_c / m; I_C^-1 tau_c] + [0; J_m*^T w_e,int]`` is one product with
+the centroidal momentum matrix (no ``p_bc``, ``J_v_bar``, ``J_w_bar``); ``M_m* qdot`` is a solve with
+``M_m*^-1`` (no ``crba``); 3- and 6-vectors are plain floats. ``test/test_control_laws.py`` checks every output
+against a direct evaluation with Gamma, ``M_m*`` and the matrix form of the damping design to 1e-12.
 """
 
 from __future__ import annotations
@@ -66,8 +74,15 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from space_robot_control.damping import P_FLOOR, EndEffectorModes
+from space_robot_control.damping import P_FLOOR, EndEffectorModes, eigh_lower
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState, skew
+
+try:  # the LAPACK gufunc behind np.linalg.solve for one right-hand side, without its wrapper (~4 us)
+    from numpy.linalg._umath_linalg import solve1 as _solve1
+except ImportError:  # pragma: no cover - other numpy layouts
+    _solve1 = np.linalg.solve
+
+_eigh = eigh_lower
 
 STRATEGIES = ("com_control", "momentum_dumping", "free_floating")
 """Strategy names accepted by :meth:`WorkspaceFixationController.set_strategy`."""
@@ -168,6 +183,36 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx))
 
 
+def rotation_to_quaternion(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float,
+                           r21: float, r22: float) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)`` of a rotation matrix given row by row; Eigen's (Shoemake's) algorithm.
+
+    The same operations as ``pin.Quaternion(R)`` (so the same result to the last bits), in plain floats.
+    """
+    t = r00 + (r11 + r22)  # Eigen's trace sums in this order
+    if t > 0.0:
+        t = math.sqrt(t + 1.0)
+        w = 0.5 * t
+        t = 0.5 / t
+        return (r21 - r12) * t, (r02 - r20) * t, (r10 - r01) * t, w
+    m = ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))
+    i = 0
+    if r11 > r00:
+        i = 1
+    if r22 > m[i][i]:
+        i = 2
+    j = (i + 1) % 3
+    k = (j + 1) % 3
+    t = math.sqrt(m[i][i] - m[j][j] - m[k][k] + 1.0)
+    c = [0.0, 0.0, 0.0]
+    c[i] = 0.5 * t
+    t = 0.5 / t
+    w = (m[k][j] - m[j][k]) * t
+    c[j] = (m[j][i] + m[i][j]) * t
+    c[k] = (m[k][i] + m[i][k]) * t
+    return c[0], c[1], c[2], w
+
+
 def quaternion_error(q_wt: np.ndarray, q_we: np.ndarray) -> tuple[np.ndarray, float]:
     """``(eps, eta)`` of ``R_te = R_wt^T R_we`` from world quaternions (x, y, z, w), sign chosen so ``eta >= 0``.
 
@@ -234,6 +279,7 @@ class WorkspaceFixationController:
         self.robot = robot
         self._effort = np.asarray(robot.effort_limit, dtype=float).copy()
         self._effort_list = self._effort.tolist()
+        self._effort_min = min(self._effort_list)
 
         if not np.all(self._effort > 0.0):
             raise ValueError(f"robot.effort_limit must be positive, got {self._effort}")
@@ -282,6 +328,9 @@ class WorkspaceFixationController:
         self._k_diag = k
         self._k_sqrt = np.sqrt(k)
         self._k_sqrt_outer = np.outer(self._k_sqrt, self._k_sqrt)
+        self._k_sqrt_col = self._k_sqrt[:, None].copy()
+        self._omega2 = g.min_mode_frequency * g.min_mode_frequency
+        self._two_zeta = 2.0 * g.damping_ratio
         self._gains = g
 
     def set_target(self, position: np.ndarray, quaternion_xyzw: np.ndarray) -> None:
@@ -298,15 +347,23 @@ class WorkspaceFixationController:
         norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > QUAT_TOLERANCE:
             raise ValueError(f"target quaternion must be unit (x, y, z, w), its norm is {norm:.6g}")
-        self._p_t = p.copy()
-        self._q_t = q / norm
+        self._set_target(p.copy(), q / norm)
+
+    def _set_target(self, p: np.ndarray, q: np.ndarray) -> None:
+        self._p_t, self._q_t = p, q
+        self._p_t_f = tuple(p.tolist())  # plain floats for the law
+        self._q_t_f = tuple(q.tolist())
 
     def set_com_setpoint(self, position: np.ndarray) -> None:
         """Set the CoM set point ``p_cd`` (world, m) of eq. (19)."""
         p = np.asarray(position, dtype=float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValueError(f"CoM set point must be 3 finite numbers (m), got {position!r}")
-        self._p_cd = p.copy()
+        self._set_com_setpoint(p.copy())
+
+    def _set_com_setpoint(self, p: np.ndarray) -> None:
+        self._p_cd = p
+        self._p_cd_f = tuple(p.tolist())
 
     @property
     def target(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -329,56 +386,96 @@ class WorkspaceFixationController:
 
     # ------------------------------------------------------------------ the law
     def compute(self, state: SpaceRobotState) -> ControlOutput:
-        """One control step from a consistent ``state`` (``robot.state(q, v)``); see the module docstring."""
+        """One control step from a consistent ``state`` (``robot.state(q, v)``); see the module docstring.
+
+        Reads only the eagerly evaluated quantities of the state (``Ag``, ``momentum``, ``com_position``,
+        ``I_C_inv``, ``R_cb``, ``ee_position``, ``ee_rotation``, ``ee_twist``, ``generalized_jacobian``,
+        ``M_m_star_inv``, ``M_e_star_inv``); 3- and 6-vectors are handled as plain floats. The equations are those
+        of the module docstring; ``test/test_control_laws.py`` checks every output against a direct evaluation.
+        """
         g = self._gains
         if self._p_t is None or self._q_t is None:
-            self._p_t = state.ee_position.copy()
-            self._q_t = state.ee_quaternion.copy()
+            self._set_target(state.ee_position.copy(), state.ee_quaternion.copy())
         if self._p_cd is None:
-            self._p_cd = state.com_position.copy()
+            self._set_com_setpoint(state.com_position.copy())
         strategy = self._strategy
 
-        # --- end-effector error (15) and impedance (18), ee_link coordinates
-        eps, eta = quaternion_error(self._q_t, state.ee_quaternion)
-        x_e = np.empty(6)
-        x_e[:3] = (state.ee_position - self._p_t) @ state.ee_rotation
-        x_e[3:] = 2.0 * eps
-        kx = self._k_diag * x_e
-        # J^T K x with J = blockdiag(E, eta E + [eps]^):  rot part (eta E - [eps]^) K_r 2 eps
-        jtkx = kx.copy()
-        jtkx[3:] = eta * kx[3:] - cross3(eps, kx[3:])
-        modes = EndEffectorModes(state.M_e_star_inv, self._k_sqrt_outer, self._k_sqrt, g.damping_ratio,
-                                 g.min_mode_frequency)
-        nu_e = state.ee_twist
-        nu_int = state.ee_twist_internal
-        w_mat = modes.W
-        a_e = nu_e @ w_mat  # W^T nu_e
-        a_i = nu_int @ w_mat  # W^T nu_int
-        w_e_int = -jtkx - w_mat @ (modes.damping_gain * a_e)
+        # --- end-effector error (15), ee_link coordinates: p_e = R_we^T (p_we - p_wt), 2 eps of R_te
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = state.ee_rotation.tolist()
+        qex, qey, qez, qew = rotation_to_quaternion(r00, r01, r02, r10, r11, r12, r20, r21, r22)
+        tx, ty, tz, tw = self._q_t_f
+        eta = tw * qew + tx * qex + ty * qey + tz * qez
+        epx = tw * qex - qew * tx - (ty * qez - tz * qey)
+        epy = tw * qey - qew * ty - (tz * qex - tx * qez)
+        epz = tw * qez - qew * tz - (tx * qey - ty * qex)
+        if eta < 0.0:
+            epx, epy, epz, eta = -epx, -epy, -epz, -eta
+        px, py, pz = state.ee_position.tolist()
+        ptx, pty, ptz = self._p_t_f
+        dpx, dpy, dpz = px - ptx, py - pty, pz - ptz
+        x0 = dpx * r00 + dpy * r10 + dpz * r20
+        x1 = dpx * r01 + dpy * r11 + dpz * r21
+        x2 = dpx * r02 + dpy * r12 + dpz * r22
+        x3, x4, x5 = 2.0 * epx, 2.0 * epy, 2.0 * epz
+        kt, kr = g.k_e_trans, g.k_e_rot
+        k0, k1, k2, k3, k4, k5 = kt * x0, kt * x1, kt * x2, kr * x3, kr * x4, kr * x5
+        # J^T K x with J = blockdiag(E, eta E + [eps]^): rotational part (eta E - [eps]^) K_r 2 eps
+        j3 = eta * k3 - (epy * k5 - epz * k4)
+        j4 = eta * k4 - (epz * k3 - epx * k5)
+        j5 = eta * k5 - (epx * k4 - epy * k3)
 
-        # --- null space: tau_null = -k_null (M_m* qdot - J_m*^T M_e*,reg nu_int)
+        # --- damping design of ref. [12] on M_e*^-1 (one 6 x 6 symmetric eigendecomposition)
+        p, u = _eigh(state.M_e_star_inv * self._k_sqrt_outer)
+        w_mat = self._k_sqrt_col * u
+        w2 = self._omega2
+        tz = self._two_zeta
+        p0, p1, p2, p3, p4, p5 = p.tolist()
+        # p_reg = max(p, omega_min^2) (a NaN stays NaN, as with np.maximum); gain = 2 zeta / sqrt(p_reg)
+        unreg = p0 >= w2  # p ascending: no mode regularised (the normal workspace)
+        if unreg:
+            q0, q1, q2, q3, q4, q5 = p0, p1, p2, p3, p4, p5
+        else:
+            q0 = w2 if p0 < w2 else p0
+            q1 = w2 if p1 < w2 else p1
+            q2 = w2 if p2 < w2 else p2
+            q3 = w2 if p3 < w2 else p3
+            q4 = w2 if p4 < w2 else p4
+            q5 = w2 if p5 < w2 else p5
+        sq = math.sqrt
+        g0, g1, g2, g3, g4, g5 = tz / sq(q0), tz / sq(q1), tz / sq(q2), tz / sq(q3), tz / sq(q4), tz / sq(q5)
         j_star = state.generalized_jacobian
         qdot = state.v[6:]
-        lam_nu = w_mat @ (a_i / modes.p_reg)
-        tau_null = g.k_null * (lam_nu @ j_star - state.M_m_star @ qdot)
-        tau_e = w_e_int @ j_star + tau_null
+        # W^T nu_e and W^T nu_int (nu_int = J_m* qdot); ndarray.dot: half the call overhead of @ at these sizes
+        (e0, e1, e2, e3, e4, e5), (i0, i1, i2, i3, i4, i5) = np.array(
+            (state.ee_twist, j_star.dot(qdot))).dot(w_mat).tolist()
+        # D_e nu_e = W (gain W^T nu_e) and M_e*,reg nu_int = W (W^T nu_int / p_reg), as rows
+        l0, l1, l2, l3, l4, l5 = i0 / q0, i1 / q1, i2 / q2, i3 / q3, i4 / q4, i5 / q5
+        (d0, d1, d2, d3, d4, d5), lam = np.array((
+            (g0 * e0, g1 * e1, g2 * e2, g3 * e3, g4 * e4, g5 * e5),
+            (l0, l1, l2, l3, l4, l5))).dot(w_mat.T).tolist()
+        # impedance (18): w_e,int = -J^T K x_e - D_e nu_e
+        w_e = (-k0 - d0, -k1 - d1, -k2 - d2, -j3 - d3, -j4 - d4, -j5 - d5)
+        # null space: tau_null = -k_null (M_m* qdot - J_m*^T M_e*,reg nu_int), M_m* qdot by a solve on M_m*^-1
+        wj, lj = np.array((w_e, lam)).dot(j_star)
+        tau_null = g.k_null * (lj - _solve1(state.M_m_star_inv, qdot))
+        tau_e = wj + tau_null
+        # --- Lyapunov function (25): nu_int^T M_e* nu_int / 2 (unregularised) + x_e^T K_e x_e / 2
+        if unreg:  # then W^T nu_int / p is l
+            lyap_e = i0 * l0 + i1 * l1 + i2 * l2 + i3 * l3 + i4 * l4 + i5 * l5
+        else:
+            fl = P_FLOOR
+            lyap_e = (i0 * (i0 / (fl if p0 < fl else p0)) + i1 * (i1 / (fl if p1 < fl else p1))
+                      + i2 * (i2 / (fl if p2 < fl else p2)) + i3 * (i3 / (fl if p3 < fl else p3))
+                      + i4 * (i4 / (fl if p4 < fl else p4)) + i5 * (i5 / (fl if p5 < fl else p5)))
+        lyap = 0.5 * lyap_e + 0.5 * (x0 * k0 + x1 * k1 + x2 * k2 + x3 * k3 + x4 * k4 + x5 * k5)
 
-        # --- Lyapunov function (25), unregularised M_e*
-        lyap = 0.5 * float(a_i @ (a_i / np.maximum(modes.p, P_FLOOR))) + 0.5 * float(x_e @ kx)
-
-        # --- CoM (19) and momentum dumping (20), world axes; 3-vectors in plain floats (cheaper than numpy)
+        # --- CoM (19) and momentum dumping (20), world axes
         pcx, pcy, pcz = state.com_position.tolist()
-        dx, dy, dz = self._p_cd.tolist()
+        dx, dy, dz = self._p_cd_f
         ex, ey, ez = pcx - dx, pcy - dy, pcz - dz
-        com_error = np.array((ex, ey, ez))
         base_f_sat = base_t_sat = False
         if strategy == "free_floating":
-            f_c = np.zeros(3)
-            tau_c = np.zeros(3)
-            f_b = np.zeros(3)
-            tau_b = np.zeros(3)
-            f_c_app, tau_c_app = f_c, tau_c
-            tau = tau_e
+            fcx = fcy = fcz = tcx = tcy = tcz = fbx = fby = fbz = tbx = tby = tbz = 0.0
         else:
             htx, hty, htz, hrx, hry, hrz = state.momentum.tolist()
             kd = g.d_c / self.robot.mass
@@ -388,21 +485,16 @@ class WorkspaceFixationController:
                 fcy -= g.k_c * ey
                 fcz -= g.k_c * ez
             tcx, tcy, tcz = -g.d_hr * hrx, -g.d_hr * hry, -g.d_hr * hrz
-            f_c = np.array((fcx, fcy, fcz))
-            tau_c = np.array((tcx, tcy, tcz))
-            # triangular map (27): f_r = R_cb^T f_c, t_r = R_cb^T tau_c (base_link)
-            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = state.R_cb.tolist()
-            frx = r00 * fcx + r10 * fcy + r20 * fcz
-            fry = r01 * fcx + r11 * fcy + r21 * fcz
-            frz = r02 * fcx + r12 * fcy + r22 * fcz
-            trx = r00 * tcx + r10 * tcy + r20 * tcz
-            try_ = r01 * tcx + r11 * tcy + r21 * tcz
-            trz = r02 * tcx + r12 * tcy + r22 * tcz
-            bx, by, bz = state.p_bc.tolist()
-            fbx, fby, fbz = frx, fry, frz
-            tbx = by * frz - bz * fry + trx
-            tby = bz * frx - bx * frz + try_
-            tbz = bx * fry - by * frx + trz
+            # triangular map (27) as Gamma^T [f_c; I_C^-1 tau_c; w_e,int]: the first two block rows of Gamma are
+            # A_g[:3] / m and A_g[3:], so [f_b; tau_b; tau_base] = A_g^T [f_c / m; I_C^-1 tau_c] (one product;
+            # f_b = R_cb^T f_c, tau_b = [p_bc]^ R_cb^T f_c + R_cb^T tau_c, tau_base = J_v_bar^T f_b + J_w_bar^T ...)
+            (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = i_inv = state.I_C_inv.tolist()
+            m = self.robot.mass
+            y = np.array((fcx / m, fcy / m, fcz / m,
+                          n00 * tcx + n01 * tcy + n02 * tcz,
+                          n10 * tcx + n11 * tcy + n12 * tcz,
+                          n20 * tcx + n21 * tcy + n22 * tcz)).dot(state.Ag)
+            fbx, fby, fbz, tbx, tby, tbz = y[:6].tolist()
             fn = math.sqrt(fbx * fbx + fby * fby + fbz * fbz)
             if fn > g.max_base_force:
                 sc = g.max_base_force / fn
@@ -413,36 +505,47 @@ class WorkspaceFixationController:
                 sc = g.max_base_torque / tn
                 tbx, tby, tbz = tbx * sc, tby * sc, tbz * sc
                 base_t_sat = True
-            f_b = np.array((fbx, fby, fbz))
-            tau_b = np.array((tbx, tby, tbz))
-            if base_f_sat or base_t_sat:
-                # realised centroidal inputs: invert the first two rows of (27)
-                frx, fry, frz = fbx, fby, fbz
-                trx = tbx - (by * fbz - bz * fby)
-                try_ = tby - (bz * fbx - bx * fbz)
-                trz = tbz - (bx * fby - by * fbx)
-                r = state.R_cb
-                f_c_app = r @ f_b
-                tau_c_app = r @ np.array((trx, try_, trz))
-            else:
-                f_c_app, tau_c_app = f_c, tau_c
-            tau = (
-                np.array((frx, fry, frz)) @ state.J_v_bar
-                + np.array((trx, try_, trz)) @ state.J_w_bar
-                + tau_e
-            )
+        # the small output vectors as views of one array (one allocation instead of a dozen)
+        buf = np.array((x0, x1, x2, x3, x4, x5, *w_e, ex, ey, ez, fcx, fcy, fcz, tcx, tcy, tcz,
+                        fbx, fby, fbz, tbx, tby, tbz, q0, q1, q2, q3, q4, q5, g0, g1, g2, g3, g4, g5))
+        f_c = buf[15:18]
+        tau_c = buf[18:21]
+        f_b = buf[21:24]
+        tau_b = buf[24:27]
+        if strategy == "free_floating":
+            f_c_app, tau_c_app = f_c, tau_c
+            tau = tau_e
+        elif base_f_sat or base_t_sat:
+            # realised centroidal inputs: invert the first two rows of (27), f_c = R_cb f_b,
+            # tau_c = R_cb (tau_b - [p_bc]^ f_b); then the third row with those
+            r = state.R_cb
+            bx, by, bz = (r.T.dot(state.com_position - state.base_position)).tolist()  # p_bc, eq. (35)
+            f_c_app = r.dot(f_b)
+            tau_c_app = r.dot(np.array((tbx - (by * fbz - bz * fby), tby - (bz * fbx - bx * fbz),
+                                        tbz - (bx * fby - by * fbx))))
+            fcx, fcy, fcz = f_c_app.tolist()
+            tcx, tcy, tcz = tau_c_app.tolist()
+            (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = i_inv
+            tau = np.array((fcx / m, fcy / m, fcz / m,
+                            n00 * tcx + n01 * tcy + n02 * tcz,
+                            n10 * tcx + n11 * tcy + n12 * tcz,
+                            n20 * tcx + n21 * tcy + n22 * tcz)).dot(state.Ag)[6:] + tau_e
+        else:
+            f_c_app, tau_c_app = f_c, tau_c
+            tau = y[6:] + tau_e
 
         # --- joint torque saturation (per joint, robot.effort_limit) and a last guard against non-finite output
         tl = tau.tolist()
         joint_sat = False
-        for x, lim in zip(tl, self._effort_list, strict=True):
-            if x > lim or x < -lim:
-                joint_sat = True
-                break
+        if max(tl) > self._effort_min or min(tl) < -self._effort_min:  # else within every limit (NaN: see below)
+            for x, lim in zip(tl, self._effort_list, strict=True):
+                if x > lim or x < -lim:
+                    joint_sat = True
+                    break
         if joint_sat:
             tau = np.clip(tau, -self._effort, self._effort)
         self.steps += 1
-        if not math.isfinite(sum(tl) + float(f_b @ f_b) + float(tau_b @ tau_b)):
+        if not math.isfinite(sum(tl) + (fbx * fbx + fby * fby + fbz * fbz) + (tbx * tbx + tby * tby + tbz * tbz)):
             self.nonfinite_count += 1
             tau = np.zeros(self.robot.n)
             f_b = np.zeros(3)
@@ -454,9 +557,7 @@ class WorkspaceFixationController:
             self.saturation_counts["base_force"] += 1
         if base_t_sat:
             self.saturation_counts["base_torque"] += 1
-        return ControlOutput(
-            f_b=f_b, tau_b=tau_b, tau=tau, f_c=f_c, tau_c=tau_c, f_c_applied=f_c_app, tau_c_applied=tau_c_app,
-            w_e_int=w_e_int, tau_null=tau_null, x_e=x_e, com_error=com_error, lyapunov=lyap,
-            joint_saturated=joint_sat, base_force_saturated=base_f_sat, base_torque_saturated=base_t_sat,
-            strategy=strategy, modes=modes,
-        )
+        modes = EndEffectorModes.from_factors(p, w_mat, buf[27:33], buf[33:39])
+        # positional, in the field order of ControlOutput (a third of the cost of keywords)
+        return ControlOutput(f_b, tau_b, tau, f_c, tau_c, f_c_app, tau_c_app, buf[6:12], tau_null, buf[0:6],
+                             buf[12:15], lyap, joint_sat, base_f_sat, base_t_sat, strategy, modes)

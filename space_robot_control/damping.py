@@ -38,9 +38,10 @@ from __future__ import annotations
 import numpy as np
 
 try:  # the LAPACK gufunc behind np.linalg.eigh, without ~5 us of wrapper (type checks, errstate)
-    from numpy.linalg._umath_linalg import eigh_lo as _eigh
+    from numpy.linalg._umath_linalg import eigh_lo as eigh_lower
 except ImportError:  # pragma: no cover - other numpy layouts
-    _eigh = np.linalg.eigh
+    eigh_lower = np.linalg.eigh
+"""``(eigenvalues ascending, eigenvectors)`` of a symmetric matrix from its lower triangle (``np.linalg.eigh``)."""
 
 P_FLOOR = 1e-300
 """Lower bound on a modal ``p_i`` when the *unregularised* inertia is evaluated (for the Lyapunov function)."""
@@ -63,11 +64,22 @@ class EndEffectorModes:
         ``k_sqrt_outer`` is ``outer(k_sqrt, k_sqrt)`` (precomputed by the caller when the gains change);
         ``zeta`` is the damping ratio, ``omega_min`` (rad/s) the regularisation frequency.
         """
-        p, u = _eigh(m_e_inv * k_sqrt_outer)
+        p, u = eigh_lower(m_e_inv * k_sqrt_outer)
         self.p = p
         self.p_reg = np.maximum(p, omega_min * omega_min)
         self.W = k_sqrt[:, None] * u
         self.damping_gain = (2.0 * zeta) / np.sqrt(self.p_reg)
+
+    @classmethod
+    def from_factors(cls, p: np.ndarray, w: np.ndarray, p_reg: np.ndarray,
+                     damping_gain: np.ndarray) -> EndEffectorModes:
+        """Wrap factors already computed as in :meth:`__init__` (the controller's fast path); no checks."""
+        self = cls.__new__(cls)
+        self.p = p
+        self.W = w
+        self.p_reg = p_reg
+        self.damping_gain = damping_gain
+        return self
 
     def damp(self, nu: np.ndarray) -> np.ndarray:
         """``D_e nu`` (N, N m) for a twist ``nu`` in ``ee_link`` coordinates, without forming ``D_e``."""

@@ -6,9 +6,11 @@ contact is a half-sine force pulse at the ee_link origin (world axes), a stand-i
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from satellite_sim.reference import ReferencePlant
@@ -215,3 +217,114 @@ def test_estimator_removes_false_momentum(robot):
           f"estimator: {max(err_est_h):.3g} N s, {max(err_est_f):.3g} N")
     assert max(err_naive_h) > 1e-2 and max(err_naive_f) > 0.1  # the naive combination is visibly wrong
     assert max(err_est_h) < 1e-6 and max(err_est_f) < 1e-3
+
+
+class DirectEstimator:
+    """The estimator's equations evaluated directly: the centroidal map at every pose, a 6 x 6 solve, the impulse
+    with ``pin.interpolate`` (what :class:`BaseStateEstimator` computes with its block-structured fast path)."""
+
+    def __init__(self, robot):
+        self.model, self.data, self.n = robot.model, robot.model.createData(), robot.n
+        self.joints, self.wt, self.ww, self.pending = [], [], [], None
+        self.t = self.q = self.v = self.h = None
+
+    def add_wrench(self, t, f_b, tau_b):
+        if self.wt and t == self.wt[-1]:
+            self.ww[-1] = np.concatenate((f_b, tau_b))
+        else:
+            self.wt.append(t)
+            self.ww.append(np.concatenate((f_b, tau_b)))
+
+    def add_joints(self, t, qj, vj):
+        self.joints.append((t, np.array(qj), np.array(vj)))
+        if self.pending is not None and t >= self.pending[0] - 2.5e-4:
+            self.anchor()
+        elif self.t is not None:
+            self.propagate(t, qj, vj)
+
+    def add_base(self, t, p, quat, twist):
+        self.pending = (t, np.concatenate((p, quat)), np.array(twist))
+        if self.joints and self.joints[-1][0] >= t - 2.5e-4:
+            self.anchor()
+
+    def anchor(self):
+        tb, base_q, base_v = self.pending
+        self.pending = None
+        i = min(range(len(self.joints)), key=lambda k: abs(self.joints[k][0] - tb))
+        t0, qj, vj = self.joints[i]
+        self.q, self.v = np.concatenate((base_q, qj)), np.concatenate((base_v, vj))
+        hg = pin.ccrba(self.model, self.data, self.q, self.v) @ self.v
+        self.h = np.concatenate((hg[:3], hg[3:] + np.cross(self.data.com[0], hg[:3])))
+        self.t = t0
+        for tk, qk, vk in self.joints[i + 1:]:
+            self.propagate(tk, qk, vk)
+
+    def world_wrench(self, q, w):
+        rot = pin.Quaternion(q[3:7]).toRotationMatrix()
+        return np.concatenate((rot @ w[:3], np.cross(q[:3], rot @ w[:3]) + rot @ w[3:]))
+
+    def impulse(self, t0, t1, q0, q1):
+        total = np.zeros(6)
+        cuts = [t0] + [t for t in self.wt if t0 < t < t1] + [t1]
+        for a, b in itertools.pairwise(cuts):
+            k = max(i for i, t in enumerate([-np.inf, *self.wt]) if t <= a) - 1
+            if k < 0 or not np.any(self.ww[k]):
+                continue
+            qa = pin.interpolate(self.model, q0, q1, (a - t0) / (t1 - t0))
+            qb = pin.interpolate(self.model, q0, q1, (b - t0) / (t1 - t0))
+            total += 0.5 * (b - a) * (self.world_wrench(qa, self.ww[k]) + self.world_wrench(qb, self.ww[k]))
+        return total
+
+    def twist(self, q, vj, h):
+        ag = pin.computeCentroidalMap(self.model, self.data, q)
+        hg = np.concatenate((h[:3], h[3:] - np.cross(self.data.com[0], h[:3])))
+        return np.concatenate((np.linalg.solve(ag[:, :6], hg - ag[:, 6:] @ vj), vj))
+
+    def propagate(self, t1, qj1, vj1):
+        dt = t1 - self.t
+        qp = pin.integrate(self.model, self.q, np.concatenate((self.v[:6], np.zeros(self.n))) * dt)
+        qp[7:] = qj1
+        vp = self.twist(qp, vj1, self.h + self.impulse(self.t, t1, self.q, qp))
+        q1 = pin.integrate(self.model, self.q, np.concatenate((0.5 * (self.v[:6] + vp[:6]), np.zeros(self.n))) * dt)
+        q1[7:] = qj1
+        h1 = self.h + self.impulse(self.t, t1, self.q, q1)
+        self.t, self.q, self.v, self.h = t1, q1, self.twist(q1, vj1, h1), h1
+
+
+def test_estimator_fast_path_matches_direct_evaluation(robot):
+    """Same inputs to both: late and off-stamp base samples, wrench changes inside joint intervals, zero wrenches."""
+    rng = np.random.default_rng(21)
+    v0 = np.concatenate((rng.normal(scale=0.05, size=6), rng.normal(scale=0.5, size=7)))
+    plant = ReferencePlant(robot, DT, robot.configuration(HOME), v0)
+    fast, direct = BaseStateEstimator(robot), DirectEstimator(robot)
+    late = None
+    worst = 0.0
+    for k in range(240):
+        q, v, t = plant.q, plant.v, plant.t
+        for e in (fast, direct):
+            e.add_joints(t, q[7:], v[6:])
+        if k % 4 == 0:
+            if k % 16 == 8:  # this base sample arrives 2 joint samples late
+                late = (t, q[:7].copy(), v[:6].copy())
+            else:
+                stamp = t + (3e-4 if k % 16 == 4 else 0.0)  # an unmatched stamp: anchored to the nearest sample
+                for e in (fast, direct):
+                    e.add_base(stamp, q[:3], q[3:7], v[:6])
+        if late is not None and k % 16 == 10:
+            for e in (fast, direct):
+                e.add_base(late[0], late[1][:3], late[1][3:], late[2])
+            late = None
+        if k % 3 == 0 or k % 12 == 7:  # wrenches at joint stamps, inside intervals, zero ones, late ones
+            w = np.zeros(6) if k % 9 == 0 else rng.normal(size=6) * 20.0
+            tw = t - 0.3e-3 if k % 12 == 7 else t + (0.0 if k % 6 == 0 else 0.4e-3)
+            for e in (fast, direct):
+                e.add_wrench(tw, w[:3], w[3:])
+        if fast.ready:
+            qf, vf = fast.estimate()
+            # 1e-12: the same equations, only the order of floating-point operations differs (measured ~1e-15)
+            worst = max(worst, np.abs(qf - direct.q).max(), np.abs(vf - direct.v).max() / np.abs(direct.v).max(),
+                        np.abs(fast.momentum_origin - direct.h).max() / np.abs(direct.h).max())
+            assert fast.time == direct.t
+        plant.step(np.sin(np.arange(7) + 9.0 * t) * 3.0, None)
+    assert fast.unmatched_base_samples > 0
+    assert worst < 1e-12, worst

@@ -13,6 +13,7 @@ from space_robot_control.control import (
     WorkspaceFixationController,
     quaternion_error,
     representation_jacobian,
+    rotation_to_quaternion,
     triangular_map,
 )
 from space_robot_control.damping import design_damping
@@ -256,3 +257,123 @@ def test_saturation_counted_and_triangle_kept(robot):
     # the applied centroidal inputs are what the saturated base wrench realises
     fb, tb, _ = triangular_map(s, o.f_c_applied, o.tau_c_applied, o.w_e_int)
     assert np.allclose(fb, o.f_b) and np.allclose(tb, o.tau_b)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The optimised law against a direct evaluation of the same equations (so an optimisation cannot change the physics)
+
+
+def reference_law(robot, s, gains, strategy, p_t, q_t, p_cd):
+    """Eqs. (15)-(20), (27), the ref. [12] design and the null space, written out with the lazy matrices."""
+    k = np.array([gains.k_e_trans] * 3 + [gains.k_e_rot] * 3)
+    ks = np.sqrt(k)
+    eps, eta = quaternion_error(q_t, s.ee_quaternion)
+    x_e = np.concatenate((s.ee_rotation.T @ (s.ee_position - p_t), 2.0 * eps))
+    # ref. [12]: P = K^1/2 M_e*^-1 K^1/2 = U diag(p) U^T, design on p_reg = max(p, omega_min^2)
+    p, u = np.linalg.eigh(ks[:, None] * s.M_e_star_inv * ks[None, :])
+    p_reg = np.maximum(p, gains.min_mode_frequency**2)
+    w = ks[:, None] * u
+    d_e = w @ np.diag(2.0 * gains.damping_ratio / np.sqrt(p_reg)) @ w.T
+    m_e_reg = w @ np.diag(1.0 / p_reg) @ w.T
+    w_e_int = -representation_jacobian(eps, eta).T @ (k * x_e) - d_e @ s.ee_twist  # (18)
+    qdot = s.v[6:]
+    nu_int = s.ee_twist_internal
+    j_star = s.generalized_jacobian
+    tau_null = -gains.k_null * (s.M_m_star @ qdot - j_star.T @ m_e_reg @ nu_int)
+    lyap = 0.5 * nu_int @ s.M_e_star @ nu_int + 0.5 * x_e @ (k * x_e)  # (25)
+    com_error = s.com_position - p_cd
+    v_c, h_r = s.momentum[:3] / robot.mass, s.momentum[3:]
+    if strategy == "free_floating":
+        f_c, tau_c = np.zeros(3), np.zeros(3)
+    else:
+        f_c = -gains.d_c * v_c - (gains.k_c * com_error if strategy == "com_control" else 0.0)  # (19)
+        tau_c = -gains.d_hr * h_r  # (20)
+    gamma_t = s.Gamma.T  # (27) = Gamma^T [f_c; I_C^-1 tau_c; w_e,int]
+    cmd = gamma_t @ np.concatenate((f_c, np.linalg.solve(s.I_C, tau_c), w_e_int))
+    f_b, tau_b = cmd[:3], cmd[3:6]
+    f_sat = np.linalg.norm(f_b) > gains.max_base_force
+    t_sat = np.linalg.norm(tau_b) > gains.max_base_torque
+    f_c_app, tau_c_app = f_c, tau_c
+    if strategy != "free_floating" and (f_sat or t_sat):
+        if f_sat:
+            f_b = f_b * gains.max_base_force / np.linalg.norm(f_b)
+        if t_sat:
+            tau_b = tau_b * gains.max_base_torque / np.linalg.norm(tau_b)
+        y = np.linalg.solve(gamma_t[:6, :6], np.concatenate((f_b, tau_b)))  # invert the first two rows
+        f_c_app, tau_c_app = y[:3], s.I_C @ y[3:]
+        cmd = gamma_t @ np.concatenate((f_c_app, y[3:], w_e_int))
+    if strategy == "free_floating":
+        f_b, tau_b = np.zeros(3), np.zeros(3)
+    tau_raw = cmd[6:] + tau_null
+    tau = np.clip(tau_raw, -robot.effort_limit, robot.effort_limit)
+    return {
+        "f_b": f_b, "tau_b": tau_b, "tau": tau, "f_c": f_c, "tau_c": tau_c, "f_c_applied": f_c_app,
+        "tau_c_applied": tau_c_app, "w_e_int": w_e_int, "tau_null": tau_null, "x_e": x_e, "com_error": com_error,
+        "lyapunov": lyap, "damping": d_e, "joint_saturated": bool(np.any(tau != tau_raw)),
+        "base_force_saturated": bool(f_sat and strategy != "free_floating"),
+        "base_torque_saturated": bool(t_sat and strategy != "free_floating"),
+        # scales of the terms each output is made of (differences are round-off relative to these)
+        "_scale_tau_null": gains.k_null * max(np.abs(s.M_m_star @ qdot).max(),
+                                              np.abs(j_star.T @ m_e_reg @ nu_int).max()),
+        "_scale_tau": np.abs(j_star.T @ w_e_int).max() + np.abs(cmd[6:]).max() + np.abs(tau_null).max(),
+    }
+
+
+def random_case(robot, rng, i):
+    """Random base pose and joints (within limits), velocities, targets; every 5th case near a singularity."""
+    q = robot.random_configuration(rng)
+    if i % 5 == 0:
+        q[10] = rng.uniform(-0.05, 0.05)  # joint 4 near zero: the arm is nearly stretched (regularised modes)
+    v = np.concatenate((rng.normal(scale=0.1, size=6), rng.normal(scale=0.5, size=robot.n)))
+    return q, v
+
+
+@pytest.mark.parametrize("strategy", ["com_control", "momentum_dumping", "free_floating"])
+def test_fast_law_matches_direct_evaluation(robot, strategy):
+    rng = np.random.default_rng(11)
+    n_sat = n_reg = 0
+    for i in range(60):
+        q, v = random_case(robot, rng, i)
+        s = robot.state(q, v)
+        gains = ControllerGains()
+        if i % 3 == 0:  # saturating base limits on every third case
+            gains = ControllerGains(max_base_force=rng.uniform(0.5, 5.0), max_base_torque=rng.uniform(0.1, 2.0))
+        ctl = WorkspaceFixationController(robot, gains, strategy)
+        rot = s.ee_rotation @ pin.exp3(rng.normal(size=3) * (3.0 if i % 4 == 0 else 0.3))  # some beyond pi/2
+        p_t = s.ee_position + rng.normal(scale=0.05, size=3)
+        q_t = pin.Quaternion(rot).coeffs().copy() * (-1.0 if i % 2 else 1.0)  # either sign of the quaternion
+        p_cd = s.com_position + rng.normal(scale=0.01, size=3)
+        ctl.set_target(p_t, q_t)
+        ctl.set_com_setpoint(p_cd)
+        out = ctl.compute(s)
+        ref = reference_law(robot, s, gains, strategy, p_t, q_t / np.linalg.norm(q_t), p_cd)
+        n_sat += out.base_force_saturated or out.base_torque_saturated
+        n_reg += bool(np.any(out.modes.p < gains.min_mode_frequency**2))
+        for flag in ("joint_saturated", "base_force_saturated", "base_torque_saturated"):
+            assert getattr(out, flag) == ref[flag], (i, flag)
+        assert out.strategy == strategy
+        # 1e-12 of the scale of each quantity: the two evaluations differ only in the order of the floating-point
+        # operations (and M_m* qdot by a solve on M_m*^-1 instead of crba - M_bm^T M_b^-1 M_bm; cond(M_m*) < 100),
+        # measured worst ~1e-14. tau_null is a difference of two terms that nearly cancel when qdot is mostly
+        # task motion, so it is compared on the scale of those terms.
+        scales = {"tau_null": ref["_scale_tau_null"], "tau": ref["_scale_tau"], "x_e": 1.0}
+        for name in ("f_b", "tau_b", "tau", "f_c", "tau_c", "f_c_applied", "tau_c_applied", "w_e_int", "tau_null",
+                     "x_e", "com_error"):
+            got, want = getattr(out, name), ref[name]
+            scale = max(scales.get(name, 0.0), np.abs(want).max(), 1e-300)
+            assert got.shape == want.shape
+            assert np.abs(got - want).max() <= 1e-12 * scale, (i, name, np.abs(got - want).max() / scale)
+        assert out.lyapunov == pytest.approx(ref["lyapunov"], rel=1e-12)
+        d = out.damping
+        assert np.abs(d - ref["damping"]).max() <= 1e-12 * np.abs(ref["damping"]).max()
+    if strategy != "free_floating":
+        assert n_sat >= 10  # the saturated branch was exercised
+    assert n_reg >= 3  # and the regularised damping design
+
+
+def test_rotation_to_quaternion_is_pinocchios(robot):
+    rng = np.random.default_rng(12)
+    for _ in range(2000):  # rotation angles up to ~3 pi: both branches (trace > 0 and <= 0) of the algorithm
+        rot = pin.exp3(rng.normal(size=3) * 2.0)
+        got = np.array(rotation_to_quaternion(*rot.ravel().tolist()))
+        assert np.array_equal(got, pin.Quaternion(rot).coeffs())  # bitwise: the same operations

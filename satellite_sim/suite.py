@@ -1,0 +1,285 @@
+"""Run a scenario on the node suite over ROS 2: every node its own process, a bag recorded by the recorder node.
+
+:func:`run_suite` starts, in a fresh ROS domain with discovery limited to this host:
+
+* ``recorder_node`` (writes the bag), ``controller_node`` (the strategy under test), ``contact_node`` (the
+  scenario's contacts), ``satellite_node`` and ``arm_node`` (the facility emulator; the arm node owns ``/clock``
+  in lockstep),
+
+each as its own console script (``python -m`` when the scripts are not on the interpreter's ``bin``) with its
+``config/<node>.yaml`` and a per-run override file ``<bag>/../params/<strategy>/<node>.yaml``, so a run can be
+repeated by hand. Child output goes to ``<out>/logs/<strategy>/<node>.log``. It follows the simulated time on
+``/clock`` (lockstep) or the wall clock (real time), stops the clock master once the scenario's duration is
+reached, lets the recorder drain and finalise the bag (SIGINT), then ends the other nodes. Ctrl-C does the
+same, so the bag is always finalised, and no child process is left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from satellite_sim.scenario import Scenario
+
+NODES = ("recorder_node", "controller_node", "contact_node", "satellite_node", "arm_node")
+MODULES = {
+    "recorder_node": "satellite_sim.recorder_node",
+    "controller_node": "space_robot_control.controller_node",
+    "contact_node": "satellite_sim.contact_node",
+    "satellite_node": "satellite_sim.satellite_node",
+    "arm_node": "satellite_sim.arm_node",
+}
+CONFIG_FILES = {
+    "recorder_node": "recorder.yaml",
+    "controller_node": "controller.yaml",
+    "contact_node": "contact.yaml",
+    "satellite_node": "satellite.yaml",
+    "arm_node": "arm.yaml",
+}
+
+
+def config_dir() -> Path:
+    """The installed (or source) ``config/`` folder."""
+    from space_robot_control.model import find_default_urdf
+
+    return find_default_urdf().parent
+
+
+def node_command(node: str) -> list[str]:
+    """The console script of ``node`` next to this interpreter, or ``python -m <module>``."""
+    script = shutil.which(node, path=str(Path(sys.executable).parent))
+    return [script] if script else [sys.executable, "-m", MODULES[node]]
+
+
+def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: Path) -> dict[str, dict[str, Any]]:
+    """Per-node parameter overrides for ``scenario`` (what goes into the per-run params files)."""
+    if scenario.effects_name not in ("ideal", "facility"):
+        raise ValueError(f"{scenario.source}: effects: the node suite takes the presets 'ideal' or 'facility'; a "
+                         "custom effects mapping runs only with --mode offline")
+    lockstep = mode == "lockstep"
+    contacts = scenario.contacts
+
+    def col(values: list[float]) -> list[float]:
+        return [float(v) for v in values]
+
+    from satellite_sim.cli import HOME_JOINTS
+
+    joints = list(scenario.initial_joint_positions or HOME_JOINTS)
+    params: dict[str, dict[str, Any]] = {
+        "recorder_node": {"output": str(bag_dir), "use_sim_time": lockstep},
+        "controller_node": {"strategy": strategy, "mode": mode, "use_sim_time": lockstep},
+        "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep},
+        "arm_node": {"mode": mode, "effects": scenario.effects_name, "initial_joint_positions": col(joints),
+                     "use_sim_time": False},
+        "contact_node": {"use_sim_time": lockstep},
+    }
+    if contacts:
+        params["contact_node"].update({
+            "contact_start": col([c.start for c in contacts]),
+            "contact_duration": col([c.duration for c in contacts]),
+            "contact_force_x": col([c.force[0] for c in contacts]),
+            "contact_force_y": col([c.force[1] for c in contacts]),
+            "contact_force_z": col([c.force[2] for c in contacts]),
+            "contact_torque_x": col([c.torque[0] for c in contacts]),
+            "contact_torque_y": col([c.torque[1] for c in contacts]),
+            "contact_torque_z": col([c.torque[2] for c in contacts]),
+        })
+    return params
+
+
+def _write_params(path: Path, node: str, values: dict[str, Any]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump({node: {"ros__parameters": values}}, sort_keys=False))
+    return path
+
+
+class _Child:
+    """One node process with its log file."""
+
+    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Path) -> None:
+        self.name = name
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self.log_path = log
+        self._log = open(log, "wb")  # closed in wait()
+        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            try:
+                self.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        finally:
+            if not self.alive():
+                self._log.close()
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL, each after ``timeout`` / 2 s."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            self.signal(sig)
+            code = self.wait(timeout / 2 if sig != signal.SIGKILL else timeout)
+            if code is not None:
+                return code
+        return -9
+
+    def tail(self, n: int = 20) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str], mode: str = "lockstep",
+              progress: bool = False, startup_timeout: float = 60.0, stall_timeout: float = 60.0,
+              domain_id: int | None = None) -> Path:
+    """Run ``scenario`` on the node suite and return the finalised bag folder (see the module docstring).
+
+    ``stall_timeout``: wall seconds without simulated-time progress after which the run is ended as failed
+    (``RuntimeError``, with the tail of each node's log); the bag recorded so far is still finalised.
+    """
+    if mode not in ("lockstep", "realtime"):
+        raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
+    from satellite_sim.experiment import Progress
+
+    bag = Path(bag_dir).resolve()
+    if bag.exists():
+        raise ValueError(f"{bag} exists; choose another output folder")
+    root = bag.parent
+    params = scenario_parameters(scenario, strategy, mode, bag)
+    cfg = config_dir()
+    domain = domain_id if domain_id is not None else random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    children: dict[str, _Child] = {}
+    bar = Progress(f"{strategy} ({mode})", scenario.duration, enabled=progress)
+
+    def start(node: str) -> None:
+        override = _write_params(root / "params" / strategy / f"{node}.yaml", node, params[node])
+        cmd = [*node_command(node), "--ros-args", "-r", f"__node:={node}", "--params-file",
+               str(cfg / CONFIG_FILES[node]), "--params-file", str(override)]
+        children[node] = _Child(node, cmd, env, root / "logs" / strategy / f"{node}.log")
+
+    def failed(what: str) -> RuntimeError:
+        logs = "\n".join(f"--- {c.name} (exit {c.proc.poll()}) {c.log_path}:\n{c.tail()}" for c in children.values())
+        return RuntimeError(f"{what}\n{logs}")
+
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
+    old_domain = os.environ.get("ROS_DOMAIN_ID")
+    context = rclpy.Context()
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    try:
+        rclpy.init(context=context, domain_id=domain)
+    finally:
+        if old_domain is None:
+            os.environ.pop("ROS_DOMAIN_ID", None)
+        else:
+            os.environ["ROS_DOMAIN_ID"] = old_domain
+    node = Node("experiment_runner", context=context)
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    sim_time = [-1.0]
+
+    def on_clock(msg: Clock) -> None:
+        sim_time[0] = msg.clock.sec + msg.clock.nanosec * 1e-9
+
+    def on_odom(msg: Odometry) -> None:  # real time: the first odometry marks the start of the run
+        sim_time[0] = max(sim_time[0], 0.0)
+
+    # Lockstep: follow /clock (the arm node's, every 1 ms). Real time: no /clock; the 250 Hz odometry marks the
+    # start. Best effort, depth 1: the runner only needs the newest sample and must not slow the publishers.
+    best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    if mode == "lockstep":
+        node.create_subscription(Clock, "/clock", on_clock, best_effort)
+    else:
+        node.create_subscription(Odometry, "/satellite/odom", on_odom, best_effort)
+
+    def spin_for(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=min(0.05, max(end - time.monotonic(), 0.0)))
+
+    error: Exception | None = None
+    try:
+        start("recorder_node")
+        deadline = time.monotonic() + startup_timeout
+        while node.count_publishers("/rosout") == 0 or not _recorder_ready(node):
+            spin_for(0.1)
+            if not children["recorder_node"].alive():
+                raise failed("the recorder node exited at start-up")
+            if time.monotonic() > deadline:
+                raise failed("the recorder node did not subscribe within the start-up timeout")
+        for name in ("controller_node", "contact_node", "satellite_node", "arm_node"):
+            start(name)
+        wall_start: float | None = None
+        last_progress, last_t = time.monotonic(), -1.0
+        while True:
+            spin_for(0.1)
+            for c in children.values():
+                if not c.alive():
+                    raise failed(f"{c.name} exited early with code {c.proc.poll()}")
+            t = sim_time[0]
+            if mode == "realtime" and t >= 0.0:
+                wall_start = wall_start or time.monotonic()
+                t = time.monotonic() - wall_start
+            if t > last_t:
+                last_t, last_progress = t, time.monotonic()
+            elif time.monotonic() - last_progress > (stall_timeout if t >= 0 else startup_timeout):
+                raise failed(f"no progress of the simulated time for {stall_timeout:g} s (t = {t:.3f} s)")
+            bar.update(max(t, 0.0))
+            if t >= scenario.duration:
+                break
+    except KeyboardInterrupt:
+        error = KeyboardInterrupt()
+    except Exception as exc:  # noqa: BLE001 - re-raised below after the bag is finalised
+        error = exc
+    finally:
+        # stop the clock master first (the simulation stops advancing), then let the recorder drain and finalise
+        if "arm_node" in children:
+            children["arm_node"].stop()
+        if "recorder_node" in children:
+            code = children["recorder_node"].stop(timeout=120.0)
+            if code not in (0, None) and error is None:
+                error = failed(f"the recorder exited with code {code} (1: messages lost, see its log)")
+        for name in ("satellite_node", "contact_node", "controller_node"):
+            if name in children:
+                children[name].stop()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        bar.done()
+    if error is not None:
+        raise error
+    return bag
+
+
+def _recorder_ready(node: Any) -> bool:
+    """True once the recorder node has its subscriptions (the joint states are a topic it always records)."""
+    names = {n for n, _ in node.get_node_names_and_namespaces()}
+    return "recorder_node" in names and node.count_subscribers("/arm/joint_states") >= 1
