@@ -260,8 +260,9 @@ def _load_arrays(bag: str | os.PathLike[str]) -> _Run:
     for topic, _type, log_ns, msg in read_messages(bag, topics=list(topics)):
         ts[topic].append(log_ns / NS)
         ys[topic].append(topics[topic](msg))
-    return _Run({k: np.array(v) for k, v in ts.items()},
-                {k: np.array(v, dtype=float).reshape(len(v), -1) for k, v in ys.items()})
+    widths = {"/controller/manipulability": 1, "/satellite/wrench_cmd": 6}
+    return _Run({k: np.array(v, dtype=float) for k, v in ts.items()},
+                {k: np.array(v, dtype=float).reshape(len(v), widths.get(k, 3)) for k, v in ys.items()})
 
 
 def _window(t: np.ndarray, a: float, b: float) -> np.ndarray:
