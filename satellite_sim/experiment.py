@@ -37,6 +37,7 @@ from satellite_sim.cdr import (
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.plant import SplitPlant
 from satellite_sim.scenario import Scenario
+from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.control import ControllerGains, WorkspaceFixationController
 from space_robot_control.estimation import BaseStateEstimator
 from space_robot_control.model import SpaceRobotModel
@@ -45,22 +46,8 @@ ARM_DT = 1e-3
 SATELLITE_DT = 4e-3
 NS = 1_000_000_000
 
-TOPIC_TYPES: dict[str, str] = {
-    "/clock": "rosgraph_msgs/msg/Clock",
-    "/arm/joint_states": "sensor_msgs/msg/JointState",
-    "/arm/effort_cmd": "sensor_msgs/msg/JointState",
-    "/satellite/odom": "nav_msgs/msg/Odometry",
-    "/satellite/wrench_cmd": "geometry_msgs/msg/WrenchStamped",
-    "/contact/wrench": "geometry_msgs/msg/WrenchStamped",
-    "/controller/com": "geometry_msgs/msg/PointStamped",
-    "/controller/com_velocity": "geometry_msgs/msg/Vector3Stamped",
-    "/controller/linear_momentum": "geometry_msgs/msg/Vector3Stamped",
-    "/controller/angular_momentum": "geometry_msgs/msg/Vector3Stamped",
-    "/controller/ee_pose": "geometry_msgs/msg/PoseStamped",
-    "/controller/manipulability": "std_msgs/msg/Float64",
-    "/controller/target": "geometry_msgs/msg/PoseStamped",
-}
-"""Topics a run records (DESIGN.md), with their types."""
+RECORDED_TOPICS = [name for name in TOPIC_TYPES if name not in ("/diagnostics", "/controller/target_pose")]
+"""What an offline run records: the topics of DESIGN.md but ``/diagnostics`` (no nodes run) and the target input."""
 
 STRATEGIES = ("com_control", "momentum_dumping", "free_floating")
 
@@ -175,8 +162,8 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     bar = Progress(strategy, scenario.duration, enabled=progress)
     path = Path(bag_dir)
     writer = BagWriter(path)
-    for name, mtype in TOPIC_TYPES.items():
-        writer.add_topic(name, mtype)
+    for name in RECORDED_TOPICS:
+        writer.add_topic(name, TOPIC_TYPES[name])
     write = writer.write
     base_wrench = np.zeros(6)
     in_contact = False

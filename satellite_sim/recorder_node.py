@@ -74,26 +74,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
+from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.ros_util import ParamSpec, declare_parameters
 
-#: Topic -> type of every topic of DESIGN.md (the /sim/ coupling topics are discovered: their types are internal).
-TOPIC_TYPES: dict[str, str] = {
-    "/clock": "rosgraph_msgs/msg/Clock",
-    "/satellite/odom": "nav_msgs/msg/Odometry",
-    "/arm/joint_states": "sensor_msgs/msg/JointState",
-    "/satellite/wrench_cmd": "geometry_msgs/msg/WrenchStamped",
-    "/arm/effort_cmd": "sensor_msgs/msg/JointState",
-    "/controller/target_pose": "geometry_msgs/msg/PoseStamped",
-    "/controller/target": "geometry_msgs/msg/PoseStamped",
-    "/contact/wrench": "geometry_msgs/msg/WrenchStamped",
-    "/controller/com": "geometry_msgs/msg/PointStamped",
-    "/controller/com_velocity": "geometry_msgs/msg/Vector3Stamped",
-    "/controller/linear_momentum": "geometry_msgs/msg/Vector3Stamped",
-    "/controller/angular_momentum": "geometry_msgs/msg/Vector3Stamped",
-    "/controller/ee_pose": "geometry_msgs/msg/PoseStamped",
-    "/controller/manipulability": "std_msgs/msg/Float64",
-    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
 #: Default of the ``topics`` parameter: every topic of the table, and the ``/sim/`` prefix.
 DEFAULT_TOPICS: list[str] = [*TOPIC_TYPES, "/sim/"]
 

@@ -78,8 +78,10 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
         "recorder_node": {"output": str(bag_dir), "use_sim_time": lockstep},
         "controller_node": {"strategy": strategy, "mode": mode, "use_sim_time": lockstep},
         "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep},
+        # start_delay: once the participants are seen, let discovery match every reader (the recorder's too)
+        # before t = 0, so that the bag holds the run from its first message
         "arm_node": {"mode": mode, "effects": scenario.effects_name, "initial_joint_positions": col(joints),
-                     "use_sim_time": False},
+                     "use_sim_time": False, "start_delay": 5.0},
         "contact_node": {"use_sim_time": lockstep},
     }
     if contacts:
