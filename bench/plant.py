@@ -1,27 +1,39 @@
 """Benchmark of the offline plants: simulated seconds per wall second, per-part step cost, a profile.
 
-Run: ``/tmp/venv/bin/python bench/plant.py [--seconds 5]``. Measures, on the 10 s-style scenario of the tests
-(3-D pose, PD joint motion, base damping, 20 N s contact impulse):
+Run: ``/tmp/venv/bin/python bench/plant.py [--seconds 5] [--compare OLD_PLANT_PY]``. Measures, on the 10 s-style
+scenario of the tests (3-D pose, PD joint motion, base damping, a 20 N s contact impulse from 2 s to 2.5 s of
+every 5 s):
 
 * the offline :class:`SplitPlant` (ideal and with ``FacilityEffects.facility()``) and the :class:`ReferencePlant`,
-  in simulated seconds per wall second (the loop includes the trivial PD controller, as a user's loop would);
-* median / p99 microseconds of ``ArmPart.step`` and ``SatellitePart.advance + command`` (per call);
+  in simulated seconds per wall second, once with the trivial PD controller in the loop (as a user's loop would
+  be) and once counting only the time inside ``plant.step``;
+* median / p99 microseconds of each part's calls (``ArmPart.step`` without / with contact, ``ArmPart.receive``,
+  ``SatellitePart.receive``, ``SatellitePart.command + advance``), stepped by hand as :class:`SplitPlant` does;
 * a cProfile summary of the split plant run (top functions by own time).
+
+``--compare`` loads another version of ``satellite_sim/plant.py`` (e.g. the one before the optimisation:
+``git show d439fcf:satellite_sim/plant.py > /tmp/plant_before.py``) and measures it the same way, interleaved
+with the current one (the machine is shared: only numbers taken side by side are comparable).
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import importlib.util
 import io
 import pstats
+import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pinocchio as pin
 
+import satellite_sim.plant as current_plant
 from satellite_sim.effects import FacilityEffects
-from satellite_sim.plant import SplitPlant
 from satellite_sim.reference import ReferencePlant
 from space_robot_control.model import SpaceRobotModel
 
@@ -34,98 +46,163 @@ PUSH = np.array([40.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
 def start(robot: SpaceRobotModel) -> np.ndarray:
+    """The tests' 3-D start pose."""
     quat = pin.Quaternion(pin.rpy.rpyToMatrix(0.3, -0.2, 0.5)).coeffs()
     return robot.configuration(HOME, np.array([0.1, 0.2, 0.3]), quat)
 
 
-def run_split(robot: SpaceRobotModel, seconds: float, effects: FacilityEffects | None = None) -> float:
-    sp = SplitPlant(robot, start(robot), effects=effects)
+def load_plant(path: str) -> ModuleType:
+    """Import another version of ``satellite_sim/plant.py`` from ``path`` (as module ``plant_compared``)."""
+    spec = importlib.util.spec_from_file_location("plant_compared", Path(path))
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["plant_compared"] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _contact(t: float) -> np.ndarray | None:
+    return PUSH if 2.0 <= t % 5.0 < 2.5 else None
+
+
+def _pd(t: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    return KP * (HOME + AMP * np.sin(OMEGA * t) - q) + KD * (AMP * OMEGA * np.cos(OMEGA * t) - qd)
+
+
+def run_split(plant: ModuleType, robot: SpaceRobotModel, seconds: float,
+              effects: FacilityEffects | None = None) -> tuple[float, float]:
+    """(wall time of the whole loop, wall time inside ``SplitPlant.step``) in s."""
+    sp = plant.SplitPlant(robot, start(robot), effects=effects)
     wb = np.zeros(6)
-    n = round(seconds * 1000)
-    t0 = time.perf_counter()
-    for k in range(n):
+    inside = 0.0
+    clock = time.perf_counter
+    t0 = clock()
+    for k in range(round(seconds * 1000)):
         t = k * 1e-3
         if k % 4 == 0:
             tw = sp.odometry.twist
             wb = np.concatenate([-50.0 * tw[:3], -20.0 * tw[3:]])
         js = sp.joint_state
-        tau = KP * (HOME + AMP * np.sin(OMEGA * t) - js.position) + KD * (AMP * OMEGA * np.cos(OMEGA * t) - js.velocity)
-        sp.step(tau, wb, PUSH if 2.0 <= t % 5.0 < 2.5 else None)
-    return time.perf_counter() - t0
+        tau = _pd(t, js.position, js.velocity)
+        contact = _contact(t)
+        s0 = clock()
+        sp.step(tau, wb, contact)
+        inside += clock() - s0
+    return clock() - t0, inside
 
 
-def run_reference(robot: SpaceRobotModel, seconds: float) -> float:
+def run_reference(robot: SpaceRobotModel, seconds: float) -> tuple[float, float]:
+    """(wall time of the whole loop, wall time inside ``ReferencePlant.step``) in s."""
     ref = ReferencePlant(robot, 1e-3, start(robot))
     wb = np.zeros(6)
-    n = round(seconds * 1000)
-    t0 = time.perf_counter()
-    for k in range(n):
-        t = k * 1e-3
-        if k % 4 == 0:
-            v = ref.v
-            wb = np.concatenate([-50.0 * v[:3], -20.0 * v[3:6]])
-        q, v = ref.q, ref.v
-        tau = KP * (HOME + AMP * np.sin(OMEGA * t) - q[7:]) + KD * (AMP * OMEGA * np.cos(OMEGA * t) - v[6:])
-        ref.step(tau, wb, PUSH if 2.0 <= t % 5.0 < 2.5 else None)
-    return time.perf_counter() - t0
-
-
-def part_timings(robot: SpaceRobotModel, seconds: float) -> dict[str, np.ndarray]:
-    """Per-call wall time (us) of each part, stepping the parts by hand exactly as SplitPlant does."""
-    sp = SplitPlant(robot, start(robot))
-    arm, sat = sp.arm, sp.satellite
-    ta, ta_c, ts = [], [], []
-    wb = np.zeros(6)
+    inside = 0.0
+    clock = time.perf_counter
+    t0 = clock()
     for k in range(round(seconds * 1000)):
         t = k * 1e-3
-        contact = PUSH if 2.0 <= t % 5.0 < 2.5 else None
-        tau = KP * (HOME + AMP * np.sin(OMEGA * t) - arm.q[7:]) + KD * (AMP * OMEGA * np.cos(OMEGA * t) - arm.v[6:])
+        q, v = ref.q, ref.v
         if k % 4 == 0:
-            c0 = time.perf_counter()
+            wb = np.concatenate([-50.0 * v[:3], -20.0 * v[3:6]])
+        tau = _pd(t, q[7:], v[6:])
+        contact = _contact(t)
+        s0 = clock()
+        ref.step(tau, wb, contact)
+        inside += clock() - s0
+    return clock() - t0, inside
+
+
+def part_timings(plant: ModuleType, robot: SpaceRobotModel, seconds: float) -> dict[str, np.ndarray]:
+    """Per-call wall time (us) of each part's public calls, stepping the parts by hand as SplitPlant does."""
+    sp = plant.SplitPlant(robot, start(robot))
+    arm, sat = sp.arm, sp.satellite
+    out: dict[str, list[float]] = {"arm.step (no contact)": [], "arm.step (contact)": [], "arm.receive": [],
+                                   "satellite.receive": [], "satellite.command + advance": []}
+    wb = np.zeros(6)
+    clock = time.perf_counter
+    for k in range(round(seconds * 1000)):
+        t = k * 1e-3
+        contact = _contact(t)
+        tau = _pd(t, arm.q[7:], arm.v[6:])
+        if k % 4 == 0:
+            c0 = clock()
             msg = sat.command(wb)
-            c1 = time.perf_counter()
+            c1 = clock()
             arm.receive(msg)
-            c2 = time.perf_counter()
-            ts.append(c1 - c0)
-            ta_c.append(c2 - c1)
-        a0 = time.perf_counter()
-        out = arm.step(tau, contact)
-        a1 = time.perf_counter()
-        (ta if contact is None else ta_c).append(a1 - a0)
-        sat.receive(out)
+            c2 = clock()
+            out["satellite.command + advance"].append(c1 - c0)
+            out["arm.receive"].append(c2 - c1)
+        a0 = clock()
+        m = arm.step(tau, contact)
+        a1 = clock()
+        sat.receive(m)
+        a2 = clock()
+        out["arm.step (no contact)" if contact is None else "arm.step (contact)"].append(a1 - a0)
+        out["satellite.receive"].append(a2 - a1)
         if k % 4 == 3:
-            s0 = time.perf_counter()
+            s0 = clock()
             od = sat.advance()
-            ts[-1] += time.perf_counter() - s0
+            out["satellite.command + advance"][-1] += clock() - s0
             wb = np.concatenate([-50.0 * od.twist[:3], -20.0 * od.twist[3:]])
-    return {"arm.step (no contact)": np.array(ta) * 1e6, "arm.step (contact) + arm.receive": np.array(ta_c) * 1e6,
-            "satellite.command + advance": np.array(ts) * 1e6}
+    return {k: np.array(v) * 1e6 for k, v in out.items()}
+
+
+def profile(plant: ModuleType, robot: SpaceRobotModel, seconds: float, top: int = 16) -> str:
+    """A cProfile summary of a split plant run (controller included): top functions by own time."""
+    prof = cProfile.Profile()
+    prof.enable()
+    run_split(plant, robot, seconds)
+    prof.disable()
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(top)
+    lines = [line for line in out.getvalue().splitlines() if line.strip()]
+    return "\n".join(line.replace(str(Path.cwd()) + "/", "") for line in lines)
 
 
 def main() -> None:
+    """Print the measurements (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per run")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per measurement (the best is reported)")
+    parser.add_argument("--compare", metavar="PLANT_PY", help="another satellite_sim/plant.py to measure alongside")
+    parser.add_argument("--no-profile", action="store_true", help="skip the cProfile summary")
     args = parser.parse_args()
     robot = SpaceRobotModel.default()
     s = args.seconds
-    run_split(robot, 0.2)  # warm up
-    for name, fn in (
-        ("split plant (ideal)", lambda: run_split(robot, s)),
-        ("split plant (facility effects)", lambda: run_split(robot, s, FacilityEffects.facility())),
-        ("reference plant", lambda: run_reference(robot, s)),
-    ):
-        wall = min(fn() for _ in range(2))
-        print(f"{name:34s} {s / wall:6.1f} x real time  ({wall / s * 1e3:6.1f} us per simulated ms, controller incl.)")
-    for name, us in part_timings(robot, s).items():
-        print(f"{name:34s} median {np.median(us):6.1f} us  p99 {np.percentile(us, 99):6.1f} us  (n={us.size})")
-    prof = cProfile.Profile()
-    prof.enable()
-    run_split(robot, min(s, 2.0))
-    prof.disable()
-    out = io.StringIO()
-    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(14)
-    print("\ncProfile of the split plant run, top functions by own time:")
-    print("\n".join(line for line in out.getvalue().splitlines() if line.strip())[:4000])
+    plants = {"current": current_plant}
+    if args.compare:
+        plants["compared"] = load_plant(args.compare)
+    for p in plants.values():
+        run_split(p, robot, 0.2)  # warm up
+    runs: list[tuple[str, Callable[[], tuple[float, float]]]] = []
+    for label, p in plants.items():
+        runs.append((f"[{label}] split plant (ideal)", lambda p=p: run_split(p, robot, s)))
+        runs.append((f"[{label}] split plant (facility)",
+                     lambda p=p: run_split(p, robot, s, FacilityEffects.facility())))
+    runs.append(("reference plant (RK4, 1 ms)", lambda: run_reference(robot, s)))
+    best: dict[str, tuple[float, float]] = {}
+    for _ in range(args.repeat):  # interleaved, so that a load spike hits all alike
+        for name, fn in runs:
+            wall, inside = fn()
+            old = best.get(name)
+            best[name] = (min(wall, old[0]), min(inside, old[1])) if old else (wall, inside)
+    print(f"simulated {s:g} s per run, best of {args.repeat} (interleaved)")
+    print(f"{'':38s} {'loop incl. PD controller':>30s} {'plant.step only':>28s}")
+    for name, (wall, inside) in best.items():
+        print(f"{name:38s} {s / wall:7.1f} x real time {wall / s * 1e3:6.1f} us/ms"
+              f"   {s / inside:7.1f} x real time {inside / s * 1e3:6.1f} us/ms")
+    for label, p in plants.items():
+        print(f"\n[{label}] per call (us)                     median      p99      n   per simulated ms (mean)")
+        per_ms = 0.0
+        for name, us in part_timings(p, robot, s).items():
+            share = us.sum() / (s * 1e3)
+            per_ms += share
+            print(f"  {name:38s} {np.median(us):7.1f} {np.percentile(us, 99):8.1f} {us.size:6d}   {share:6.1f}")
+        print(f"  {'sum of the parts':38s} {'':7s} {'':8s} {'':6s}   {per_ms:6.1f} us per simulated ms")
+    if not args.no_profile:
+        for label, p in plants.items():
+            print(f"\n[{label}] cProfile of the split plant run (ideal, {min(s, 2.0):g} s), top functions by own time:")
+            print(profile(p, robot, min(s, 2.0)))
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Sequence
+from typing import Any
 
 _ENCAPSULATION = b"\x00\x01\x00\x00"
 
@@ -139,3 +140,39 @@ def joint_state_encoder(frame_id: str, names: Sequence[str], n_position: int, n_
         layout._align(8)  # Fast CDR aligns to the element size after the count, even for an empty sequence
         layout.doubles(n)
     return Encoder(layout)
+
+
+_HEAD = struct.Struct("<iII")
+
+
+def stamped_doubles_decoder(n: int, skip_strings: int = 0) -> Any:
+    """Decoder of CDR bytes ``header (+ skip_strings strings) + n doubles`` -> ``(stamp_ns, (d1, ..., dn))``.
+
+    Reads PointStamped / Vector3Stamped (3), WrenchStamped (6), PoseStamped (7) and, with ``skip_strings=1``,
+    the leading pose of an Odometry (7 of its doubles), without building a message object (~1 us instead of
+    ~10 us for ``deserialize_message``). Raises ``ValueError`` on bytes too short for the layout.
+    """
+    body = struct.Struct(f"<{n}d")
+
+    def decode(data: bytes) -> tuple[int, tuple[float, ...]]:
+        try:
+            sec, nsec, length = _HEAD.unpack_from(data, 4)
+            offset = 12 + length  # relative to the end of the encapsulation header
+            for _ in range(skip_strings):
+                offset += (-offset) % 4
+                (length,) = struct.unpack_from("<I", data, 4 + offset)
+                offset += 4 + length
+            offset += (-offset) % 8
+            return sec * 1_000_000_000 + nsec, body.unpack_from(data, 4 + offset)
+        except struct.error as exc:
+            raise ValueError(f"CDR bytes too short for a header and {n} doubles: {exc}") from exc
+
+    return decode
+
+
+def float64_decoder(data: bytes) -> float:
+    """``std_msgs/msg/Float64`` CDR bytes -> value."""
+    try:
+        return struct.unpack_from("<d", data, 4)[0]
+    except struct.error as exc:
+        raise ValueError(f"CDR bytes too short for a Float64: {exc}") from exc

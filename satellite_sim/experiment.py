@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from satellite_sim.bag import BagWriter, read_messages
+from satellite_sim.bag import BagWriter
 from satellite_sim.cdr import (
     clock_encoder,
     float64_encoder,
@@ -224,32 +224,9 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
 
 
 # ---------------------------------------------------------------------------------------------------------- summary
-@dataclass
-class _Run:
-    t: dict[str, np.ndarray]
-    y: dict[str, np.ndarray]
-
-
-def _load_arrays(bag: str | os.PathLike[str]) -> _Run:
-    topics = {
-        "/controller/com": lambda m: (m.point.x, m.point.y, m.point.z),
-        "/controller/angular_momentum": lambda m: (m.vector.x, m.vector.y, m.vector.z),
-        "/controller/linear_momentum": lambda m: (m.vector.x, m.vector.y, m.vector.z),
-        "/controller/manipulability": lambda m: (m.data,),
-        "/controller/ee_pose": lambda m: (m.pose.position.x, m.pose.position.y, m.pose.position.z),
-        "/controller/target": lambda m: (m.pose.position.x, m.pose.position.y, m.pose.position.z),
-        "/satellite/wrench_cmd": lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z,
-                                            m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z),
-        "/contact/wrench": lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z),
-    }
-    ts: dict[str, list[float]] = {k: [] for k in topics}
-    ys: dict[str, list[tuple[float, ...]]] = {k: [] for k in topics}
-    for topic, _type, log_ns, msg in read_messages(bag, topics=list(topics)):
-        ts[topic].append(log_ns / NS)
-        ys[topic].append(topics[topic](msg))
-    widths = {"/controller/manipulability": 1, "/satellite/wrench_cmd": 6}
-    return _Run({k: np.array(v, dtype=float) for k, v in ts.items()},
-                {k: np.array(v, dtype=float).reshape(len(v), widths.get(k, 3)) for k, v in ys.items()})
+SUMMARY_TOPICS = ["/controller/com", "/controller/angular_momentum", "/controller/linear_momentum",
+                  "/controller/manipulability", "/controller/ee_pose", "/controller/target", "/satellite/wrench_cmd",
+                  "/contact/wrench"]
 
 
 def _window(t: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -265,13 +242,15 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     ``/satellite/wrench_cmd`` (zero-order hold) over the window. ``settle_s``: the first this-many seconds of the
     run are skipped for nothing; the value is recorded for the reader.
     """
-    run = _load_arrays(bag)
-    com_t, com = run.t["/controller/com"], run.y["/controller/com"]
-    hr_t, hr = run.t["/controller/angular_momentum"], run.y["/controller/angular_momentum"]
-    man_t, man = run.t["/controller/manipulability"], run.y["/controller/manipulability"][:, 0]
-    ee_t, ee = run.t["/controller/ee_pose"], run.y["/controller/ee_pose"]
-    target = run.y["/controller/target"][-1] if len(run.t["/controller/target"]) else ee[0]
-    w_t, w = run.t["/satellite/wrench_cmd"], run.y["/satellite/wrench_cmd"]
+    from satellite_sim.figures import read_series
+
+    run = read_series(bag, SUMMARY_TOPICS)
+    com_t, com = run["/controller/com"].t, run["/controller/com"].y
+    hr_t, hr = run["/controller/angular_momentum"].t, run["/controller/angular_momentum"].y
+    man_t, man = run["/controller/manipulability"].t, run["/controller/manipulability"].y[:, 0]
+    ee_t, ee = run["/controller/ee_pose"].t, run["/controller/ee_pose"].y[:, :3]
+    target = run["/controller/target"].y[-1, :3] if len(run["/controller/target"].t) else ee[0]
+    w_t, w = run["/satellite/wrench_cmd"].t, run["/satellite/wrench_cmd"].y
     if len(com_t) == 0:
         raise ValueError(f"{bag}: no /controller/com messages: not a run of this project's controller?")
     t0 = com_t[0]

@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from satellite_sim import cdr
 from satellite_sim.bag import read_messages
 
 TOPICS = {
@@ -72,57 +74,75 @@ class RunData:
         return self.series.get(key, Series.empty(k))
 
 
-def _xyz(v: object) -> list[float]:
-    return [v.x, v.y, v.z]  # type: ignore[attr-defined]
+_POSE = cdr.stamped_doubles_decoder(7)
+_VEC3 = cdr.stamped_doubles_decoder(3)
+_WRENCH = cdr.stamped_doubles_decoder(6)
+_ODOM_POSE = cdr.stamped_doubles_decoder(7, skip_strings=1)
+DECODERS: dict[str, tuple[Callable[[bytes], tuple[float, ...]], int]] = {
+    "/contact/wrench": (lambda b: _WRENCH(b)[1], 6),
+    "/controller/com": (lambda b: _VEC3(b)[1], 3),
+    "/controller/manipulability": (lambda b: (cdr.float64_decoder(b),), 1),
+    "/controller/ee_pose": (lambda b: _POSE(b)[1], 7),
+    "/controller/target_pose": (lambda b: _POSE(b)[1], 7),
+    "/controller/target": (lambda b: _POSE(b)[1], 7),
+    "/controller/linear_momentum": (lambda b: _VEC3(b)[1], 3),
+    "/controller/angular_momentum": (lambda b: _VEC3(b)[1], 3),
+    "/controller/com_velocity": (lambda b: _VEC3(b)[1], 3),
+    "/satellite/wrench_cmd": (lambda b: _WRENCH(b)[1], 6),
+    "/satellite/odom": (lambda b: _ODOM_POSE(b)[1], 7),
+}
+"""Fixed-layout decoders of the recorded topics: raw CDR -> values (pose = position + quaternion x y z w)."""
 
 
-def _quat(o: object) -> list[float]:
-    return [o.x, o.y, o.z, o.w]  # type: ignore[attr-defined]
+def read_series(bag: str | os.PathLike[str], topics: list[str], decimate_s: float = 0.0,
+                keep_changes: tuple[str, ...] = ()) -> dict[str, Series]:
+    """Time series of ``topics`` from a bag, decoded from raw CDR (no message objects).
+
+    Times are log times (header stamps) in seconds, absolute. ``decimate_s`` keeps at most one sample per that
+    many seconds per topic (0 keeps all), except that every change of value of the topics in ``keep_changes``
+    is kept (a contact's edges).
+    """
+    unknown = [t for t in topics if t not in DECODERS]
+    if unknown:
+        raise ValueError(f"no decoder for {unknown}")
+    ts: dict[str, list[float]] = {t: [] for t in topics}
+    ys: dict[str, list[tuple[float, ...]]] = {t: [] for t in topics}
+    last_t: dict[str, float] = {}
+    last_value: dict[str, tuple[float, ...]] = {}
+    for topic, _type, log_ns, data in read_messages(bag, topics=topics, raw=True):
+        t = log_ns * 1e-9
+        if decimate_s > 0.0 and t - last_t.get(topic, -math.inf) < decimate_s * (1 - 1e-9):
+            if topic not in keep_changes:
+                continue
+            value = DECODERS[topic][0](data)
+            if value == last_value.get(topic):
+                continue
+        else:
+            value = DECODERS[topic][0](data)
+        last_t[topic] = t
+        last_value[topic] = value
+        ts[topic].append(t)
+        ys[topic].append(value)
+    return {t: Series(np.array(ts[t], dtype=float), np.array(ys[t], dtype=float).reshape(len(ts[t]),
+                                                                                         DECODERS[t][1]))
+            for t in topics}
 
 
 def load_run(bag: str | os.PathLike[str], name: str | None = None, decimate_s: float = 0.01) -> RunData:
-    """Read the figure topics of ``bag`` into a :class:`RunData`.
+    """Read the figure topics of ``bag`` into a :class:`RunData` (times relative to its first sample).
 
     ``decimate_s``: keep one sample per this many seconds per topic (the figures span minutes; 0 keeps all).
-    The contact wrench is never decimated below its changes: every sample where it changes is kept.
+    The contact wrench keeps every sample where it changes.
     """
     path = Path(bag)
+    series = read_series(path, list(TOPICS.values()), decimate_s, keep_changes=(TOPICS["contact"],))
+    starts = [s.t[0] for s in series.values() if len(s.t)]
+    t0 = min(starts) if starts else 0.0
     run = RunData(name or path.name)
-    rows: dict[str, tuple[list[float], list[list[float]]]] = {k: ([], []) for k in TOPICS}
-    last_t: dict[str, float] = {}
-    last_contact: list[float] | None = None
-    t0: int | None = None
-    wanted = {v: k for k, v in TOPICS.items()}
-    for topic, _type, log_ns, msg in read_messages(path, topics=list(TOPICS.values())):
-        key = wanted[topic]
-        if t0 is None:
-            t0 = log_ns
-        t = (log_ns - t0) * 1e-9
-        if key == "contact":
-            value = _xyz(msg.wrench.force) + _xyz(msg.wrench.torque)
-            if value == last_contact and t - last_t.get(key, -math.inf) < decimate_s:
-                continue
-            last_contact = value
-        elif decimate_s > 0 and t - last_t.get(key, -math.inf) < decimate_s * (1 - 1e-9):
-            continue
-        last_t[key] = t
-        if key in ("com",):
-            value = _xyz(msg.point)
-        elif key in ("h_t", "h_r"):
-            value = _xyz(msg.vector)
-        elif key == "manipulability":
-            value = [msg.data]
-        elif key in ("ee_pose", "target_pose"):
-            value = _xyz(msg.pose.position) + _quat(msg.pose.orientation)
-        elif key == "wrench_cmd":
-            value = _xyz(msg.wrench.force) + _xyz(msg.wrench.torque)
-        elif key == "odom":
-            value = _xyz(msg.pose.pose.position) + _quat(msg.pose.pose.orientation)
-        rows[key][0].append(t)
-        rows[key][1].append(value)
-    for key, (ts, ys) in rows.items():
-        if ts:
-            run.series[key] = Series(np.array(ts), np.array(ys, dtype=float))
+    for key, topic in TOPICS.items():
+        s = series[topic]
+        if len(s.t):
+            run.series[key] = Series(s.t - t0, s.y)
     return run
 
 

@@ -64,6 +64,7 @@ Measured against the reference (10 s, test scenario): ee 3e-5 mm / CoM 1.3e-5 mm
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -74,6 +75,9 @@ from satellite_sim.effects import FacilityEffects
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 
 _EPS_T = 1e-9  # s: stamps are compared to this (they are multiples of 1 ms)
+_RK4_WEIGHTS = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+# aba in the WORLD convention: the same v' as LOCAL (to rounding, ~1e-15 relative), ~10 % faster (Pinocchio 4.1)
+_WORLD = pin.Convention.WORLD
 
 
 # ====================================================================== messages
@@ -198,25 +202,21 @@ class BaseOdometry:
 
 # ====================================================================== helpers
 def _check_vec(x: np.ndarray | None, size: int, name: str) -> np.ndarray | None:
+    """``x`` as a float64 vector of ``size`` finite entries (``None`` passes); ``ValueError`` naming ``name``.
+
+    This is the public boundary's check; the parts' inner paths (``_step``, ``_command``) take checked input.
+    Finiteness is tested through the Python-float sum of the entries (NaN or inf if any entry is, no numpy
+    warning); only if that is not finite (also when a huge but finite input overflows it) are the entries tested
+    one by one.
+    """
     if x is None:
         return None
-    a = np.asarray(x, dtype=float)
+    a = np.asarray(x, dtype=np.float64)
     if a.shape != (size,):
         raise ValueError(f"{name} must have shape ({size},), got {a.shape}")
-    if not np.isfinite(a).all():
+    if not math.isfinite(sum(a.tolist())) and not np.isfinite(a).all():
         raise ValueError(f"{name} has non-finite entries")
     return a
-
-
-def _freeflyer_model() -> pin.Model:
-    ff = pin.Model()
-    ff.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
-    return ff
-
-
-def _dexpinv(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """SE(3) chart velocity for body velocity ``v`` at ``exp(u)`` (``Jlog6(exp6(u)) v``)."""
-    return pin.Jlog6(pin.exp6(u)) @ v
 
 
 def initial_momentum(robot: SpaceRobotModel, q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -233,7 +233,8 @@ class ArmPart:
 
     Inputs per step: joint torques (ZOH over the step) and the contact wrench (``ee_link`` origin, ``world``
     axes, ZOH). The base wrench comes from the last :class:`SatelliteToArm`. Outputs: :class:`ArmToSatellite`
-    (return value of :meth:`step`) and :meth:`measure` (``/arm/joint_states``).
+    (return value of :meth:`step`) and :meth:`measure` (``/arm/joint_states``). The effects are read once, at
+    construction.
     """
 
     HISTORY = 64  # arm steps of own state kept for re-anchoring late satellite messages (64 ms)
@@ -253,29 +254,41 @@ class ArmPart:
         self.robot = robot
         self.model = robot.model
         self.data = robot.model.createData()
+        self._ycrb = self.data.Ycrb  # live: after crba, Ycrb[1] is M_b (whole robot about B, base_link axes)
         self.dt = float(dt)
         self.effects = effects if effects is not None else FacilityEffects()
+        # _q and _v are never changed in place (every step makes new arrays): messages and history share them
         self._q = robot.check_configuration(q0).copy()
         self._v = np.zeros(robot.nv) if v0 is None else robot.check_velocity(v0).copy()
         self._t0 = float(t0)
         self.steps = 0
         self._fid = robot.ee_frame_id
-        self._gen = np.zeros(robot.nv)
+        self._gen = np.zeros(robot.nv)  # [base wrench (from the satellite); applied joint torques]
+        self._fbuf = np.zeros(robot.nv)  # stage generalized force (contact, friction)
+        self._ee_stage = np.zeros((4, 3))
+        self._wts = _RK4_WEIGHTS * self.dt
         self._wb = np.zeros(6)
         self._tau_applied = np.zeros(robot.n)
         delay = self.effects.delay_steps("torque_delay", self.dt)
         self._tau_fifo: deque[np.ndarray] = deque(np.zeros(robot.n) for _ in range(delay))
+        self._clip = self.effects.torque_limit is not None
+        self._tau_max = self.effects.torque_limit if self._clip else None
+        self._tau_min = -self.effects.torque_limit if self._clip else None
         self._friction = self.effects.has_friction
         self._stiction = bool(np.any(self.effects.friction_static > 0.0))
+        self._neg_b = -self.effects.friction_viscous
+        self._sigma1 = float(self.effects.friction_damping)
+        # linear part of the friction torque on [qdot; z]: -b qdot - sigma0 z
+        sigma0 = float(self.effects.friction_stiffness)
+        self._friction_lin = np.hstack((np.diag(self._neg_b), -sigma0 * np.eye(robot.n)))
         self._z = np.zeros(robot.n)
         self._zmax = self.effects.friction_static / self.effects.friction_stiffness
+        self._joint_noise = self.effects.has_joint_noise
         self._rng = self.effects.rng(0)
         self._noise_p = np.zeros(robot.n)
         self._noise_v = np.zeros(robot.n)
         self._draw_noise()
-        self._hist_q = np.zeros((self.HISTORY, robot.nq))
-        self._hist_v = np.zeros((self.HISTORY, robot.nv))
-        self._store_history()
+        self._hist: list[tuple[np.ndarray, np.ndarray]] = [(self._q, self._v)] * self.HISTORY
         self.stale_messages = 0
         """Satellite messages older than the history (anchored as if current); counted for diagnostics."""
 
@@ -317,11 +330,6 @@ class ArmPart:
         if e.joint_velocity_noise > 0.0:
             self._noise_v = self._rng.normal(0.0, e.joint_velocity_noise, self.robot.n)
 
-    def _store_history(self) -> None:
-        k = self.steps % self.HISTORY
-        self._hist_q[k] = self._q
-        self._hist_v[k] = self._v
-
     # ------------------------------------------------------------------ coupling
     def receive(self, msg: SatelliteToArm) -> None:
         """Take the satellite's base pose, momentum and base wrench; re-anchor the base state.
@@ -330,34 +338,38 @@ class ArmPart:
         ``H_s - H_a(t_s)``, with ``a`` the arm's own state then) is applied to the present state, and the base
         twist is rebuilt from the corrected momentum and the present joint state: ``nu_b = M_b^-1 (h_b - M_bm
         qdot)``. With no latency (``t_s = t``) that is simply: base pose := satellite's, twist from ``H_s``.
+        ``M_b^-1`` is the closed-form inverse of the composite spatial inertia ``Ycrb[1]`` (= ``M[:6, :6]``);
+        ``Ad*(g)^-1 H = Ad(g)^T H``.
         """
-        self._wb = np.asarray(msg.base_wrench, dtype=float).copy()
+        wb = np.array(msg.base_wrench, dtype=np.float64)
         model, data = self.model, self.data
         lag = round((self.t - msg.state_t) / self.dt)
-        g_s = pin.XYZQUATToSE3(np.concatenate([msg.base_position, msg.base_quaternion]))
+        g_s = pin.XYZQUATToSE3(np.concatenate((msg.base_position, msg.base_quaternion)))
         M = pin.crba(model, data, self._q)
-        g_now = pin.XYZQUATToSE3(self._q[:7])
+        mb_inv = self._ycrb[1].inverse()
         if lag <= 0 or lag >= self.HISTORY or lag > self.steps:
             if lag > 0:
                 self.stale_messages += 1
             g_new = g_s
-            h_new = np.asarray(msg.momentum, dtype=float)
+            h_new = np.asarray(msg.momentum, dtype=np.float64)
         else:
-            k = (self.steps - lag) % self.HISTORY
-            qa, va = self._hist_q[k], self._hist_v[k]
+            qa, va = self._hist[(self.steps - lag) % self.HISTORY]
             g_a = pin.XYZQUATToSE3(qa[:7])
-            h_a = g_a.act(pin.Force(pin.crba(model, data, qa)[:6] @ va)).vector
-            h_own = g_now.act(pin.Force(M[:6] @ self._v)).vector
-            g_new = g_s * g_a.inverse() * g_now
-            h_new = h_own + (np.asarray(msg.momentum, dtype=float) - h_a)
-        h_b = g_new.actInv(pin.Force(h_new)).vector
+            h_own = pin.XYZQUATToSE3(self._q[:7]).act(pin.Force(M[:6].dot(self._v))).vector
+            h_a = g_a.act(pin.Force(pin.crba(model, data, qa)[:6].dot(va))).vector
+            g_new = g_s * g_a.inverse() * pin.XYZQUATToSE3(self._q[:7])
+            h_new = h_own + (np.asarray(msg.momentum, dtype=np.float64) - h_a)
         q = self._q.copy()
-        q[:7] = pin.SE3ToXYZQUAT(g_new)
-        q[3:7] /= np.sqrt(q[3:7] @ q[3:7])
+        pose = pin.SE3ToXYZQUAT(g_new)
+        quat = pose[3:7]
+        pose[3:7] = quat / math.sqrt(quat.dot(quat))
+        q[:7] = pose
         v = self._v.copy()
-        v[:6] = np.linalg.solve(M[:6, :6], h_b - M[:6, 6:] @ v[6:])
+        v[:6] = mb_inv.dot(h_new.dot(g_new.toActionMatrix()) - M[:6, 6:].dot(v[6:]))
+        self._wb = wb
+        self._gen[:6] = wb
         self._q, self._v = q, v
-        self._store_history()
+        self._hist[self.steps % self.HISTORY] = (q, v)
 
     # ------------------------------------------------------------------ dynamics
     def step(self, tau: np.ndarray | None = None, contact_wrench: np.ndarray | None = None) -> ArmToSatellite:
@@ -366,83 +378,151 @@ class ArmPart:
         Returns the :class:`ArmToSatellite` message for the new time. Bad input raises ``ValueError`` and
         changes nothing.
         """
-        n = self.robot.n
-        tau = _check_vec(tau, n, "tau")
-        w = _check_vec(contact_wrench, 6, "contact_wrench")
+        return self._step(_check_vec(tau, self.robot.n, "tau"), _check_vec(contact_wrench, 6, "contact_wrench"))
+
+    def _step(self, tau: np.ndarray | None, w: np.ndarray | None) -> ArmToSatellite:
+        """:meth:`step` on checked input (float64 vectors of the right size, finite, or ``None``)."""
         if w is not None and not w.any():
             w = None
-        cmd = np.zeros(n) if tau is None else tau
         if self._tau_fifo:
-            self._tau_fifo.append(cmd.copy())
-            cmd = self._tau_fifo.popleft()
-        applied = self.effects.clip_torque(cmd) if self.effects.torque_limit is not None else cmd.copy()
+            self._tau_fifo.append(np.zeros(self.robot.n) if tau is None else tau.copy())
+            tau = self._tau_fifo.popleft()
+        if tau is None:
+            applied = np.zeros(self.robot.n)
+        elif self._clip:
+            applied = np.minimum(np.maximum(tau, self._tau_min), self._tau_max)  # = effects.clip_torque(tau)
+        else:
+            applied = tau.copy()
         self._tau_applied = applied
         gen = self._gen
-        gen[:6] = self._wb
         gen[6:] = applied
-        impulse = self._rk4(gen, w)
+        if not self._friction:
+            impulse = self._rk4(gen) if w is None else self._rk4_contact(gen, w)
+        else:
+            impulse = self._rk4_general(gen, w)
         self.steps += 1
-        self._store_history()
-        if self.effects.has_joint_noise:
+        q, v = self._q, self._v
+        self._hist[self.steps % self.HISTORY] = (q, v)
+        if self._joint_noise:
             self._draw_noise()
-        return ArmToSatellite(self.t, self._q[7:], self._v[6:], impulse, self.dt)
+        return ArmToSatellite(self._t0 + self.steps * self.dt, q[7:], v[6:], impulse, self.dt)
 
-    def _rk4(self, gen: np.ndarray, w: np.ndarray | None) -> np.ndarray:
-        """RK4 of the full model; returns the contact impulse (world, about the origin) over the step.
+    def _rk4(self, gen: np.ndarray) -> np.ndarray:
+        """RK4 of the full model under the constant generalized force ``gen``; returns the (zero) contact impulse.
 
         The base pose is integrated with the plain stage rule (``integrate(q, k dt)``): the arm's base pose is
         re-anchored to the satellite's every 4 ms, and the joint dynamics do not depend on it (zero gravity), so
         the Munthe-Kaas correction of the reference is not needed here (it is in the satellite part).
         """
-        model, data, dt = self.model, self.data, self.dt
+        model, data, dt, world = self.model, self.data, self.dt, _WORLD
+        aba, integrate = pin.aba, pin.integrate
         q, v = self._q, self._v
         h2 = 0.5 * dt
-        fid = self._fid
-        if w is None and not self._friction:
-            k1 = pin.aba(model, data, q, v, gen)
-            v2 = v + h2 * k1
-            k2 = pin.aba(model, data, pin.integrate(model, q, h2 * v), v2, gen)
-            v3 = v + h2 * k2
-            k3 = pin.aba(model, data, pin.integrate(model, q, h2 * v2), v3, gen)
-            v4 = v + dt * k3
-            k4 = pin.aba(model, data, pin.integrate(model, q, dt * v3), v4, gen)
-            self._q = pin.integrate(model, q, (dt / 6.0) * (v + 2.0 * (v2 + v3) + v4))
-            self._v = v + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-            return np.zeros(6)
-        eff = self.effects
+        k1 = aba(model, data, q, v, gen, world)
+        v2 = v + h2 * k1
+        k2 = aba(model, data, integrate(model, q, h2 * v), v2, gen, world)
+        v3 = v + h2 * k2
+        k3 = aba(model, data, integrate(model, q, h2 * v2), v3, gen, world)
+        v4 = v + dt * k3
+        k4 = aba(model, data, integrate(model, q, dt * v3), v4, gen, world)
+        wts = self._wts
+        self._q = integrate(model, q, wts.dot((v, v2, v3, v4)))
+        self._v = v + wts.dot((k1, k2, k3, k4))
+        return np.zeros(6)
+
+    def _rk4_contact(self, gen: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """:meth:`_rk4` with the contact wrench ``w`` (no friction); returns the contact impulse over the step.
+
+        The contact's generalized force ``J^T w`` (``LOCAL_WORLD_ALIGNED`` ``ee_link`` Jacobian) is re-evaluated
+        at every stage; its impulse about the world origin uses the RK4-weighted mean of the stage ``ee_link``
+        positions: ``[f; pbar x f + tau] dt``.
+        """
+        model, data, dt, world, fid = self.model, self.data, self.dt, _WORLD, self._fid
+        aba, integrate, jacobian, lwa = pin.aba, pin.integrate, pin.computeFrameJacobian, pin.LOCAL_WORLD_ALIGNED
+        oMf = data.oMf
+        q, v = self._q, self._v
+        h2 = 0.5 * dt
+        ee = self._ee_stage  # ee_link position (world) at each stage; oMf[fid] is set by computeFrameJacobian
+        k1 = aba(model, data, q, v, gen + w.dot(jacobian(model, data, q, fid, lwa)), world)
+        ee[0] = oMf[fid].translation  # (a view into data: copied here)
+        v2 = v + h2 * k1
+        qs = integrate(model, q, h2 * v)
+        k2 = aba(model, data, qs, v2, gen + w.dot(jacobian(model, data, qs, fid, lwa)), world)
+        ee[1] = oMf[fid].translation
+        v3 = v + h2 * k2
+        qs = integrate(model, q, h2 * v2)
+        k3 = aba(model, data, qs, v3, gen + w.dot(jacobian(model, data, qs, fid, lwa)), world)
+        ee[2] = oMf[fid].translation
+        v4 = v + dt * k3
+        qs = integrate(model, q, dt * v3)
+        k4 = aba(model, data, qs, v4, gen + w.dot(jacobian(model, data, qs, fid, lwa)), world)
+        ee[3] = oMf[fid].translation
+        wts = self._wts
+        self._q = integrate(model, q, wts.dot((v, v2, v3, v4)))
+        self._v = v + wts.dot((k1, k2, k3, k4))
+        imp = w * dt
+        imp[3:] += pin.skew(_RK4_WEIGHTS.dot(ee)).dot(imp[:3])
+        return imp
+
+    def _rk4_general(self, gen: np.ndarray, w: np.ndarray | None) -> np.ndarray:
+        """:meth:`_rk4` with joint friction and possibly the contact wrench ``w``; returns the contact impulse.
+
+        Contact as in :meth:`_rk4_contact`. Friction (:meth:`FacilityEffects.friction_torque`, inlined: its
+        linear part ``-b qdot - sigma0 z`` is one product with ``[qdot; z]``) is evaluated at every stage; with
+        stiction the bristle deflections ``z`` are integrated with the velocities as one state ``[v; z]``.
+        """
+        model, data, dt, fid, world = self.model, self.data, self.dt, self._fid, _WORLD
+        aba, integrate, jacobian, lwa = pin.aba, pin.integrate, pin.computeFrameJacobian, pin.LOCAL_WORLD_ALIGNED
+        oMf = data.oMf
+        q = self._q
+        h2 = 0.5 * dt
+        nv = model.nv
         stiction = self._stiction
-        z0 = self._z
-        pbar = np.zeros(3)
+        neg_b, zmax, sigma1, lin = self._neg_b, self._zmax, self._sigma1, self._friction_lin
+        f = self._fbuf
+        f_joints = f[6:]
+        base = f_joints if w is not None else gen[6:]
+        if w is None:
+            f[:6] = gen[:6]
+        ee = self._ee_stage  # ee_link position (world) at each stage
+        stage = [0]
+        x0 = np.concatenate((self._v, self._z)) if stiction else self._v
 
-        def acc(qs: np.ndarray, vs: np.ndarray, zs: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
-            f = gen.copy()
-            zd = zs
+        def acc(qs: np.ndarray, xs: np.ndarray) -> np.ndarray:
+            """Stage derivative of ``x`` (``[v'; z']`` with stiction, else ``v'``)."""
             if w is not None:
-                jac = pin.computeFrameJacobian(model, data, qs, fid, pin.LOCAL_WORLD_ALIGNED)
-                pin.updateFramePlacement(model, data, fid)
-                pbar[:] += weight * data.oMf[fid].translation
-                f += jac.T @ w
-            if self._friction:
-                tf, zd = eff.friction_torque(vs[6:], zs if stiction else None)
-                f[6:] += tf
-            return pin.aba(model, data, qs, vs, f), zd
+                np.add(gen, w.dot(jacobian(model, data, qs, fid, lwa)), out=f)  # the Jacobian call sets oMf[fid]
+                ee[stage[0]] = oMf[fid].translation  # (a view into data: copied here)
+                stage[0] += 1
+            if stiction:
+                zs = xs[nv:]
+                qd = xs[6:nv]
+                zd = np.where((np.abs(zs) >= zmax) & (zs * qd >= 0.0), 0.0, qd)  # saturated bristles: z' = 0
+                np.subtract(base + lin.dot(xs[6:]), sigma1 * zd, out=f_joints)
+                return np.concatenate((aba(model, data, qs, xs[:nv], f, world), zd))
+            np.add(base, neg_b * xs[6:], out=f_joints)
+            return aba(model, data, qs, xs, f, world)
 
-        k1, y1 = acc(q, v, z0, 1.0 / 6.0)
-        v2, z2 = v + h2 * k1, z0 + h2 * y1
-        k2, y2 = acc(pin.integrate(model, q, h2 * v), v2, z2, 2.0 / 6.0)
-        v3, z3 = v + h2 * k2, z0 + h2 * y2
-        k3, y3 = acc(pin.integrate(model, q, h2 * v2), v3, z3, 2.0 / 6.0)
-        v4, z4 = v + dt * k3, z0 + dt * y3
-        k4, y4 = acc(pin.integrate(model, q, dt * v3), v4, z4, 1.0 / 6.0)
-        self._q = pin.integrate(model, q, (dt / 6.0) * (v + 2.0 * (v2 + v3) + v4))
-        self._v = v + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        v0 = x0[:nv]
+        k1 = acc(q, x0)
+        x2 = x0 + h2 * k1
+        k2 = acc(integrate(model, q, h2 * v0), x2)
+        x3 = x0 + h2 * k2
+        k3 = acc(integrate(model, q, h2 * x2[:nv]), x3)
+        x4 = x0 + dt * k3
+        k4 = acc(integrate(model, q, dt * x3[:nv]), x4)
+        wts = self._wts
+        self._q = integrate(model, q, wts.dot((v0, x2[:nv], x3[:nv], x4[:nv])))
+        x_new = x0 + wts.dot((k1, k2, k3, k4))
         if stiction:
-            self._z = np.clip(z0 + (dt / 6.0) * (y1 + 2.0 * (y2 + y3) + y4), -self._zmax, self._zmax)
+            self._v = x_new[:nv]
+            self._z = np.minimum(np.maximum(x_new[nv:], -zmax), zmax)
+        else:
+            self._v = x_new
         if w is None:
             return np.zeros(6)
-        imp = np.empty(6)
-        imp[:3] = w[:3] * dt
-        imp[3:] = (np.cross(pbar, w[:3]) + w[3:]) * dt
+        imp = w * dt
+        imp[3:] += pin.skew(_RK4_WEIGHTS.dot(ee)).dot(imp[:3])
         return imp
 
 
@@ -477,6 +557,7 @@ class SatellitePart:
         self.robot = robot
         self.model = robot.model
         self.data = robot.model.createData()
+        self._ycrb = self.data.Ycrb  # live: after crba, Ycrb[1] is M_b (whole robot about B, base_link axes)
         self.dt = float(dt)
         self.arm_dt = float(arm_dt)
         self.ratio = round(ratio)
@@ -494,15 +575,24 @@ class SatellitePart:
         self._h = self._h_f.copy()
         self._twist = v0[:6].copy()
         self._wb = np.zeros(6)
-        self._wsched: list[tuple[int, np.ndarray]] = [(0, self._wb)]
+        # (first arm sample index, base wrench, its pin.Force or None if zero): the wrench held from that sample on
+        self._wsched: list[tuple[int, np.ndarray, pin.Force | None]] = [(0, self._wb, None)]
         delay = self.effects.delay_steps("wrench_delay", self.dt)
         self._wb_fifo: deque[np.ndarray] = deque(np.zeros(6) for _ in range(delay))
+        e = self.effects
+        lim = np.repeat([np.inf if e.base_force_limit is None else e.base_force_limit,
+                         np.inf if e.base_torque_limit is None else e.base_torque_limit], 3)
+        self._wb_min, self._wb_max = -lim, lim
+        self._base_noise = e.has_base_noise
+        self._odom_std = np.repeat([e.base_position_noise, e.base_attitude_noise, e.base_linear_velocity_noise,
+                                    e.base_angular_velocity_noise], 3)
         self._qbuf = robot.neutral()
         self._samples: dict[int, tuple[np.ndarray, np.ndarray]] = {0: (q0[7:].copy(), v0[6:].copy())}
         self._newest = 0
         self._impulses: dict[int, np.ndarray] = {}
         self._newest_impulse: np.ndarray | None = None
-        self._mcache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._mcache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # mass blocks of received samples
+        self._pcache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # ... of predicted ones (this advance only)
         self._rng = self.effects.rng(1)
         self._odom_noise = np.zeros(12)
         self._draw_noise()
@@ -561,12 +651,8 @@ class SatellitePart:
         )
 
     def _draw_noise(self) -> None:
-        e = self.effects
-        if e.has_base_noise:
-            std = np.repeat(
-                [e.base_position_noise, e.base_attitude_noise, e.base_linear_velocity_noise,
-                 e.base_angular_velocity_noise], 3)
-            self._odom_noise = self._rng.normal(0.0, 1.0, 12) * std
+        if self._base_noise:
+            self._odom_noise = self._rng.normal(0.0, 1.0, 12) * self._odom_std
 
     # ------------------------------------------------------------------ coupling
     def receive(self, msg: ArmToSatellite) -> None:
@@ -592,16 +678,19 @@ class SatellitePart:
         The command goes through the delay FIFO and the saturation of the effects. Bad input raises
         ``ValueError`` and changes nothing.
         """
-        w = _check_vec(base_wrench, 6, "base_wrench")
+        return self._command(_check_vec(base_wrench, 6, "base_wrench"))
+
+    def _command(self, w: np.ndarray | None) -> SatelliteToArm:
+        """:meth:`command` on a checked wrench (a finite float64 6-vector or ``None``)."""
         cmd = np.zeros(6) if w is None else w.copy()
         if self._wb_fifo:
             self._wb_fifo.append(cmd)
             cmd = self._wb_fifo.popleft()
-        self._wb = self.effects.clip_wrench(cmd)
+        self._wb = np.minimum(np.maximum(cmd, self._wb_min), self._wb_max)  # = effects.clip_wrench(cmd)
         j = self.steps * self.ratio
         # keep the one older entry the trailing frontier may still need
         self._wsched = [e for e in self._wsched if e[0] < j][-1:]
-        self._wsched.append((j, self._wb))
+        self._wsched.append((j, self._wb, pin.Force(self._wb) if self._wb.any() else None))
         return self.message()
 
     # ------------------------------------------------------------------ dynamics
@@ -621,39 +710,52 @@ class SatellitePart:
         return qm + tau * qd + (0.5 * tau * tau) * acc, qd + tau * acc
 
     def _mass_blocks(self, j: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(M_b^-1, M_b^-1 M_bm qdot)`` at arm sample ``j`` (they do not depend on the base pose)."""
+        """``(M_b^-1, M_b^-1 M_bm qdot)`` at arm sample ``j`` (they do not depend on the base pose).
+
+        One ``crba`` per sample; ``M_b^-1`` is the closed-form inverse of the composite spatial inertia
+        ``Ycrb[1]`` (= ``M[:6, :6]``). Cached per received sample; a predicted (extrapolated) sample's blocks are
+        kept for the current :meth:`advance` only.
+        """
         c = self._mcache.get(j)
         if c is None:
-            qm, qd = self._sample(j)
+            c = self._pcache.get(j)
+            if c is not None:
+                return c
+            s = self._samples.get(j)
+            received = s is not None
+            qm, qd = s if received else self._sample(j)
             self._qbuf[7:] = qm
             M = pin.crba(self.model, self.data, self._qbuf)
-            mb_inv = np.linalg.inv(M[:6, :6])
-            c = (mb_inv, mb_inv @ (M[:6, 6:] @ qd))
-            if j in self._samples:
-                self._mcache[j] = c
+            mb_inv = self._ycrb[1].inverse()
+            c = (mb_inv, mb_inv.dot(M[:6, 6:].dot(qd)))
+            (self._mcache if received else self._pcache)[j] = c
         return c
 
     def _twist_at(self, j: int, g: pin.SE3, h: np.ndarray) -> np.ndarray:
-        """``nu_b = M_b^-1 (Ad*(g)^-1 H - M_bm qdot)`` at sample ``j`` (eq. 4 solved for the base twist)."""
-        mb_inv, c = self._mass_blocks(j)
-        return mb_inv @ g.actInv(pin.Force(h)).vector - c
+        """``nu_b = M_b^-1 (Ad*(g)^-1 H - M_bm qdot)`` at sample ``j`` (eq. 4 solved for the base twist).
 
-    def _wrench_for(self, j: int) -> np.ndarray:
-        w = self._wsched[0][1]
-        for start, wb in self._wsched:
-            if start <= j:
-                w = wb
-        return w
+        ``Ad*(g)^-1 = Ad(g)^T``, so ``Ad*(g)^-1 H = H^T Ad(g)`` (one 6x6 product, no pin.Force).
+        """
+        mb_inv, c = self._mass_blocks(j)
+        return mb_inv.dot(h.dot(g.toActionMatrix())) - c
+
+    def _wrench_for(self, j: int) -> tuple[int, np.ndarray, pin.Force | None]:
+        sched = self._wsched
+        e = sched[-1]
+        if e[0] <= j:
+            return e
+        for e in reversed(sched):
+            if e[0] <= j:
+                return e
+        return sched[0]
 
     def _interval(self, j: int, g: pin.SE3, h: np.ndarray, imp: np.ndarray | None) -> tuple[pin.SE3, np.ndarray]:
         """One arm-sample interval ``[j, j+1]``: Heun's trapezoid on SE(3) x R^6 (see :meth:`advance`)."""
         step = self.arm_dt
-        wb = self._wrench_for(j)
-        thrust = wb.any()
+        fw = self._wrench_for(j)[2]
         k_a = self._twist_at(j, g, h)
         g_p = g * pin.exp6(step * k_a)
-        if thrust:
-            fw = pin.Force(wb)
+        if fw is not None:
             w_a = g.act(fw).vector
             h_p = h + step * w_a
         else:
@@ -662,7 +764,7 @@ class SatellitePart:
             h_p = h_p + imp
         k_p = self._twist_at(j + 1, g_p, h_p)
         g_new = g * pin.exp6((0.5 * step) * (k_a + k_p))
-        if thrust:
+        if fw is not None:
             h = h + (0.5 * step) * (w_a + g_p.act(fw).vector)
         if imp is not None:
             h = h + imp
@@ -680,6 +782,7 @@ class SatellitePart:
         the end of its interval (it is the exact impulse of that interval).
         """
         j_tick = (self.steps + 1) * self.ratio
+        self._pcache.clear()  # predictions depend on the samples received since the last tick
         g = pin.XYZQUATToSE3(self._pose_f)
         h = self._h_f
         jf = self._jf
@@ -811,21 +914,25 @@ class SplitPlant:
         base_wrench: np.ndarray | None = None,
         contact_wrench: np.ndarray | None = None,
     ) -> None:
-        """Advance one arm step (1 ms); see the class docstring for when ``base_wrench`` is used."""
+        """Advance one arm step (1 ms); see the class docstring for when ``base_wrench`` is used.
+
+        Bad input raises ``ValueError`` and changes nothing (checked here once; the parts' inner paths follow).
+        """
         tau = _check_vec(tau, self.robot.n, "tau")
         contact_wrench = _check_vec(contact_wrench, 6, "contact_wrench")
         base_wrench = _check_vec(base_wrench, 6, "base_wrench")
         arm, sat = self.arm, self.satellite
-        if arm.steps % self.ratio == 0:
-            self._to_arm.send(sat.command(base_wrench))
+        tick = arm.steps % self.ratio == 0
         if self.latency == 0.0:
-            while self._to_arm.queue:
-                arm.receive(self._to_arm.queue.popleft())
-            sat.receive(arm.step(tau, contact_wrench))
+            if tick:
+                arm.receive(sat._command(base_wrench))
+            sat.receive(arm._step(tau, contact_wrench))
         else:
+            if tick:
+                self._to_arm.send(sat._command(base_wrench))
             for m in self._to_arm.due(arm.t):
                 arm.receive(m)
-            self._to_sat.send(arm.step(tau, contact_wrench))
+            self._to_sat.send(arm._step(tau, contact_wrench))
             for m in self._to_sat.due(arm.t):
                 sat.receive(m)
         if arm.steps % self.ratio == 0:

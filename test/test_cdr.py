@@ -89,3 +89,21 @@ def test_unverified_joint_state_layout_is_refused():
 def test_wrong_number_of_values():
     with pytest.raises(ValueError, match="expected 5 values"):
         cdr.stamped_doubles_encoder("world", 3).encode(1.0)
+
+
+def test_decoders_read_what_rclpy_wrote(rng):
+    v = rng.normal(size=85).tolist()
+    m = Odometry()
+    m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, m.child_frame_id = 3, 7, "world", "base_link"
+    p, o = m.pose.pose.position, m.pose.pose.orientation
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = v[:7]
+    stamp, values = cdr.stamped_doubles_decoder(7, skip_strings=1)(serialize_message(m))
+    assert stamp == 3_000_000_007 and values == tuple(v[:7])
+    w = WrenchStamped()
+    w.header.stamp.sec, w.header.frame_id = 2, "base_link"
+    w.wrench.force.x, w.wrench.torque.z = 1.5, -2.5
+    stamp, values = cdr.stamped_doubles_decoder(6)(serialize_message(w))
+    assert stamp == 2_000_000_000 and values == (1.5, 0.0, 0.0, 0.0, 0.0, -2.5)
+    assert cdr.float64_decoder(serialize_message(Float64(data=0.125))) == 0.125
+    with pytest.raises(ValueError, match="too short"):
+        cdr.stamped_doubles_decoder(3)(b"\x00\x01\x00\x00\x01\x00")

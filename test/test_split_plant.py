@@ -255,3 +255,109 @@ def test_bad_input_raises_and_changes_nothing(robot, home):
         SplitPlant(robot, latency_ms=-1.0)
     np.testing.assert_array_equal(sp.q, q)
     assert sp.t == t
+
+
+# ---------------------------------------------------------------------------------------------------- frozen trajectory
+# The split plant was optimised (bench/plant.py) without changing its algorithm. FROZEN holds the end state of
+# _frozen_scenario as computed by the unoptimised implementation (satellite_sim/plant.py of commit d439fcf:
+# np.linalg.inv/solve, pin.Force objects, LOCAL-convention aba, the friction law of FacilityEffects.friction_torque
+# call by call). Layout: q (14), v (13), satellite momentum (6), odometry twist (6), measured joint positions (7),
+# bristle deflections z (7).
+FROZEN = {
+    "ideal": [
+        0.14116008908369526, 0.19811602685964722, 0.30298364668190303, 0.17685078817226, 0.04145577004280888,
+        0.21487026915897403, 0.9596019931641233, 0.4853833040358985, -0.3496742178519963, 0.5539990997604903,
+        1.4550866094625756, -0.2632612583066988, -1.144619854411724, -0.3049494921707836, 0.05311461650778879,
+        -0.013760490785164342, 0.010347526378858524, 0.07629100913821941, 0.2199301551935403, -0.15798527597816076,
+        -0.0048485943435510135, -0.04301520111823737, -0.41717494072947153, -0.767288439652755, -1.0807570163070013,
+        -0.787666396038447, 0.5733922429794907, 14.879549718243464, 1.5123385946954346, -0.26491935745532214,
+        -0.874420659292799, 16.24778164636092, -4.244952180283835, 0.053114616507694196, -0.01376049078499485,
+        0.010347526382559893, 0.07629100915217424, 0.21993015517369527, -0.15798527601975992, 0.4853833040358985,
+        -0.3496742178519963, 0.5539990997604903, 1.4550866094625756, -0.2632612583066988, -1.144619854411724,
+        -0.3049494921707836, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+    ],
+    "latency_1ms": [
+        0.14116005906775606, 0.19811603485977358, 0.3029836515114975, 0.17685110472774504, 0.041455009671884355,
+        0.21487043180959878, 0.9596019312525568, 0.4853798473211552, -0.34967688791525786, 0.5539950039296312,
+        1.4550872193003013, -0.26326100494032917, -1.1446197352088343, -0.3049494671617752, 0.053114869272766776,
+        -0.013760558868475934, 0.010347366104175635, 0.0762915988805202, 0.21993500739984514, -0.15798881333250317,
+        -0.004822278900605041, -0.0429999079580744, -0.4171479862492572, -0.7672892705645625, -1.0807584772301144,
+        -0.7876675985567883, 0.5733921058523082, 14.87954336235206, 1.512331775788806, -0.26492088166280764,
+        -0.8744120376568847, 16.24778942394847, -4.244954976037296, 0.05311509981234581, -0.013760675633108847,
+        0.010347572998415006, 0.07629256464559828, 0.21993682852140953, -0.1579909843935865, 0.4853798473211552,
+        -0.34967688791525786, 0.5539950039296312, 1.4550872193003013, -0.26326100494032917, -1.1446197352088343,
+        -0.3049494671617752, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+    ],
+    "facility": [
+        0.14102332254099945, 0.19789526195157964, 0.3034244113909568, 0.17750863452327156, 0.04051000872229449,
+        0.2149338045579574, 0.9595066875854723, 0.4647730470898249, -0.3717533606989768, 0.5567449334202067,
+        1.4781705106590237, -0.23707991191745606, -1.1179343996615094, -0.29155773803722823, 0.0544135646605866,
+        -0.01427782280214708, 0.010256867785308496, 0.07821917344487221, 0.23865444667360414, -0.17076148781979425,
+        0.040966557287722506, -0.004008891510476185, -0.1764445358751343, -0.727508635023473, -1.0814292036944848,
+        -0.8089958312970024, 0.21893997755667222, 14.89419735204759, 1.5161458142701287, -0.28437326393040735,
+        -0.9101092564257312, 16.247723413505007, -4.2233440441154695, 0.054333217821512916, -0.014281422827912914,
+        0.010311711320134044, 0.07819638644632775, 0.23860585034678683, -0.17090281221077758, 0.4647724701278943,
+        -0.37176283010744465, 0.5567655492715469, 1.4781509819492338, -0.2370583203769576, -1.1179011396878842,
+        -0.29155575295470243, 0.0006, 0.0004540117998848062, -0.0004, -0.0004, -0.0002, -0.0001, 0.0001,
+    ],
+    "friction_latency_2ms": [
+        0.14101089467654973, 0.19794425632297533, 0.30342035600077305, 0.17753138189010326, 0.040326960575401964,
+        0.2150358513409851, 0.959487325259171, 0.46481733821741533, -0.3717810099405528, 0.5566853010712918,
+        1.4783601590660538, -0.23711404467919708, -1.117884984129873, -0.29128428762955294, 0.05439333484476271,
+        -0.014275717276525218, 0.010189113885934327, 0.07816513102319037, 0.23829922438803217, -0.17051557698468855,
+        0.04146449377091495, -0.00398254608994848, -0.17722441740761247, -0.7288916707080574, -1.0823764350614515,
+        -0.8062556292301899, 0.22157321482862732, 14.883107680373575, 1.5197821962918245, -0.2839818694103954,
+        -0.9092533902984256, 16.228941187263775, -4.218473425032943, 0.0543943135040899, -0.014275789250337666,
+        0.0101898881897747, 0.07816677506056621, 0.23830464217186845, -0.1705241430637806, 0.46481733821741533,
+        -0.3717810099405528, 0.5566853010712918, 1.4783601590660538, -0.23711404467919708, -1.117884984129873,
+        -0.29128428762955294, 0.0006, 0.00045169224327923303, -0.0004, -0.0004, -0.0002, -0.0001, 0.0001,
+    ],
+}
+
+FROZEN_CASES = {
+    "ideal": (FacilityEffects(), 0.0),
+    "latency_1ms": (FacilityEffects(), 1.0),
+    "facility": (FacilityEffects.facility(), 0.0),
+    "friction_latency_2ms": (FacilityEffects(friction_static=FacilityEffects.facility().friction_static,
+                                             friction_viscous=FacilityEffects.facility().friction_viscous), 2.0),
+}
+
+
+def _frozen_scenario(robot, home, effects: FacilityEffects, latency_ms: float) -> np.ndarray:
+    """1 s: 3-D pose, base twist, PD joint motion, damping + bias base wrench, two contact pushes (with torque)."""
+    quat = pin.Quaternion(pin.rpy.rpyToMatrix(0.3, -0.2, 0.5)).coeffs()
+    q0 = robot.configuration(home, np.array([0.1, 0.2, 0.3]), quat)
+    v0 = np.zeros(robot.nv)
+    v0[:6] = [0.01, -0.02, 0.005, 0.02, -0.01, 0.03]
+    push = np.array([40.0, 5.0, -3.0, 0.5, -0.2, 0.3])
+    sp = SplitPlant(robot, q0, v0, effects=effects, latency_ms=latency_ms)
+    wb = np.zeros(6)
+    for k in range(1000):
+        t = k * 1e-3
+        if k % 4 == 0:
+            tw = sp.odometry.twist
+            wb = np.concatenate([-50.0 * tw[:3], -20.0 * tw[3:]]) + np.array([1.0, 2.0, 0.0, 0.1, 0.0, 0.0])
+        js = sp.joint_state
+        sp.step(_pd(home, t, js.position, js.velocity), wb, push if (0.3 <= t < 0.6 or 0.9 <= t < 0.95) else None)
+    return np.concatenate([sp.q, sp.v, sp.satellite.momentum, sp.odometry.twist, sp.joint_state.position,
+                           sp.arm.friction_state])
+
+
+@pytest.mark.parametrize("case", list(FROZEN_CASES))
+def test_optimised_plant_matches_the_frozen_trajectory(robot, home, case):
+    got = _frozen_scenario(robot, home, *FROZEN_CASES[case])
+    # Measured: <= 4e-15 (rounding of the reordered products; momentum ~20 N s). 1e-12 leaves room for another
+    # BLAS/CPU, and is far below any change of the algorithm (a different integration rule moves q by >1e-9).
+    np.testing.assert_allclose(got, FROZEN[case], rtol=0.0, atol=1e-12)
+
+
+def test_finiteness_check_passes_huge_finite_input(robot, home):
+    sp = SplitPlant(robot, robot.configuration(home))
+    with pytest.raises(ValueError, match="tau"):
+        sp.step(np.array([0.0, 0, 0, np.nan, 0, 0, 0]))
+    with pytest.raises(ValueError, match="contact_wrench"):
+        sp.step(contact_wrench=np.array([np.inf, -np.inf, 0, 0, 0, 0]))  # the sum is NaN
+    eff = FacilityEffects(torque_limit=robot.effort_limit)
+    sp = SplitPlant(robot, robot.configuration(home), effects=eff)
+    sp.step(np.full(7, 1.7e308))  # the sum overflows to inf: checked entry by entry, finite, clipped
+    np.testing.assert_array_equal(sp.joint_state.effort, robot.effort_limit)
