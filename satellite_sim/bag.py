@@ -38,18 +38,22 @@ recorder's ROS time at reception (simulated time under ``use_sim_time``). ``publ
 timestamp (system clock) when known, else the log time.
 
 Reading: :func:`bag_info` (what ``ros2 bag info`` shows, plus per-topic rates), :func:`check_bag` (gaps and rate
-drops), :func:`read_messages` (raw or deserialised), :func:`reindex` (finish a killed writer's bag: the MCAP
-rewritten from its complete chunks, and ``metadata.yaml``). The bags open with ``rosbags.rosbag2.Reader`` and
+drops), :func:`read_messages` (raw or deserialised; raw reads of a finished bag walk the chunk records
+themselves, about 1 us per message instead of about 10-20 us through ``mcap.reader``, bench/bag_reader.py),
+:func:`reindex` (finish a killed writer's bag: the MCAP rewritten from its complete chunks, and
+``metadata.yaml``). The bags open with ``rosbags.rosbag2.Reader`` and
 with ``mcap``'s readers (tested in test/test_bag.py).
 """
 
 from __future__ import annotations
 
+import bisect
 import importlib
 import importlib.util
 import io
 import itertools
 import json
+import operator
 import os
 import re
 import struct
@@ -63,7 +67,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from mcap.data_stream import RecordBuilder
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -1043,9 +1047,21 @@ def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
     ``message`` is the raw CDR ``bytes`` if ``raw``, else the deserialised message: an instance of the ROS
     Python class (``rclpy.serialization.deserialize_message``) when the package is importable, else a dynamic
     object decoded from the bag's own ``ros2msg`` schema by ``mcap_ros2``. Finished bags are read through the
-    MCAP indexes (in log time order if ``log_time_order``); bags of a killed writer are scanned, in file order,
-    up to the last complete chunk.
+    MCAP indexes (in log time order if ``log_time_order``, ties in file order; else in file order); bags of a
+    killed writer are scanned, in file order, up to the last complete chunk.
+
+    Raw reads of a finished bag take the fast path (:func:`_iter_raw_indexed`, about 1 us per message instead of
+    about 20 us through ``mcap.reader``): the summary's chunk indexes locate the chunks, each uncompressed chunk's
+    records are walked with ``struct`` (records of unwanted channels skipped by their length), compressed chunks
+    are decompressed and split by the ``mcap`` library. It yields exactly what ``mcap.reader.make_reader(f)
+    .iter_messages(topics, log_time_order)`` yields, in the same order (test/test_bag.py).
     """
+    return _read_messages(path, topics, raw, log_time_order, fast=True)
+
+
+def _read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None, raw: bool, log_time_order: bool,
+                   fast: bool) -> Iterator[tuple[str, str, int, Any]]:
+    """:func:`read_messages`; ``fast=False`` reads finished bags through ``mcap.reader`` only (the reference)."""
     wanted = set(topics) if topics is not None else None
     decoders: dict[str, Any] = {}
 
@@ -1070,7 +1086,12 @@ def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
         return fn(data)
 
     for f in _mcap_files(Path(path)):
-        if _summary(f) is not None:
+        found = _summary(f)
+        if found is not None:
+            summary = found[0]
+            if fast and raw and summary.chunk_indexes:
+                yield from _iter_raw_indexed(f, summary, wanted, log_time_order)
+                continue
             from mcap.reader import make_reader
 
             with open(f, "rb") as fh:
@@ -1088,6 +1109,137 @@ def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
                 schema = scan.schemas.get(ch.schema_id)
                 mtype = schema.name if schema else ""
                 yield ch.topic, mtype, message.log_time, decode(mtype, schema, message.data)
+
+
+# Fast raw reading of finished bags. A record inside a chunk: opcode u8, length u64 (of what follows), then for a
+# Message (0x05) channel_id u16, sequence u32, log_time u64, publish_time u64, data (the rest): so the opcode,
+# length and (for a message) channel id are the first 11 bytes, the log time is at +15 and the data at +31.
+_RECORD_HEAD = struct.Struct("<BQH")
+_U64 = struct.Struct("<Q")
+# Chunk record after its opcode and length: message_start_time u64, message_end_time u64, uncompressed_size u64,
+# uncompressed_crc u32, then the compression string (u32 length + UTF-8) and the records (u64 length + bytes)
+_CHUNK_START = struct.Struct("<QQQII")
+
+
+_log_time = operator.itemgetter(2)  # of a (topic, msg_type, log_time, data) item
+
+
+def _chunk_items(fh: io.BufferedReader, ci: ChunkIndex, channels: Mapping[int, tuple[str, str] | None],
+                 path: Path) -> list[tuple[str, str, int, bytes]]:
+    """``(topic, msg_type, log_time, data)`` of the wanted messages of one chunk, in record (file) order.
+
+    ``channels`` maps every channel id of the summary to ``(topic, msg_type)``, or to None if not wanted.
+    Uncompressed chunks are walked here; compressed ones (and any chunk whose records do not parse cleanly) are
+    split by ``mcap.stream_reader.breakup_chunk`` (which raises on a corrupt chunk, as ``mcap.reader`` does).
+    """
+    fh.seek(ci.chunk_start_offset)
+    blob = fh.read(ci.chunk_length)
+    if len(blob) < 9 + _CHUNK_START.size + 8 or blob[0] != _OP_CHUNK:
+        raise ValueError(f"{path}: no chunk record at offset {ci.chunk_start_offset} (chunk index is wrong)")
+    _, _, _, _, clen = _CHUNK_START.unpack_from(blob, 9)
+    pos = 9 + _CHUNK_START.size + clen  # the records' u64 length
+    out: list[tuple[str, str, int, bytes]] = []
+    if clen == 0 and pos + 8 <= len(blob):
+        (rlen,) = _U64.unpack_from(blob, pos)
+        pos += 8
+        end = pos + rlen
+        if end <= len(blob):
+            append = out.append
+            head = _RECORD_HEAD.unpack_from
+            u64 = _U64.unpack_from
+            get = channels.get
+            try:
+                while pos < end:
+                    op, length, cid = head(blob, pos)
+                    nxt = pos + 9 + length
+                    if op == _OP_MESSAGE:
+                        ch = get(cid)
+                        if ch is not None:
+                            if length < _MESSAGE_FIXED:
+                                raise struct.error("message record shorter than its fixed fields")
+                            append((ch[0], ch[1], u64(blob, pos + 15)[0], blob[pos + 31:nxt]))
+                    pos = nxt
+            except struct.error:
+                pos = -1
+            if pos == end:
+                return out
+            out = []  # a record overruns the chunk (or a short record at its end): let the library judge it
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(blob[9:])))
+    for record in breakup_chunk(chunk, validate_crc=False):
+        if isinstance(record, Message):
+            ch = channels.get(record.channel_id)
+            if ch is not None:
+                out.append((ch[0], ch[1], record.log_time, record.data))
+    return out
+
+
+def _iter_raw_indexed(path: Path, summary: Any, wanted: set[str] | None,
+                      log_time_order: bool) -> Iterator[tuple[str, str, int, bytes]]:
+    """``(topic, msg_type, log_time, data)`` of a finished MCAP file through its chunk indexes (the fast path).
+
+    The same messages in the same order as ``mcap.reader.SeekingReader.iter_messages(topics, log_time_order)``:
+    the chunks whose message indexes name a wanted channel (all chunks if there is no topic filter or a chunk
+    lists no message index); in log time order the messages sorted by (log_time, chunk offset, position in the
+    chunk), else chunk by chunk in summary order, records in file order. ``data`` is ``bytes``.
+
+    Log time order: chunks are read in (message_start_time, offset) order. The messages of every chunk read so
+    far that are older than the next chunk's start time can no longer be preceded by anything, so they are
+    yielded; the rest wait, as per-chunk segments sorted by log time (stable sorts: ties keep file order). With
+    chunks in time order (this writer) that is one chunk's worth of messages in memory; overlapping chunks are
+    merged by one stable sort of the segments concatenated in file order.
+    """
+    channels: dict[int, tuple[str, str] | None] = {}
+    for cid, ch in summary.channels.items():
+        if wanted is None or ch.topic in wanted:
+            schema = summary.schemas.get(ch.schema_id) if ch.schema_id else None
+            channels[cid] = (ch.topic, schema.name if schema is not None else "")
+        else:
+            channels[cid] = None
+    cis = [ci for ci in summary.chunk_indexes
+           if wanted is None or not ci.message_index_offsets
+           or any(channels.get(cid) is not None for cid in ci.message_index_offsets)]
+    if wanted is not None and not any(v is not None for v in channels.values()):
+        return
+    with open(path, "rb") as fh:
+        if not log_time_order:
+            for ci in cis:
+                yield from _chunk_items(fh, ci, channels, path)
+            return
+        cis.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+        segments: list[tuple[int, list[tuple[str, str, int, bytes]]]] = []  # (chunk offset, sorted by log time)
+        for k, ci in enumerate(cis):
+            items = _chunk_items(fh, ci, channels, path)
+            if items:
+                items.sort(key=_log_time)  # stable: ties keep record order; about linear if already sorted
+                segments.append((ci.chunk_start_offset, items))
+            if not segments:
+                continue
+            if k + 1 == len(cis):
+                heads, segments = segments, []
+            else:
+                # what sorts before the next chunk's first possible message, (start time, its offset), is final
+                bound, bound_offset = cis[k + 1].message_start_time, cis[k + 1].chunk_start_offset
+                heads, rest = [], []
+                for off, seg in segments:
+                    last = seg[-1][2]
+                    if last < bound or (last == bound and off < bound_offset):
+                        heads.append((off, seg))
+                        continue
+                    cut = (bisect.bisect_right if off < bound_offset else bisect.bisect_left)(seg, bound,
+                                                                                               key=_log_time)
+                    if cut:
+                        heads.append((off, seg[:cut]))
+                        rest.append((off, seg[cut:]))
+                    else:
+                        rest.append((off, seg))
+                segments = rest
+            if len(heads) == 1:
+                yield from heads[0][1]
+            elif heads:
+                heads.sort(key=lambda s: s[0])  # file order, so that the stable sort breaks ties by offset
+                merged = [item for _, seg in heads for item in seg]
+                merged.sort(key=_log_time)
+                yield from merged
 
 
 def reindex(path: str | os.PathLike[str]) -> dict[str, Any]:
