@@ -1,20 +1,40 @@
-"""Lockstep and real-time speed of the simulator nodes over ROS (run by hand; numbers in its output).
+"""Lockstep and real-time speed of the node suite over ROS (run by hand; numbers in its output).
 
-    /tmp/venv/bin/python bench/lockstep.py [--sim-seconds 3] [--realtime-seconds 5]
+    /tmp/venv/bin/python bench/lockstep.py [--modes sim,suite,realtime] [--sim-seconds 4] [--suite-seconds 6]
+                                           [--repeats 3] [--pyspy DIR]
 
-Lockstep: arm_node, satellite_node and contact_node, and a trivial controller client (joint PD, zero base
-wrench), each in its own process; reports simulated seconds per wall second. Real time: arm_node and
-satellite_node alone; the achieved step rates, the p99 period jitter of the published stamps' arrival
-(receiver side), misses, and RSS per node. ``--profile`` runs the arm node under cProfile (lockstep) and prints
-where its time goes.
+Modes (each repeated ``--repeats`` times; the median and the spread are printed):
+
+* ``sim``: arm_node, satellite_node and contact_node (a contact during the run) and a trivial controller client
+  (joint PD, zero base wrench, message objects), each in its own process; the client spins either rclpy's
+  SingleThreadedExecutor (``rclpy``, what a user's script does) or :class:`ros_util.LeanExecutor` (``lean``).
+  The client times itself (wall clock from its answer to t = 0.1 s to its answer to the last step) and exits;
+  no observer process takes part, so nothing but the protocol's own traffic is measured.
+* ``suite``: the whole suite as the main job runs it (:func:`satellite_sim.suite.run_suite`: recorder_node,
+  controller_node, contact_node, satellite_node, arm_node and the runner), on ``config/scenarios/quick.yaml``
+  cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
+  the recorded ``/clock`` samples against their DDS source timestamps (MCAP publish time, system clock), from
+  t = 0.5 s to the end; also the wall time of the whole run_suite() call (start-up and bag finalisation included),
+  the CPU seconds per simulated second of the node processes (all five, start-up included), of the runner (this
+  process, which follows ``/clock``) and of each node in the steady state (4 wall s, 8 s after the start), and
+  the message counts of a few topics in the bag (one per simulated
+  ms, one odometry per 4 ms: fewer means the recorder lost samples).
+* ``realtime``: arm_node and satellite_node alone in real-time mode: the achieved step rate, misses, and the
+  arrival period jitter seen by an observer subscriber.
+
+``--pyspy DIR``: in the first ``sim`` repeat, record each node with py-spy (collapsed stacks, ``DIR/<node>.txt``)
+for 5 wall seconds once the run is going; ``--pyspy-suite`` does the same in the first ``suite`` repeat.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,11 +42,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config"
-NAMES = [f"lwr_joint_{i}" for i in range(1, 8)]
-HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
 
-CONTROLLER = r'''
-import sys, time
+CLIENT = r'''
+import json, sys, time
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -35,11 +53,14 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 from space_robot_control.ros_util import QOS_PUB, QOS_SUB, stamp_to_ns
 HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
+END = round(float(sys.argv[1]) * 1e9)
+T0 = 100_000_000  # ns: time from the answer to t = 0.1 s (start-up transients excluded)
 rclpy.init()
 node = rclpy.create_node("bench_controller")
 ep = node.create_publisher(JointState, "/arm/effort_cmd", QOS_PUB)
 wp = node.create_publisher(WrenchStamped, "/satellite/wrench_cmd", QOS_PUB)
 js, od, done = {}, set(), set()
+wall = {}
 def answer(t):
     if t in done or t not in js or (t % 4000000 == 0 and t not in od):
         return
@@ -51,6 +72,8 @@ def answer(t):
         w = WrenchStamped(); w.header.stamp = m.header.stamp; w.header.frame_id = "base_link"; wp.publish(w)
         od.discard(t)
     ep.publish(c)
+    if t in (T0, END):
+        wall[t] = time.monotonic()
     if len(done) > 100:
         done.clear()
 def on_js(m):
@@ -59,53 +82,206 @@ def on_od(m):
     t = stamp_to_ns(m.header.stamp); od.add(t); answer(t)
 node.create_subscription(JointState, "/arm/joint_states", on_js, QOS_SUB)
 node.create_subscription(Odometry, "/satellite/odom", on_od, QOS_SUB)
-ex = SingleThreadedExecutor(); ex.add_node(node)
+if sys.argv[2] == "lean":
+    from space_robot_control.ros_util import LeanExecutor
+    ex = LeanExecutor()
+else:
+    ex = SingleThreadedExecutor()
+ex.add_node(node)
+deadline = time.monotonic() + 600
 try:
-    ex.spin()
+    while END not in wall and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.1)
 except BaseException:
     pass
+if END in wall and T0 in wall:
+    print("RESULT " + json.dumps({"sim": (END - T0) * 1e-9, "wall": wall[END] - wall[T0]}), flush=True)
 '''
+
+CONTACT_ARGS = ("-p", "contact_start:=[0.5]", "-p", "contact_duration:=[0.2]", "-p", "contact_force_x:=[20.0]",
+                "-p", "contact_force_y:=[0.0]", "-p", "contact_force_z:=[0.0]")
 
 
 def rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
+    """Resident set size of a process (MB)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return float("nan")
 
 
-def start(module: str, config: str, *args: str, profile: str | None = None) -> subprocess.Popen:
-    cmd = [sys.executable]
-    if profile:
-        cmd += ["-m", "cProfile", "-o", profile]
-        cmd += ["-m", f"satellite_sim.{module}"]
-    else:
-        cmd += ["-m", f"satellite_sim.{module}"]
-    cmd += ["--ros-args", "--params-file", str(CONFIG / config), *args]
+def start(module: str, config: str, *args: str) -> subprocess.Popen:
+    """A simulator node as its own process (output discarded)."""
+    cmd = [sys.executable, "-m", f"satellite_sim.{module}", "--ros-args", "--params-file", str(CONFIG / config),
+           *args]
     return subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
 
 
 def stop(procs: list[subprocess.Popen]) -> None:
+    """SIGINT, then kill after 15 s."""
     for p in procs:
         if p.poll() is None:
-            p.send_signal(2)  # SIGINT: lets cProfile write its file
+            p.send_signal(2)
     for p in procs:
         try:
             p.wait(timeout=15)
         except subprocess.TimeoutExpired:
             p.kill()
+            p.wait()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--sim-seconds", type=float, default=3.0)
-    ap.add_argument("--realtime-seconds", type=float, default=5.0)
-    ap.add_argument("--profile", action="store_true")
-    a = ap.parse_args()
-    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+def pyspy(pids: dict[str, int], out: Path, seconds: float = 5.0) -> list[subprocess.Popen]:
+    """py-spy record (collapsed stacks) of each pid for ``seconds``, in the background."""
+    exe = Path(sys.executable).parent / "py-spy"
+    out.mkdir(parents=True, exist_ok=True)
+    return [subprocess.Popen([str(exe), "record", "--pid", str(pid), "-d", str(int(seconds)), "-r", "250", "--format",
+                              "raw", "--nonblocking", "-o", str(out / f"{name}.txt")],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for name, pid in pids.items()]
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) used so far by a process."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def summarize_pyspy(path: Path, top: int = 12) -> str:
+    """The functions with the most samples (self) of a py-spy raw file, in percent of the busy samples."""
+    import collections
+
+    self_t: collections.Counter[str] = collections.Counter()
+    total = 0
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        stack, n = line.rsplit(" ", 1)
+        total += int(n)
+        self_t[stack.split(";")[-1]] += int(n)
+    rows = [f"  {100 * n / max(total, 1):5.1f}% {f}" for f, n in self_t.most_common(top)]
+    return f"{path.stem}: {total} samples\n" + "\n".join(rows)
+
+
+# ------------------------------------------------------------------------------------------------ modes
+def run_sim(sim_seconds: float, profile: Path | None, client_kind: str = "rclpy") -> dict[str, float]:
+    """One lockstep run of the three simulator nodes and the trivial client; sim s per wall s."""
+    procs = [start("contact_node", "contact.yaml", "-p", "use_sim_time:=true", *CONTACT_ARGS),
+             start("satellite_node", "satellite.yaml"),
+             start("arm_node", "arm.yaml", "-p", "wait_for:=[satellite, controller, contact]")]
+    client = subprocess.Popen([sys.executable, "-c", CLIENT, str(sim_seconds), client_kind], cwd=ROOT,
+                              env=dict(os.environ), stdout=subprocess.PIPE, text=True)
+    names = ("contact", "satellite", "arm", "client")
+    rss: dict[str, float] = {}
+    spies: list[subprocess.Popen] = []
+    try:
+        t_start = time.monotonic()
+        while client.poll() is None and time.monotonic() - t_start < 600:
+            time.sleep(0.2)
+            if not rss and time.monotonic() - t_start > 6.0:
+                rss = {n: rss_mb(p.pid) for n, p in zip(names, [*procs, client], strict=True)}
+                if profile is not None:
+                    spies = pyspy({n: p.pid for n, p in zip(names, [*procs, client], strict=True)}, profile)
+        out = client.communicate(timeout=30)[0]
+    finally:
+        stop([*procs, client])
+        for s in spies:
+            s.wait()
+    line = [x for x in out.splitlines() if x.startswith("RESULT ")]
+    if not line:
+        raise RuntimeError(f"the client did not finish: {out[-2000:]}")
+    r = json.loads(line[0][7:])
+    return {"rate": r["sim"] / r["wall"], "sim": r["sim"], "wall": r["wall"], **{f"rss_{k}": v for k, v in rss.items()}}
+
+
+def run_suite_once(suite_seconds: float, profile: Path | None) -> dict[str, float]:
+    """One run of the whole suite (run_suite, as the main job); rate from the bag's /clock samples."""
+    import dataclasses
+    import threading
+
+    from mcap.reader import make_reader
+
+    from satellite_sim.scenario import load_scenario
+    from satellite_sim.suite import run_suite
+
+    scenario = dataclasses.replace(load_scenario(CONFIG / "scenarios" / "quick.yaml"), duration=suite_seconds)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_lockstep_"))
+    bag = tmp / "bag"
+    spies: list[subprocess.Popen] = []
+    stop_watch = threading.Event()
+
+    def watch() -> None:  # py-spy the node processes once they run (found by their command lines)
+        time.sleep(8.0)
+        pids: dict[str, int] = {}
+        for d in Path("/proc").iterdir():
+            if not d.name.isdigit():
+                continue
+            try:
+                cmd = (d / "cmdline").read_bytes().decode(errors="replace")
+            except OSError:
+                continue
+            if str(tmp) in cmd:
+                for n in ("recorder_node", "controller_node", "contact_node", "satellite_node", "arm_node"):
+                    if f"__node:={n}" in cmd:
+                        pids[n] = int(d.name)
+        if profile is not None and not stop_watch.is_set():
+            print(f"py-spy on {sorted(pids)}", flush=True)
+            spies.extend(pyspy(pids, profile))
+        c0, w0 = {n: cpu_s(p) for n, p in pids.items()}, time.monotonic()
+        time.sleep(4.0)
+        c1, w1 = {n: cpu_s(p) for n, p in pids.items()}, time.monotonic()
+        if not stop_watch.is_set():
+            busy.update({n: (c1[n] - c0[n]) / (w1 - w0) for n in pids})
+
+    busy: dict[str, float] = {}
+    th = threading.Thread(target=watch, daemon=True)
+    th.start()
+    import resource
+
+    r0s, r0c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    w0 = time.monotonic()
+    run_suite(scenario, "com_control", bag)
+    total_wall = time.monotonic() - w0
+    r1s, r1c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_runner = (r1s.ru_utime + r1s.ru_stime) - (r0s.ru_utime + r0s.ru_stime)
+    cpu_nodes = (r1c.ru_utime + r1c.ru_stime) - (r0c.ru_utime + r0c.ru_stime)
+    stop_watch.set()
+    for s in spies:
+        s.wait()
+    clock: list[tuple[int, int]] = []
+    counted = ("/arm/joint_states", "/arm/effort_cmd", "/controller/com", "/controller/manipulability",
+               "/satellite/odom")
+    counts = dict.fromkeys(counted, 0)
+    for f in sorted(bag.glob("*.mcap")):
+        with open(f, "rb") as fh:
+            for _, channel, message in make_reader(fh).iter_messages(topics=["/clock", *counted]):
+                if channel.topic == "/clock":
+                    clock.append((message.log_time, message.publish_time))
+                else:
+                    counts[channel.topic] += 1
+    clock.sort()
+    sim = np.array([c[0] for c in clock], dtype=np.int64)
+    pub = np.array([c[1] for c in clock], dtype=np.int64)
+    sel = sim >= 500_000_000
+    rate = (sim[sel][-1] - sim[sel][0]) / (pub[sel][-1] - pub[sel][0])
+    last_ms = int(sim[-1] // 1_000_000)
+    # in the bag: one joint state, effort command and telemetry sample per simulated ms (t = 0 .. last), one
+    # odometry per 4 ms; fewer means the recorder lost samples (a reader that fell more than a history behind)
+    return {"rate": float(rate), "sim": float(sim[-1]) * 1e-9, "wall_total": total_wall,
+            "cpu_s_per_sim_s_nodes": cpu_nodes / (sim[-1] * 1e-9),
+            "cpu_s_per_sim_s_runner": cpu_runner / (sim[-1] * 1e-9),
+            **{f"cpu_s_per_sim_s_{n}": v / rate for n, v in sorted(busy.items())}, "expected_per_ms": last_ms + 1,
+            **{f"count{k}": v for k, v in counts.items()}, "bag": str(bag)}
+
+
+def run_realtime(seconds: float) -> None:
+    """Arm and satellite nodes in real time; an observer measures rates and jitter."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
@@ -119,44 +295,13 @@ def main() -> None:
     arrivals: list[tuple[int, float]] = []
     node.create_subscription(JointState, "/arm/joint_states",
                              lambda m: arrivals.append((stamp_to_ns(m.header.stamp), time.monotonic())), QOS_RECORD)
-
-    # ---------------------------------------------------------------- lockstep
-    prof = "/tmp/arm_node.prof" if a.profile else None
-    procs = [start("contact_node", "contact.yaml", "-p", "use_sim_time:=true"),
-             start("satellite_node", "satellite.yaml"),
-             start("arm_node", "arm.yaml", profile=prof)]
-    procs.append(subprocess.Popen([sys.executable, "-c", CONTROLLER], cwd=ROOT, env=dict(os.environ)))
-    end = time.monotonic() + 60
-    while time.monotonic() < end and not arrivals:
-        ex.spin_once(timeout_sec=0.01)
-    target = round(a.sim_seconds * 1e9)
-    t_first = arrivals[0][1] if arrivals else time.monotonic()
-    rss = {}
-    while time.monotonic() < end + 120 and (not arrivals or arrivals[-1][0] < target):
-        ex.spin_once(timeout_sec=0.01)
-        if arrivals and not rss and arrivals[-1][0] > target // 2:
-            rss = {n: rss_mb(p.pid) for n, p in zip(("contact", "satellite", "arm", "controller"), procs,
-                                                     strict=True)}
-    wall = arrivals[-1][1] - t_first
-    sim = (arrivals[-1][0] - arrivals[0][0]) * 1e-9
-    stop(procs)
-    print(f"lockstep: {sim:.3f} sim s in {wall:.3f} wall s = {sim / wall:.2f}x real time "
-          f"({len(arrivals)} joint states)")
-    print("RSS (MB, lockstep): " + ", ".join(f"{k} {v:.0f}" for k, v in rss.items()))
-    if prof:
-        import pstats
-
-        pstats.Stats(prof).sort_stats("tottime").print_stats(15)
-
-    # ---------------------------------------------------------------- real time
-    arrivals.clear()
     procs = [start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false"),
              start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite]")]
     end = time.monotonic() + 30
     while time.monotonic() < end and not arrivals:
         ex.spin_once(timeout_sec=0.01)
     t0 = time.monotonic()
-    while time.monotonic() < t0 + a.realtime_seconds + 1.0:
+    while time.monotonic() < t0 + seconds + 1.0:
         ex.spin_once(timeout_sec=0.005)
     rss = {n: rss_mb(p.pid) for n, p in zip(("satellite", "arm"), procs, strict=True)}
     stop(procs)
@@ -172,6 +317,51 @@ def main() -> None:
           f"ms, max {periods.max():.3f} ms (receiver side, includes the observer's own jitter)")
     print("RSS (MB, real time): " + ", ".join(f"{k} {v:.0f}" for k, v in rss.items()))
     rclpy.try_shutdown()
+
+
+def _report(name: str, runs: list[dict[str, float]]) -> None:
+    rates = [r["rate"] for r in runs]
+    print(f"{name}: median {statistics.median(rates):.3f} sim s / wall s over {len(rates)} runs "
+          f"(min {min(rates):.3f}, max {max(rates):.3f}; each: {', '.join(f'{x:.3f}' for x in rates)})")
+    extra = {k: v for k, v in runs[-1].items() if k != "rate"}
+    print(f"  last run: {json.dumps(extra)}")
+
+
+def main() -> None:
+    """Command line: see the module docstring."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--modes", default="sim,suite")
+    ap.add_argument("--sim-seconds", type=float, default=4.0)
+    ap.add_argument("--suite-seconds", type=float, default=6.0)
+    ap.add_argument("--realtime-seconds", type=float, default=5.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--clients", default="rclpy,lean", help="trivial client executors (sim mode): rclpy "
+                    "(SingleThreadedExecutor) and/or lean (ros_util.LeanExecutor)")
+    ap.add_argument("--pyspy", type=Path, default=None, help="py-spy the nodes of the first sim run into DIR")
+    ap.add_argument("--pyspy-suite", type=Path, default=None, help="py-spy the nodes of the first suite run")
+    a = ap.parse_args()
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    modes = a.modes.split(",")
+    print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
+    if "sim" in modes:
+        for kind in a.clients.split(","):
+            runs = [run_sim(a.sim_seconds, a.pyspy / kind if i == 0 and a.pyspy else None, kind)
+                    for i in range(a.repeats)]
+            _report(f"lockstep, 3 sim nodes + trivial client ({kind}), {a.sim_seconds:g} sim s", runs)
+        if a.pyspy is not None:
+            for f in sorted(a.pyspy.glob("*/*.txt")):
+                print(summarize_pyspy(f))
+    if "suite" in modes:
+        runs = [run_suite_once(a.suite_seconds, a.pyspy_suite if i == 0 else None) for i in range(a.repeats)]
+        _report(f"lockstep, full suite (recorder, controller, contact, satellite, arm), {a.suite_seconds:g} sim s",
+                runs)
+        if a.pyspy_suite is not None:
+            for f in sorted(a.pyspy_suite.glob("*.txt")):
+                print(summarize_pyspy(f))
+    if "realtime" in modes:
+        run_realtime(a.realtime_seconds)
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -13,8 +13,14 @@ Lockstep (DESIGN.md protocol; this node is the clock master and publishes ``/clo
    counted);
 2. wait up to ``lockstep_timeout`` wall seconds for ``/arm/effort_cmd`` stamped ``t`` (a miss: zero torque,
    counted; no wait when nobody publishes effort commands, so the simulation advances without a controller);
-3. ``ArmPart.step(tau, contact(t))``, then publish ``/sim/arm_to_satellite``, ``/arm/joint_states`` and
-   ``/clock``, all stamped ``t + 1 ms``.
+3. ``ArmPart.step(tau, contact(t))``, then publish ``/arm/joint_states`` and ``/clock`` stamped ``t + 1 ms``
+   (in that order: the joint state is what the controller waits for); the coupling sample of ``t + 1 ms`` goes
+   to ``/sim/arm_to_satellite`` with the other samples of the satellite period, in one message at the satellite
+   tick (the satellite needs them only then; see ``_publish``).
+
+Every message is published as pre-serialized CDR bytes (zeroed padding; :mod:`space_robot_control.ros_util`)
+and the node waits with a :class:`~space_robot_control.ros_util.LeanExecutor`: both are measured in
+``bench/lockstep.py``.
 
 This is :class:`satellite_sim.plant.SplitPlant`'s order, so the trajectory equals the offline split plant's.
 The contact wrench of step ``t`` is the latched schedule of the contact node evaluated at ``t``
@@ -42,7 +48,6 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import WrenchStamped
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -56,7 +61,6 @@ from satellite_sim.satellite_node import (
     SAT_CONFIG_TOPIC,
     SAT_TO_ARM_TOPIC,
     PublisherCount,
-    array_msg,
     build_robot,
     common_param_specs,
     finite_vector,
@@ -71,13 +75,15 @@ from space_robot_control.ros_util import (
     QOS_PUB,
     QOS_SUB,
     Diagnostics,
+    JointStateCdr,
+    LeanExecutor,
     ParamSpec,
     StampedInbox,
     declare_parameters,
     drain,
-    ns_to_stamp,
     run_node,
-    serialize_joint_state,
+    serialize_clock,
+    serialize_float64_multiarray,
     spin_until,
     stamp_to_ns,
 )
@@ -151,9 +157,10 @@ class ArmNode(Node):
         self.diag = Diagnostics(self, expected_rate=p["rate"],
                                 warn_keys=("misses", "dropped_effort_cmd", "dropped_contact", "dropped_coupling",
                                            "coupling_misses", "command_timeouts"))
-        self.executor_ = SingleThreadedExecutor()
+        self.executor_ = LeanExecutor()
         self.executor_.add_node(self)
-        self._clock_msg = Clock()
+        self._js_cdr = JointStateCdr("", self.joint_names)
+        self._a2s_batch: list[np.ndarray] = []  # lockstep: the samples since the last satellite tick
         self._was_timed_out = False
         self.stamp_base_ns = 0
         self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, effects {p['effects']}, contact from "
@@ -274,16 +281,21 @@ class ArmNode(Node):
     def _publish(self, coupling: Any, joint_state: bool = True) -> None:
         part = self.part
         assert part is not None
-        self.a2s_pub.publish(array_msg(coupling.to_array()))
         stamp_ns = self.stamp_base_ns + self._t_ns()
-        if joint_state:
+        if joint_state:  # first: the controller's answer to it is the next wait of this loop
             m = part.measure()
             # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
-            self.js_pub.publish(serialize_joint_state(stamp_ns, "", self.joint_names, m.position, m.velocity,
-                                                      m.effort))
-        if self.clock_pub is not None:
-            self._clock_msg.clock = ns_to_stamp(stamp_ns)
-            self.clock_pub.publish(self._clock_msg)
+            self.js_pub.publish(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
+        # Coupling: in lockstep the satellite integrates [t - 4 ms, t] only once the sample stamped t (its tick) is
+        # in, so the samples of a satellite period travel together in one message at the tick (one message per
+        # 4 ms instead of 4; the same values, so the same trajectory). Real time, or no satellite: every step.
+        self._a2s_batch.append(coupling.to_array())
+        if not (self.lockstep and self.satellite_present) or part.steps % self.ratio == 0:
+            batch = self._a2s_batch
+            self.a2s_pub.publish(serialize_float64_multiarray(batch[0] if len(batch) == 1 else np.concatenate(batch)))
+            self._a2s_batch = []
+        if self.clock_pub is not None:  # last: nobody in the lockstep loop waits for it
+            self.clock_pub.publish(serialize_clock(stamp_ns))
 
     def _contact(self, t_ns: int) -> np.ndarray | None:
         if self.contact_from_schedule:

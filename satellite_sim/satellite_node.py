@@ -12,11 +12,16 @@ plant time ``t`` travels in the data, so the coupling is independent of the ROS 
 =============================  ==========================  =======================================  ==========
 topic                          publisher -> subscriber     content                                   QoS
 =============================  ==========================  =======================================  ==========
-``/sim/arm_to_satellite``      arm -> satellite, 1 kHz     :class:`ArmToSatellite` (flat float64)     QOS_PUB/SUB
-``/sim/satellite_to_arm``      satellite -> arm, 250 Hz    :class:`SatelliteToArm` (flat float64)     QOS_PUB/SUB
+``/sim/arm_to_satellite``      arm -> satellite, 1 kHz     :class:`ArmToSatellite` (flat float64)     QOS_COUPLING
+``/sim/satellite_to_arm``      satellite -> arm, 250 Hz    :class:`SatelliteToArm` (flat float64)     QOS_COUPLING
 ``/sim/satellite_config``      satellite -> arm, latched   :data:`CONFIG_FIELDS` (21 float64)        QOS_LATCHED
 ``/sim/contact_schedule``      contact -> arm, latched     see :mod:`satellite_sim.contact_node`     QOS_LATCHED
 =============================  ==========================  =======================================  ==========
+
+``/sim/arm_to_satellite`` carries one or more samples concatenated (22 float64 each, oldest first): in lockstep the
+arm node sends the samples of a satellite period together at the tick (one message per 4 ms), in real time each
+sample as it is computed. Everything is published as pre-serialized CDR bytes, and in lockstep with
+``use_sim_time`` the node's ROS time is its plant time (no ``/clock`` subscription; see ``_use_plant_clock``).
 
 The momentum split needs the full mass properties in both nodes: the satellite node owns the satellite's mass,
 inertia and initial base state (its parameters) and publishes them latched on ``/sim/satellite_config``; the arm
@@ -47,8 +52,8 @@ import numpy as np
 import pinocchio as pin
 from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
 from satellite_sim.effects import FacilityEffects
@@ -60,14 +65,16 @@ from space_robot_control.ros_util import (
     QOS_PUB,
     QOS_SUB,
     Diagnostics,
+    LeanExecutor,
     ParamSpec,
+    StampedCdr,
     StampedInbox,
     check_positive_definite,
     declare_parameters,
     drain,
     inertia_matrix,
     run_node,
-    serialize_odometry,
+    serialize_float64_multiarray,
     spin_until,
     stamp_to_ns,
 )
@@ -168,7 +175,7 @@ class PublisherCount:
         return self._value
 
 
-def wait_for_graph(node: Node, executor: SingleThreadedExecutor, checks: dict[str, Any], timeout: float,
+def wait_for_graph(node: Node, executor: Any, checks: dict[str, Any], timeout: float,
                    settle: float) -> list[str]:
     """Spin until every ``checks[name]()`` is true (or ``timeout``), then ``settle`` s more; return the missing."""
     deadline = time.monotonic() + timeout
@@ -245,9 +252,11 @@ class SatelliteNode(Node):
         self.diag = Diagnostics(self, expected_rate=p["rate"],
                                 warn_keys=("misses", "dropped_wrench_cmd", "dropped_coupling", "command_timeouts",
                                            "interpolated_samples"))
-        self.executor_ = SingleThreadedExecutor()
+        self.executor_ = LeanExecutor()
         self.executor_.add_node(self)
         self._set_covariance()
+        self._odom_cdr = StampedCdr("world", 85, lambda w: w.string("base_link"))  # pose 7, cov 36, twist 6, cov 36
+        self._plant_clock = self.lockstep and self._use_plant_clock()
         self.stamp_base_ns = 0  # lockstep: stamps are the plant time; real time: system time at the start
         inertia = inertia_matrix(p["inertia"])
         cfg = np.concatenate([[self.dt_ns * 1e-9, p["mass"]], np.diag(inertia), [inertia[0, 1], inertia[0, 2],
@@ -267,6 +276,31 @@ class SatelliteNode(Node):
             tc[7 * i] = s * s
         self._pose_cov = np.array(pc)
         self._twist_cov = np.array(tc)
+
+    def _use_plant_clock(self) -> bool:
+        """Lockstep with ``use_sim_time``: take the ROS time from the plant instead of ``/clock``.
+
+        In lockstep this node's plant time at a tick is the simulated time itself (the arm node's ``/clock`` at
+        that step carries the same integer nanoseconds), so the node's ROS time is set from it at every tick
+        (through rclpy's TimeSource, as a ``/clock`` message would) and the 1 kHz ``/clock`` subscription, which
+        woke the node every simulated millisecond for nothing else, is dropped. ``use_sim_time`` stays true;
+        between ticks the clock reads the last tick (it stamps only the 1 Hz diagnostics).
+        """
+        ts = getattr(self, "_time_source", None)
+        sub = getattr(ts, "_clock_sub", None)
+        if ts is None or sub is None or not ts.ros_time_is_active:
+            return False
+        self.destroy_subscription(sub)
+        ts._clock_sub = None
+        self._time_source_ = ts
+        self._clock_msg = Clock()
+        return True
+
+    def _set_plant_time(self, t_ns: int) -> None:
+        if self._plant_clock:
+            c = self._clock_msg.clock
+            c.sec, c.nanosec = t_ns // 1_000_000_000, t_ns % 1_000_000_000
+            self._time_source_.clock_callback(self._clock_msg)
 
     def _drop(self, key: str, reason: str) -> None:
         self.diag.count(key)
@@ -289,10 +323,18 @@ class SatelliteNode(Node):
     def _on_arm(self, msg: Float64MultiArray) -> None:
         self.received += 1
         try:
-            m = ArmToSatellite.from_array(np.asarray(msg.data, dtype=float))
+            data = np.asarray(msg.data, dtype=float)
+            size = ArmToSatellite.SIZE
+            if data.size == 0 or data.size % size:
+                raise ValueError(f"{data.size} values, expected a multiple of {size}")
+            samples = [ArmToSatellite.from_array(data[i:i + size]) for i in range(0, data.size, size)]
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_coupling", f"bad {ARM_TO_SAT_TOPIC} message ({exc})")
             return
+        for m in samples:  # one sample, or (lockstep) the samples of a satellite period, oldest first
+            self._on_arm_sample(m)
+
+    def _on_arm_sample(self, m: ArmToSatellite) -> None:
         t_ns = round(m.t * 1e9)
         if t_ns == 0:  # the start signal of a run (the arm's initial joint state)
             if self.part is not None:
@@ -359,15 +401,18 @@ class SatelliteNode(Node):
         assert self.part is not None
         o = self.part.odometry()
         # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
-        self.odom_pub.publish(serialize_odometry(self.stamp_base_ns + self._t_ns(), "world", "base_link",
-                                                 o.position, o.quaternion, o.twist, self._pose_cov, self._twist_cov))
+        t_ns = self.stamp_base_ns + self._t_ns()
+        self._set_plant_time(t_ns)
+        self.odom_pub.publish(self._odom_cdr.pack_array(
+            t_ns // 1_000_000_000, t_ns % 1_000_000_000,
+            np.concatenate((o.position, o.quaternion, self._pose_cov, o.twist, self._twist_cov))))
 
     def _command_and_send(self, wrench: np.ndarray | None) -> None:
         assert self.part is not None
         if self._run_id != self._started_run:
             return  # a new run started while this step waited: leave its part untouched
         m = self.part.command(wrench)
-        self.s2a_pub.publish(array_msg(m.to_array()))
+        self.s2a_pub.publish(serialize_float64_multiarray(m.to_array()))
         self.diag.tick()
 
     def _lockstep_command(self) -> np.ndarray | None:

@@ -36,6 +36,10 @@ Between boundaries the base state is propagated by momentum conservation (the es
 wrench the satellite node actually holds: each published ``/satellite/wrench_cmd`` from its stamp on.
 If a boundary's odometry never comes (the satellite missed it), the next joint state abandons that step
 (counted ``abandoned_steps``; the arm node has already counted a miss). A late odometry is still answered.
+With ``use_sim_time`` the node's ROS time follows the stamps of the states it answers (they are the simulated
+time), so it does not subscribe to ``/clock`` (see ``_use_stamp_clock``). Commands and telemetry are published
+as pre-serialized CDR bytes and the node spins a :class:`~space_robot_control.ros_util.LeanExecutor`
+(``run_node``); both are measured in ``bench/lockstep.py``.
 
 Real time (``mode: realtime``, system clock)
 ---------------------------------------------
@@ -67,7 +71,6 @@ refused change gives the reason and leaves every old value in place. ``mode``, `
 
 from __future__ import annotations
 
-import array
 import math
 import time
 from collections import deque
@@ -79,6 +82,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
@@ -91,9 +95,12 @@ from space_robot_control.ros_util import (
     QOS_SUB,
     Diagnostics,
     ParamSpec,
+    StampedCdr,
     declare_parameters,
+    effort_command_cdr,
     run_node,
     sec_to_ns,
+    serialize_float64,
 )
 
 NODE_NAME = "controller_node"
@@ -239,19 +246,13 @@ class ControllerNode(Node):
         self._ee_pub = self.create_publisher(PoseStamped, "/controller/ee_pose", QOS_PUB)
         self._manip_pub = self.create_publisher(Float64, "/controller/manipulability", QOS_PUB)
         self._target_pub = self.create_publisher(PoseStamped, "/controller/target", QOS_LATCHED)
-        self._effort_msg = JointState()
-        self._effort_msg.name = list(self._names)
-        self._zero_effort = array.array("d", bytes(8 * self.n))
-        self._wrench_msg = WrenchStamped()
-        self._wrench_msg.header.frame_id = BASE_FRAME
-        self._com_msg = PointStamped()
-        self._vc_msg = Vector3Stamped()
-        self._ht_msg = Vector3Stamped()
-        self._hr_msg = Vector3Stamped()
-        self._ee_msg = PoseStamped()
-        for m in (self._com_msg, self._vc_msg, self._ht_msg, self._hr_msg, self._ee_msg):
-            m.header.frame_id = WORLD_FRAME
-        self._manip_msg = Float64()
+        # every per-step message is published as pre-serialized CDR bytes (constant parts serialized once, zeroed
+        # padding): a fraction of the cost of filling and converting a message object (bench/lockstep.py)
+        self._effort_cdr = effort_command_cdr(self._names)
+        self._zero_effort = (0.0,) * self.n
+        self._wrench_cdr = StampedCdr(BASE_FRAME, 6)
+        self._point_cdr = StampedCdr(WORLD_FRAME, 3)  # PointStamped and Vector3Stamped: the same layout
+        self._pose_cdr = StampedCdr(WORLD_FRAME, 7)
 
         # ---- state of the adapter
         self.watchdog = "waiting_for_inputs"
@@ -275,6 +276,7 @@ class ControllerNode(Node):
         self.create_subscription(JointState, "/arm/joint_states", self._on_joint_state, QOS_SUB)
         self.create_subscription(Odometry, "/satellite/odom", self._on_odom, QOS_SUB)
         self.create_subscription(PoseStamped, "/controller/target_pose", self._on_target_pose, QOS_SUB)
+        self._stamp_clock = self.mode == "lockstep" and self._use_stamp_clock()
         self._timer = None
         if self.mode == "realtime":
             self._last_tick_ns: int | None = None
@@ -284,9 +286,35 @@ class ControllerNode(Node):
             f"state timeout {p['state_timeout']} s, {self.n} joints {self._names}")
 
     # ================================================================== bookkeeping
+    def _use_stamp_clock(self) -> bool:
+        """Lockstep with ``use_sim_time``: the node's ROS time is the stamp of the newest state, not ``/clock``.
+
+        In lockstep the simulator stamps every joint state with the simulated time it publishes on ``/clock`` for
+        that step (DESIGN.md: messages are stamped with the simulator's ROS time), so setting the ROS time from the
+        stamps (through rclpy's TimeSource, as a ``/clock`` message would) gives the same time without the 1 kHz
+        ``/clock`` subscription, which woke the node a second time every simulated millisecond. ``use_sim_time``
+        stays true; a new run (stamps going backwards) sets the time back, as ``/clock`` would.
+        """
+        ts = getattr(self, "_time_source", None)
+        sub = getattr(ts, "_clock_sub", None)
+        if ts is None or sub is None or not ts.ros_time_is_active:
+            return False
+        self.destroy_subscription(sub)
+        ts._clock_sub = None
+        self._ts = ts
+        self._clock_msg = ClockMsg()
+        return True
+
+    def _advance_clock(self, t: int, stamp: Any) -> None:
+        if self._stamp_clock and t > self._clock_ns:
+            self._clock_ns = t
+            self._clock_msg.clock = stamp
+            self._ts.clock_callback(self._clock_msg)
+
     def _reset_run_state(self) -> None:
         """Forget every sample and the estimate (start-up, or a stamp that went backwards: a new run)."""
         self.est = BaseStateEstimator(self.robot)
+        self._clock_ns = -1  # lockstep: the newest stamp the ROS time was set to (see _use_stamp_clock)
         self._joints: dict[int, _Sample] = {}
         self._odoms: dict[int, _Sample] = {}
         self._first_ns: int | None = None
@@ -382,6 +410,7 @@ class ControllerNode(Node):
                 return
             self._new_run("/arm/joint_states", t, self._seen_joint_ns)
         self._seen_joint_ns = t
+        self._advance_clock(t, stamp)
         if self._first_ns is None:
             self._first_ns = t
         parsed = self._parse_joints(msg)
@@ -420,6 +449,7 @@ class ControllerNode(Node):
                 return
             self._new_run("/satellite/odom", t, self._seen_odom_ns)
         self._seen_odom_ns = t
+        self._advance_clock(t, stamp)
         if self._first_ns is None:
             self._first_ns = t
         parsed = self._parse_odom(msg)
@@ -571,9 +601,7 @@ class ControllerNode(Node):
         """Zero torque and/or zero base wrench (free floating) for the given samples; watchdog ``reason``."""
         if j is not None:
             j.answered = True
-            self._effort_msg.header.stamp = j.stamp
-            self._effort_msg.effort = self._zero_effort
-            self._effort_pub.publish(self._effort_msg)
+            self._publish_zero_effort(j.stamp)
             if reason != "waiting_for_inputs":
                 self.diag.count("watchdog_zero_commands")
         if o is not None:
@@ -623,9 +651,7 @@ class ControllerNode(Node):
             if not self.est.ready:
                 reason = "waiting_for_inputs"
         if reason is not None:
-            self._effort_msg.header.stamp = stamp
-            self._effort_msg.effort = self._zero_effort
-            self._effort_pub.publish(self._effort_msg)
+            self._publish_zero_effort(stamp)
             self._steps += 1
             if reason != "waiting_for_inputs":
                 self.diag.count("watchdog_zero_commands")
@@ -641,9 +667,7 @@ class ControllerNode(Node):
         q, v = self.est.estimate()
         result = self._compute(q, v, stamp)
         if result is None:
-            self._effort_msg.header.stamp = stamp
-            self._effort_msg.effort = self._zero_effort
-            self._effort_pub.publish(self._effort_msg)
+            self._publish_zero_effort(stamp)
             zero = np.zeros(3)
             self._publish_wrench(stamp, zero, zero)
             self._record_wrench(now_ns * 1e-9, zero, zero)
@@ -703,18 +727,13 @@ class ControllerNode(Node):
         self._target_pub.publish(msg)
 
     def _publish_effort(self, stamp: Any, tau: np.ndarray) -> None:
-        m = self._effort_msg
-        m.header.stamp = stamp
-        m.effort = array.array("d", tau.tobytes())
-        self._effort_pub.publish(m)
+        self._effort_pub.publish(self._effort_cdr.pack_array(stamp.sec, stamp.nanosec, tau))
+
+    def _publish_zero_effort(self, stamp: Any) -> None:
+        self._effort_pub.publish(self._effort_cdr.pack(stamp.sec, stamp.nanosec, self._zero_effort))
 
     def _publish_wrench(self, stamp: Any, f_b: np.ndarray, tau_b: np.ndarray) -> None:
-        m = self._wrench_msg
-        m.header.stamp = stamp
-        f, tq = m.wrench.force, m.wrench.torque
-        f.x, f.y, f.z = f_b.tolist()
-        tq.x, tq.y, tq.z = tau_b.tolist()
-        self._wrench_pub.publish(m)
+        self._wrench_pub.publish(self._wrench_cdr.pack_array(stamp.sec, stamp.nanosec, np.concatenate((f_b, tau_b))))
 
     def _record_wrench(self, t: float, f_b: np.ndarray, tau_b: np.ndarray) -> None:
         """The base wrench the satellite applies from ``t`` on (it holds each command for its step)."""
@@ -740,37 +759,16 @@ class ControllerNode(Node):
         self.diag.tick()
 
     def _publish_telemetry(self, stamp: Any, state: SpaceRobotState) -> None:
-        m = self._com_msg
-        m.header.stamp = stamp
-        pt = m.point
-        pt.x, pt.y, pt.z = state.com_position.tolist()
-        self._com_pub.publish(m)
-        htx, hty, htz, hrx, hry, hrz = state.momentum.tolist()
-        inv_m = 1.0 / self.robot.mass
-        m = self._vc_msg
-        m.header.stamp = stamp
-        vec = m.vector
-        vec.x, vec.y, vec.z = htx * inv_m, hty * inv_m, htz * inv_m
-        self._vc_pub.publish(m)
-        m = self._ht_msg
-        m.header.stamp = stamp
-        vec = m.vector
-        vec.x, vec.y, vec.z = htx, hty, htz
-        self._ht_pub.publish(m)
-        m = self._hr_msg
-        m.header.stamp = stamp
-        vec = m.vector
-        vec.x, vec.y, vec.z = hrx, hry, hrz
-        self._hr_pub.publish(m)
-        m = self._ee_msg
-        m.header.stamp = stamp
-        pose = m.pose
-        pos, o = pose.position, pose.orientation
-        pos.x, pos.y, pos.z = state.ee_position.tolist()
-        o.x, o.y, o.z, o.w = state.ee_quaternion.tolist()
-        self._ee_pub.publish(m)
-        self._manip_msg.data = float(state.manipulability)
-        self._manip_pub.publish(self._manip_msg)
+        sec, nsec = stamp.sec, stamp.nanosec
+        point = self._point_cdr
+        self._com_pub.publish(point.pack_array(sec, nsec, state.com_position))
+        h = state.momentum
+        self._vc_pub.publish(point.pack_array(sec, nsec, h[:3] * (1.0 / self.robot.mass)))
+        self._ht_pub.publish(point.pack_array(sec, nsec, h[:3]))
+        self._hr_pub.publish(point.pack_array(sec, nsec, h[3:]))
+        self._ee_pub.publish(self._pose_cdr.pack_array(sec, nsec, np.concatenate((state.ee_position,
+                                                                                 state.ee_quaternion))))
+        self._manip_pub.publish(serialize_float64(float(state.manipulability)))
 
     def _set_watchdog(self, reason: str) -> None:
         if reason == self.watchdog:

@@ -632,6 +632,340 @@ def serialize_wrench_stamped(stamp_ns: int, frame_id: str, wrench: Any) -> bytes
     return w.bytes()
 
 
+_CDR_LE = b"\x00\x01\x00\x00"
+_STAMP = struct.Struct("<iI")
+_SEQ_HEAD = struct.Struct("<III")
+
+
+def serialize_clock(stamp_ns: int) -> bytes:
+    """CDR bytes of a rosgraph_msgs/Clock (no padding at all: 4 + 8 bytes)."""
+    return _CDR_LE + _STAMP.pack(stamp_ns // NS_PER_S, stamp_ns % NS_PER_S)
+
+
+def serialize_float64_multiarray(values: Any) -> bytes:
+    """CDR bytes of a std_msgs/Float64MultiArray with an empty layout and ``values`` as data (zeroed padding)."""
+    a = np.ascontiguousarray(values, dtype="<f8").ravel()
+    if a.size == 0:
+        return _CDR_LE + _SEQ_HEAD.pack(0, 0, 0)
+    return _CDR_LE + _SEQ_HEAD.pack(0, 0, a.size) + b"\x00\x00\x00\x00" + a.tobytes()
+
+
+class StampedCdr:
+    """Fast CDR bytes of a message laid out as a ``std_msgs/Header``, constant fields, then ``n`` float64.
+
+    The constant part (``frame_id`` and what ``middle(writer)`` writes, e.g. a JointState's names) is serialized
+    once with :class:`CdrWriter` (zeroed padding); each :meth:`pack` only writes the stamp and the doubles, so the
+    bytes are those :class:`CdrWriter` would produce, about 10x faster. Covers PointStamped, Vector3Stamped
+    (n = 3), PoseStamped (7), WrenchStamped (6), Odometry (child_frame_id as ``middle``; 7 + 36 + 6 + 36) and a
+    JointState with only ``name`` and ``effort`` (``middle`` writes the names and the two empty sequences and the
+    effort length). ``n`` must be > 0 (the doubles are 8-aligned after the constant part).
+    """
+
+    def __init__(self, frame_id: str, n: int, middle: Callable[[CdrWriter], None] | None = None) -> None:
+        if n <= 0:
+            raise ValueError(f"StampedCdr needs n > 0 doubles, got {n}")
+        w = CdrWriter()
+        w.header(0, frame_id)
+        if middle is not None:
+            middle(w)
+        w._align(8)
+        self._prefix = bytearray(w.buf)
+        self.n = n
+        self._doubles = struct.Struct(f"<{n}d")
+
+    def pack(self, sec: int, nanosec: int, values: Sequence[float]) -> bytes:
+        """The message bytes for stamp ``(sec, nanosec)`` and the ``n`` doubles ``values`` (a sequence of floats)."""
+        _STAMP.pack_into(self._prefix, 4, sec, nanosec)
+        return bytes(self._prefix) + self._doubles.pack(*values)
+
+    def pack_array(self, sec: int, nanosec: int, values: np.ndarray) -> bytes:
+        """Like :meth:`pack`, the doubles from a float64 array of size ``n`` (no Python floats made)."""
+        a = np.ascontiguousarray(values, dtype="<f8")
+        if a.size != self.n:
+            raise ValueError(f"expected {self.n} doubles, got {a.size}")
+        _STAMP.pack_into(self._prefix, 4, sec, nanosec)
+        return bytes(self._prefix) + a.tobytes()
+
+
+class JointStateCdr:
+    """Fast CDR bytes of a sensor_msgs/JointState with fixed names and ``n`` positions, velocities and efforts.
+
+    Same bytes as :func:`serialize_joint_state` (zeroed padding), the names serialized once.
+    """
+
+    def __init__(self, frame_id: str, names: Sequence[str]) -> None:
+        n = len(names)
+        w = CdrWriter()
+        w.header(0, frame_id)
+        w.string_seq(names)
+        w.u32(n)
+        if n:
+            w._align(8)
+        self._prefix = bytearray(w.buf)
+        self.n = n
+        self._between = struct.pack("<II", n, 0) if n else struct.pack("<I", 0)  # the next length, its padding
+
+    def pack(self, stamp_ns: int, position: np.ndarray, velocity: np.ndarray, effort: np.ndarray) -> bytes:
+        """The message bytes (``stamp_ns`` integer ns; the three float64 arrays of size ``n``)."""
+        n = self.n
+        p, v, e = (np.ascontiguousarray(x, dtype="<f8") for x in (position, velocity, effort))
+        if p.size != n or v.size != n or e.size != n:
+            raise ValueError(f"JointState of {n} joints: got {p.size}, {v.size}, {e.size} values")
+        _STAMP.pack_into(self._prefix, 4, stamp_ns // NS_PER_S, stamp_ns % NS_PER_S)
+        b = self._between
+        return b"".join((self._prefix, p.tobytes(), b, v.tobytes(), b, e.tobytes()))
+
+
+def effort_command_cdr(names: Sequence[str]) -> StampedCdr:
+    """A :class:`StampedCdr` for a sensor_msgs/JointState command: ``name`` and ``effort`` filled (frame "")."""
+
+    def middle(w: CdrWriter) -> None:
+        w.string_seq(names)
+        w.u32(0)  # position
+        w.u32(0)  # velocity
+        w.u32(len(names))  # effort length; the doubles follow
+
+    return StampedCdr("", len(names), middle)
+
+
+def serialize_float64(value: float) -> bytes:
+    """CDR bytes of a std_msgs/Float64."""
+    return _CDR_LE + struct.pack("<d", value)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# A lean single-threaded executor
+# --------------------------------------------------------------------------------------------------------------
+
+
+class LeanExecutor:
+    """A single-threaded executor for the project's nodes: one wait, then EVERY ready callback, no Tasks.
+
+    Why: rclpy's ``SingleThreadedExecutor.spin_once`` rebuilds its wait set from every entity of the node (each
+    subscription, timer, parameter service and QoS event handler, each entered as a context manager) for every
+    callback it runs, wraps the callback in a Task/coroutine, and triggers its own guard condition twice per
+    callback, which makes the next wait return at once and rebuild again. With ~30 entities per node that is
+    about 0.1-0.3 ms of Python per message, the dominant cost of a lockstep step (bench/lockstep.py).
+
+    This executor caches the entity lists (rebuilt only after ``wake()``, which rclpy's Node calls whenever an
+    entity is created or destroyed), waits once on a reused ``rcl`` wait set, then takes and runs everything that
+    is ready: a message of each ready subscription, timers, guard conditions, and, at least every
+    ``housekeeping_period`` s, the services (the parameter services keep working) and waitables (QoS event
+    handlers). Callbacks are called directly; a callback that returns a coroutine is run to completion (it may
+    not await anything pending).
+
+    Supported: subscriptions, timers, services, guard conditions, waitables (not service clients: the project's
+    nodes have none; a node with one is refused). Single-threaded only: entities must be created and destroyed
+    from the thread that spins. Callback groups are ignored (everything runs in this one thread, in turn).
+    The interface used by the nodes matches rclpy's executors: ``add_node``, ``remove_node``, ``spin_once``,
+    ``spin``, ``wake``, ``shutdown``, ``context``.
+    """
+
+    def __init__(self, context: Any = None, housekeeping_period: float = 0.05) -> None:
+        from rclpy.guard_condition import GuardCondition
+        from rclpy.impl.implementation_singleton import rclpy_implementation
+        from rclpy.signals import SignalHandlerGuardCondition
+        from rclpy.utilities import get_default_context
+
+        self._rclpy = rclpy_implementation
+        self._context = context if context is not None else get_default_context()
+        self._nodes: list[Node] = []
+        self._guard = GuardCondition(None, None, context=self._context)
+        self._sigint_gc = SignalHandlerGuardCondition(self._context)
+        self._context.on_shutdown(self.wake)
+        self.housekeeping_period = housekeeping_period
+        self._next_house = -math.inf
+        self._dirty = True
+        self._is_shutdown = False
+        self._wait_set: Any = None
+        self._subs: list[Any] = []
+        self._timers: list[Any] = []
+        self._services: list[Any] = []
+        self._guards: list[Any] = []
+        self._waitables: list[Any] = []
+
+    @property
+    def context(self) -> Any:
+        """The rclpy Context of this executor."""
+        return self._context
+
+    def add_node(self, node: Node) -> bool:
+        """Serve ``node``'s callbacks from this executor (``True`` if it was not served yet)."""
+        if node in self._nodes:
+            return False
+        self._nodes.append(node)
+        node.executor = self  # rclpy's Node calls wake() when its entities change
+        self.wake()
+        return True
+
+    def remove_node(self, node: Node) -> None:
+        """Stop serving ``node``."""
+        if node in self._nodes:
+            self._nodes.remove(node)
+            self.wake()
+
+    def get_nodes(self) -> list[Node]:
+        """The nodes served."""
+        return list(self._nodes)
+
+    def wake(self) -> None:
+        """Entities changed (or shutdown): rebuild the wait set before the next wait, and end the current one."""
+        self._dirty = True
+        guard = self._guard
+        if guard is not None:
+            try:
+                guard.trigger()
+            except Exception:  # noqa: BLE001 - destroyed at shutdown
+                pass
+
+    def _rebuild(self) -> None:
+        subs, timers, services, guards, waitables = [], [], [], [], []
+        for node in self._nodes:
+            if next(iter(node.clients), None) is not None:
+                raise RuntimeError(f"LeanExecutor does not serve service clients (node {node.get_name()})")
+            subs += [(s.handle, s) for s in node.subscriptions]
+            timers += [(t.handle, t) for t in node.timers]
+            services += [(s.handle, s) for s in node.services]
+            guards += [(g.handle, g) for g in node.guards]
+            waitables += list(node.waitables)
+        n_events = 0
+        n_subs, n_guards, n_timers, n_services = len(subs), len(guards) + 2, len(timers), len(services)
+        for w in waitables:
+            k = w.get_num_entities()
+            n_subs += k.num_subscriptions
+            n_guards += k.num_guard_conditions
+            n_timers += k.num_timers
+            n_services += k.num_services
+            n_events += k.num_events
+        self._subs, self._timers, self._services, self._guards, self._waitables = (
+            subs, timers, services, guards, waitables)
+        self._wait_set = self._rclpy.WaitSet(n_subs, n_guards, n_timers, 0, n_services, n_events,
+                                             self._context.handle)
+        self._dirty = False
+
+    def spin_once(self, timeout_sec: float | None = None) -> int:
+        """Wait up to ``timeout_sec`` (``None``: forever; 0: do not block), run all ready callbacks; return how many.
+
+        Subscriptions, timers and guard conditions are in every wait. The housekeeping entities (parameter
+        services, QoS event handlers) are in a wait at least every ``housekeeping_period`` s (the wait is cut
+        short to that): a parameter request or an incompatible-QoS warning is served within that period, and a
+        1 kHz loop does not pay for ~20 rarely ready entities in every wait.
+        """
+        if self._is_shutdown or not self._context.ok():
+            return 0
+        if self._dirty:
+            self._rebuild()
+        ws = self._wait_set
+        ws.clear_entities()
+        for h, _ in self._subs:
+            ws.add_subscription(h)
+        ws.add_guard_condition(self._guard.handle)
+        ws.add_guard_condition(self._sigint_gc.handle)
+        for h, _ in self._guards:
+            ws.add_guard_condition(h)
+        for h, _ in self._timers:
+            ws.add_timer(h)
+        now = time.monotonic()
+        house = now >= self._next_house
+        if house:
+            self._next_house = now + self.housekeeping_period
+            for h, _ in self._services:
+                ws.add_service(h)
+            for w in self._waitables:
+                w.add_to_wait_set(ws)
+            timeout_ns = -1 if timeout_sec is None else max(0, int(timeout_sec * 1e9))
+        else:
+            left = self._next_house - now
+            timeout_ns = int(1e9 * (left if timeout_sec is None or timeout_sec > left else max(0.0, timeout_sec)))
+        ws.wait(timeout_ns)
+        if not self._context.ok():
+            return 0
+        ran = 0
+        subs_ready = ws.get_ready_entities("subscription")
+        if subs_ready:
+            for h, sub in self._subs:
+                if h.pointer in subs_ready:
+                    # one message per ready subscription and wait (as rclpy): a queue that holds more keeps the
+                    # subscription ready, so the next wait returns at once
+                    taken = h.take_message(sub.msg_type, sub.raw)
+                    if taken is None:
+                        continue
+                    cb = sub.callback
+                    _finish(cb(taken[0]) if sub._callback_type is sub.CallbackType.MessageOnly else cb(*taken))
+                    ran += 1
+                    if self._dirty:  # a callback created or destroyed entities: stop, rebuild next time
+                        return ran
+        if self._timers:
+            timers_ready = ws.get_ready_entities("timer")
+            for h, tmr in self._timers:
+                if h.pointer in timers_ready and h.is_timer_ready():
+                    h.call_timer()
+                    _finish(tmr.callback())
+                    ran += 1
+                    if self._dirty:
+                        return ran
+        if self._guards:
+            guards_ready = ws.get_ready_entities("guard_condition")
+            for h, gc in self._guards:
+                if h.pointer in guards_ready and gc.callback is not None:
+                    _finish(gc.callback())
+                    ran += 1
+                    if self._dirty:
+                        return ran
+        if house:
+            services_ready = ws.get_ready_entities("service") if self._services else ()
+            for h, srv in self._services:
+                if h.pointer in services_ready:
+                    request, header = h.service_take_request(srv.srv_type.Request)
+                    if header is None:
+                        continue
+                    response = _finish(srv.callback(request, srv.srv_type.Response()))
+                    srv.send_response(response, header)
+                    ran += 1
+                    if self._dirty:
+                        return ran
+            for w in self._waitables:
+                if w.is_ready(ws):
+                    _finish(w.execute(w.take_data()))
+                    ran += 1
+                    if self._dirty:
+                        return ran
+        return ran
+
+    def spin(self) -> None:
+        """Spin until the context is shut down (or :meth:`shutdown`)."""
+        while not self._is_shutdown and self._context.ok():
+            self.spin_once(0.5)
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        """Stop serving and release the guard conditions."""
+        self._is_shutdown = True
+        for node in list(self._nodes):
+            self.remove_node(node)
+        for attr in ("_guard", "_sigint_gc"):
+            gc = getattr(self, attr)
+            if gc is not None:
+                try:
+                    gc.destroy()
+                except Exception:  # noqa: BLE001 - already gone at shutdown
+                    pass
+                setattr(self, attr, None)
+        return True
+
+
+def _finish(result: Any) -> Any:
+    """The value of a callback: a coroutine is run to completion (it must not wait for anything)."""
+    send = getattr(result, "send", None)
+    if send is None or not hasattr(result, "__await__"):
+        return result
+    try:
+        send(None)
+    except StopIteration as stop:
+        return stop.value
+    result.close()
+    raise RuntimeError("LeanExecutor: a coroutine callback awaited something pending (not supported)")
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Lockstep helpers
 # --------------------------------------------------------------------------------------------------------------
@@ -725,7 +1059,7 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
     """Build ``node_cls()``, spin it, and shut down cleanly on SIGINT/SIGTERM; return the exit code.
 
     A node may define ``run()`` (its own loop, e.g. the lockstep loop; it must return when ``rclpy.ok()`` is
-    false); otherwise it is spun with a SingleThreadedExecutor. A ``ValueError`` from the constructor (refused
+    false); otherwise it is spun with a :class:`LeanExecutor`. A ``ValueError`` from the constructor (refused
     parameters) is printed as ``<node>: refused: <reason>`` on stderr and gives exit code 2.
     """
     rclpy.init(args=args if args is not None else sys.argv)
@@ -742,7 +1076,9 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
         if callable(runner):
             runner()
         else:
-            rclpy.spin(node)
+            executor = LeanExecutor(context=node.context)
+            executor.add_node(node)
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
