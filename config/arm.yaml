@@ -12,6 +12,7 @@
     effects: ideal              # ideal | facility
     effects_seed: 0
     wait_for: [satellite, controller]   # start-up: satellite, controller, contact
+    min_state_subscribers: 0    # start-up: also wait for this many matched /arm/joint_states readers
     startup_timeout: 10.0
     start_delay: 0.5
     contact_source: auto        # auto | schedule | topic

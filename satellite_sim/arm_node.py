@@ -105,6 +105,9 @@ def _arm_specs() -> list[ParamSpec]:
                   "the satellite node's /sim/ topics and config; controller: an /arm/effort_cmd publisher and a "
                   "joint_states subscriber; contact: the contact schedule; none: do not wait)",
                   choices=("satellite", "controller", "contact", "none"), read_only=True),
+        ParamSpec("min_state_subscribers", 0, "lockstep start-up: also wait until this many readers are matched to "
+                  "/arm/joint_states (e.g. 2: the controller and a recorder, so the bag holds t = 0)", lo=0, hi=100,
+                  read_only=True),
         ParamSpec("coupling_timeout", 2.0, "lockstep: wall seconds to wait for the satellite's message of a tick "
                   "before going on without it (counted)", lo=1e-3, hi=600.0, unit="s"),
         ParamSpec("contact_source", "auto", "auto (schedule in lockstep, topic in real time), schedule (the "
@@ -144,8 +147,9 @@ class ArmNode(Node):
         self.js_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, QOS_PUB)
         self.a2s_pub = self.create_publisher(Float64MultiArray, ARM_TO_SAT_TOPIC, QOS_COUPLING)
         self.clock_pub = self.create_publisher(Clock, "/clock", QOS_CLOCK) if self.lockstep else None
-        self.create_subscription(JointState, EFFORT_CMD_TOPIC, self._on_effort, QOS_SUB)
-        self.create_subscription(Float64MultiArray, SAT_TO_ARM_TOPIC, self._on_satellite, QOS_COUPLING)
+        self.effort_sub = self.create_subscription(JointState, EFFORT_CMD_TOPIC, self._on_effort, QOS_SUB)
+        self.s2a_sub = self.create_subscription(Float64MultiArray, SAT_TO_ARM_TOPIC, self._on_satellite,
+                                                QOS_COUPLING)
         self.create_subscription(Float64MultiArray, SAT_CONFIG_TOPIC, self._on_config, QOS_LATCHED)
         self.create_subscription(Float64MultiArray, SCHEDULE_TOPIC, self._on_schedule, QOS_LATCHED)
         self.create_subscription(WrenchStamped, CONTACT_TOPIC, self._on_contact, QOS_SUB)
@@ -262,13 +266,20 @@ class ArmNode(Node):
     def _wait_participants(self) -> None:
         checks: dict[str, Any] = {}
         wait_for = self.params["wait_for"]
+        # Matched endpoints, not only discovered ones (get_subscription_count / get_publisher_count count the
+        # DDS matches): the t = 0 messages are VOLATILE, so a reader matched a moment too late would miss the
+        # start signal and the run would begin without the satellite or with a controller miss.
         if "satellite" in wait_for:
             checks["satellite"] = lambda: (self.sat_config is not None
-                                           and self.count_subscribers(ARM_TO_SAT_TOPIC) > 0
-                                           and self.count_publishers(SAT_TO_ARM_TOPIC) > 0)
+                                           and self.a2s_pub.get_subscription_count() > 0
+                                           and self.s2a_sub.get_publisher_count() > 0)
         if "controller" in wait_for:
-            checks["controller"] = lambda: (self.count_publishers(EFFORT_CMD_TOPIC) > 0
-                                            and self.count_subscribers(JOINT_STATES_TOPIC) > 0)
+            checks["controller"] = lambda: (self.effort_sub.get_publisher_count() > 0
+                                            and self.js_pub.get_subscription_count() > 0)
+        n_readers = self.params["min_state_subscribers"]
+        if n_readers > 0:
+            checks[f"{n_readers} readers of {JOINT_STATES_TOPIC}"] = (
+                lambda: self.js_pub.get_subscription_count() >= n_readers)
         if "contact" in wait_for:
             checks["contact"] = lambda: self.schedule_received
         wait_for_graph(self, self.executor_, checks, self.params["startup_timeout"], self.params["start_delay"])

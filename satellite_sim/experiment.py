@@ -253,7 +253,8 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     w_t, w = run["/satellite/wrench_cmd"].t, run["/satellite/wrench_cmd"].y
     if len(com_t) == 0:
         raise ValueError(f"{bag}: no /controller/com messages: not a run of this project's controller?")
-    t0 = com_t[0]
+    # the run's t = 0: the earliest stamp of any topic (0 in lockstep and offline; the start time in real time)
+    t0 = min(series.t[0] for series in run.values() if len(series.t))
     ends = [c.start for c in scenario.contacts[1:]] + [com_t[-1] - t0 + 1e-3]
 
     def base_impulse(a: float, b: float) -> tuple[float, float]:

@@ -68,14 +68,13 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
 from satellite_sim.topics import TOPIC_TYPES
-from space_robot_control.ros_util import ParamSpec, declare_parameters
+from space_robot_control.ros_util import LeanExecutor, ParamSpec, declare_parameters
 
 #: Default of the ``topics`` parameter: every topic of the table, and the ``/sim/`` prefix.
 DEFAULT_TOPICS: list[str] = [*TOPIC_TYPES, "/sim/"]
@@ -357,7 +356,7 @@ class RecorderNode(Node):
         except Exception:  # noqa: BLE001 - the context may be going down
             pass
 
-    def drain(self, executor: SingleThreadedExecutor, stop_now: Callable[[], bool] | None = None) -> None:
+    def drain(self, executor: LeanExecutor, stop_now: Callable[[], bool] | None = None) -> None:
         """Take the messages still queued: spin until none arrived for ``drain_timeout`` s (<= ``drain_max``)."""
         quiet, longest = float(self.params.drain_timeout), float(self.params.drain_max)
         start = last_change = time.monotonic()
@@ -405,7 +404,9 @@ def main(args: list[str] | None = None) -> int:
         except ValueError as exc:
             print(f"recorder_node: refused: {exc}", file=sys.stderr, flush=True)
             return 2
-        executor = SingleThreadedExecutor()  # rclpy 7.1.6's EventsExecutor: spin_once raises SystemError
+        # ros_util.LeanExecutor: one reused wait set (rclpy's SingleThreadedExecutor rebuilds it for every message
+        # taken; rclpy 7.1.6's EventsExecutor: spin_once raises SystemError)
+        executor = LeanExecutor()
         executor.add_node(node)
         while not signals and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)

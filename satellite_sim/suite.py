@@ -78,10 +78,10 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
         "recorder_node": {"output": str(bag_dir), "use_sim_time": lockstep},
         "controller_node": {"strategy": strategy, "mode": mode, "use_sim_time": lockstep},
         "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep},
-        # start_delay: once the participants are seen, let discovery match every reader (the recorder's too)
-        # before t = 0, so that the bag holds the run from its first message
+        # before t = 0 the arm waits until the controller and the recorder are matched to its joint states (and
+        # then start_delay for the other topics' matches), so that the bag holds the run from its first message
         "arm_node": {"mode": mode, "effects": scenario.effects_name, "initial_joint_positions": col(joints),
-                     "use_sim_time": False, "start_delay": 5.0},
+                     "use_sim_time": False, "start_delay": 1.0, "min_state_subscribers": 2},
         "contact_node": {"use_sim_time": lockstep},
     }
     if contacts:
@@ -152,10 +152,12 @@ class _Child:
 
 def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str], mode: str = "lockstep",
               progress: bool = False, startup_timeout: float = 60.0, stall_timeout: float = 60.0,
-              domain_id: int | None = None) -> Path:
+              domain_id: int | None = None, settle: float = 2.0) -> Path:
     """Run ``scenario`` on the node suite and return the finalised bag folder (see the module docstring).
 
-    ``stall_timeout``: wall seconds without simulated-time progress after which the run is ended as failed
+    ``settle``: wall seconds between the controller being up and the simulator starting (discovery matches the
+    recorder to the controller's publishers). ``stall_timeout``: wall seconds without simulated-time progress
+    after which the run is ended as failed
     (``RuntimeError``, with the tail of each node's log); the bag recorded so far is still finalised.
     """
     if mode not in ("lockstep", "realtime"):
@@ -202,9 +204,9 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
         else:
             os.environ["ROS_DOMAIN_ID"] = old_domain
     node = Node("experiment_runner", context=context)
-    from rclpy.executors import SingleThreadedExecutor
+    from space_robot_control.ros_util import LeanExecutor
 
-    executor = SingleThreadedExecutor(context=context)
+    executor = LeanExecutor(context=context)
     executor.add_node(node)
     sim_time = [-1.0]
 
@@ -237,8 +239,20 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
                 raise failed("the recorder node exited at start-up")
             if time.monotonic() > deadline:
                 raise failed("the recorder node did not subscribe within the start-up timeout")
-        for name in ("controller_node", "contact_node", "satellite_node", "arm_node"):
-            start(name)
+        # the controller and the contact node first; the simulator only once their publishers are in the graph
+        # and have had time to be matched by the recorder (its readers must hold t = 0 of every topic)
+        start("controller_node")
+        start("contact_node")
+        while node.count_publishers("/controller/com") == 0 or node.count_publishers("/sim/contact_schedule") == 0:
+            spin_for(0.1)
+            for name in ("controller_node", "contact_node"):
+                if not children[name].alive():
+                    raise failed(f"{name} exited at start-up")
+            if time.monotonic() > deadline:
+                raise failed("the controller or the contact node did not come up within the start-up timeout")
+        spin_for(settle)
+        start("satellite_node")
+        start("arm_node")
         wall_start: float | None = None
         last_progress, last_t = time.monotonic(), -1.0
         while True:

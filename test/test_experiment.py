@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from satellite_sim.bag import bag_info
+from satellite_sim.bag import bag_info, read_messages
 from satellite_sim.experiment import summarize_bag
 from satellite_sim.scenario import load_scenario
 
@@ -48,10 +48,15 @@ def check_outputs(out: Path) -> None:
         bag = out / strategy
         info = bag_info(bag)
         assert info["complete"] and info["source"] == "metadata.yaml"
-        topics = info["topics"]
-        # one joint state per simulated ms and one odometry per 4 ms, the first at t = 0
-        assert topics["/arm/joint_states"]["count"] == pytest.approx(scenario.duration * 1000 + 1, abs=2)
-        assert topics["/satellite/odom"]["count"] == pytest.approx(scenario.duration * 250 + 1, abs=2)
+        # one joint state per simulated ms and one odometry per 4 ms, from t = 0 to the end with no gap (the
+        # suite stops its clock master a few ms after the duration: later messages are allowed, not gaps)
+        stamps: dict[str, list[int]] = {"/arm/joint_states": [], "/satellite/odom": []}
+        for topic, _, t_ns, _ in read_messages(bag, topics=list(stamps), raw=True):
+            stamps[topic].append(t_ns)
+        end_ns = round(scenario.duration * 1e9)
+        for topic, period_ns in (("/arm/joint_states", 1_000_000), ("/satellite/odom", 4_000_000)):
+            within = [t for t in stamps[topic] if t <= end_ns]
+            assert within == list(range(0, end_ns + 1, period_ns)), f"{topic}: missing or extra stamps"
         s = summarize_bag(bag, scenario)
         assert s["base_force_impulse_before_first_contact_Ns"] < 1e-9
         assert s["base_torque_impulse_before_first_contact_Nms"] < 1e-9
@@ -91,3 +96,14 @@ def test_experiment_bad_scenario_is_named(tmp_path):
                           timeout=120)
     assert proc.returncode == 2
     assert "duration" in proc.stderr
+
+
+def test_experiment_lockstep_end_to_end(tmp_path):
+    """The default mode: the node suite over ROS, each node its own process, the bag by the recorder node."""
+    out = tmp_path / "run"
+    proc = run_cli(out, "lockstep")
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-2000:]
+    check_outputs(out)
+    for strategy in ("momentum_dumping", "com_control"):
+        assert (out / "logs" / strategy / "recorder_node.log").is_file()
+        assert (out / "params" / strategy / "controller_node.yaml").is_file()
