@@ -1,7 +1,8 @@
 """Test-session isolation for ROS traffic and shared fixtures.
 
 Every pytest session gets its own ``ROS_DOMAIN_ID`` (derived from the process id, so two sessions on one
-machine do not hear each other), discovery is limited to this host, and rclpy checks message field types
+machine do not hear each other) and each test module a domain of its own within it, discovery is limited to
+this host, and rclpy checks message field types
 (``ROS_PYTHON_CHECK_FIELDS=1``). These are set before any test imports rclpy; child processes started by tests
 inherit them.
 """
@@ -14,7 +15,9 @@ import numpy as np
 import pytest
 
 # Domain ids 1..101 are safe for Fast DDS on Linux (port ranges); avoid 0, the default of other programs.
-os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+SESSION_DOMAIN = 1 + os.getpid() % 100
+os.environ["ROS_DOMAIN_ID"] = str(SESSION_DOMAIN)
+_module_count = [0]
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ["ROS_PYTHON_CHECK_FIELDS"] = "1"
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
@@ -40,3 +43,36 @@ def rng() -> np.random.Generator:
 def home() -> np.ndarray:
     """A 3-D home pose of the arm joints (rad)."""
     return HOME.copy()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ros_domain():
+    """A ROS domain of its own for each test module (derived from the session's).
+
+    Node processes a module starts inherit it, so a node that a previous module is still shutting down (or a
+    latched topic it left) cannot reach the nodes of the next one.
+    """
+    _module_count[0] += 1
+    domain = 1 + (SESSION_DOMAIN - 1 + _module_count[0]) % 100
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    yield domain
+    os.environ["ROS_DOMAIN_ID"] = str(SESSION_DOMAIN)
+
+
+@pytest.fixture(scope="module")
+def ros(request: pytest.FixtureRequest, ros_domain: int):
+    """A test-side ROS node and its executor, one per test module (own context, in the module's domain)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    name = "test_client_" + request.module.__name__.rsplit(".", 1)[-1].removeprefix("test_")
+    node = Node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    yield node, executor
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown(context=context)

@@ -88,19 +88,6 @@ def _stop(proc: subprocess.Popen) -> tuple[int, str]:
     return proc.returncode, proc.stderr.read() if proc.stderr else ""
 
 
-@pytest.fixture(scope="module")
-def ros():
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-
-    rclpy.init()
-    node = rclpy.create_node("test_contact_client")
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    yield node, ex
-    ex.shutdown()
-    node.destroy_node()
-    rclpy.try_shutdown()
 
 
 def _spin_for(ex, seconds: float, until=None) -> None:

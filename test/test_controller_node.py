@@ -216,19 +216,6 @@ class Sim:
         return next(kv for _, kv, _ in self.diags[start:] if until is None or until(kv))
 
 
-@pytest.fixture(scope="module")
-def ros():
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-
-    rclpy.init()
-    node = rclpy.create_node("test_controller_sim")
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    yield node, ex
-    ex.shutdown()
-    node.destroy_node()
-    rclpy.try_shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -614,7 +601,8 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
         start = time.monotonic()
         k = 0
         next_t = start
-        while time.monotonic() - start < 3.3:  # inputs at ~1 kHz / 250 Hz, stamped with the system clock
+        # 6 s: enough 1 s diagnostics periods that at least one is free of commands this process lost under load
+        while time.monotonic() - start < 6.0:  # inputs at ~1 kHz / 250 Hz, stamped with the system clock
             now = time.monotonic()
             if now >= next_t:
                 t = clock.now().nanoseconds
@@ -633,7 +621,7 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
     assert code in (0, -15), err
     assert "Traceback" not in err, err
     stamps = sorted(sim.effort)
-    # a 1 kHz timer for ~4 s; the rate achieved is a benchmark figure: on a loaded 2-core machine (other test
+    # a 1 kHz timer for ~7 s; the rate achieved is a benchmark figure: on a loaded 2-core machine (other test
     # processes, this test's own publisher loop) it has been seen at 160 Hz, so the bounds only prove it runs
     assert len(stamps) > 100
     # honest deadline misses: between two consecutive diagnostics, the count grew by the gaps in the command

@@ -20,9 +20,6 @@ import rclpy
 import yaml
 from geometry_msgs.msg import PointStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -33,17 +30,6 @@ NS = 1_000_000_000
 N = 400  # messages per reliable topic
 
 
-@pytest.fixture(scope="module")
-def ros():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    node = Node("recorder_test_publisher", context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    yield node, ex
-    ex.shutdown()
-    node.destroy_node()
-    rclpy.shutdown(context=ctx)
 
 
 def start_recorder(tmp_path: Path, out: Path, *params: str) -> tuple[subprocess.Popen, Path]:

@@ -68,19 +68,6 @@ def stop(*procs: subprocess.Popen) -> list[str]:
     return errs
 
 
-@pytest.fixture(scope="module")
-def ros():
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-
-    rclpy.init()
-    node = rclpy.create_node("test_sim_client")
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    yield node, ex
-    ex.shutdown()
-    node.destroy_node()
-    rclpy.try_shutdown()
 
 
 def spin(ex, seconds: float, until=None) -> bool:
