@@ -43,7 +43,9 @@ Who applies each input (each exactly once)
 
 Messages (the ``/sim/`` coupling)
 ---------------------------------
-:class:`SatelliteToArm` (every 4 ms) and :class:`ArmToSatellite` (every 1 ms) are plain dataclasses with a
+:class:`SatelliteToArm` (every 4 ms) and :class:`ArmToSatellite` (one per 1 ms arm step; in lockstep the arm node
+sends the four samples of a satellite period together in one ``/sim/arm_to_satellite`` message at the tick, the
+only moment the satellite needs them) are plain dataclasses with a
 stamp ``t`` (s) and ``to_array()``/``from_array()`` to a flat float64 array (``std_msgs/Float64MultiArray``).
 The true state travels in them (physics coupling, no noise); noise is added only to the measurements
 :class:`JointStateMeasurement` (``/arm/joint_states``) and :class:`BaseOdometry` (``/satellite/odom``).
@@ -131,7 +133,7 @@ class SatelliteToArm:
 
 @dataclass
 class ArmToSatellite:
-    """Arm -> satellite coupling message, sent every arm step (``/sim/arm_to_satellite``).
+    """Arm -> satellite coupling message, one per arm step (``/sim/arm_to_satellite``; batched per tick in lockstep).
 
     Flat layout (22 float64): ``[t, joint_position(7), joint_velocity(7), contact_impulse(6), dt]``.
     """
