@@ -1384,22 +1384,26 @@ def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float |
         need = rate_tolerance * rate * window_s
         start, end = ts[0], ts[-1]
         nwin = max(1, int((end - start) // win))
-        counts = [0] * nwin
+        # sparse window counts: a topic may span a huge range (e.g. one wall-clock stamp among simulated ones);
+        # windows without any message lie inside a gap, which is reported above
+        counts: dict[int, int] = {}
         for t in ts:
             k = min(int((t - start) // win), nwin - 1)
-            counts[k] += 1
-        k = 0
-        while k < nwin:
+            counts[k] = counts.get(k, 0) + 1
+        keys = sorted(counts)
+        i = 0
+        while i < len(keys):
+            k = keys[i]
             if counts[k] < need and (end - start) >= win:
-                j = k
-                while j + 1 < nwin and counts[j + 1] < need:
+                j = i
+                while j + 1 < len(keys) and keys[j + 1] == keys[j] + 1 and counts[keys[j + 1]] < need:
                     j += 1
-                seen = sum(counts[k:j + 1]) / ((j - k + 1) * window_s)
-                findings.append(Finding(name, "rate_drop", start + k * win, start + (j + 1) * win,
+                seen = sum(counts[keys[m]] for m in range(i, j + 1)) / ((j - i + 1) * window_s)
+                findings.append(Finding(name, "rate_drop", start + k * win, start + (keys[j] + 1) * win,
                                         f"{seen:.1f} Hz < {rate_tolerance:.0%} of {rate:.1f} Hz"))
-                k = j + 1
+                i = j + 1
             else:
-                k += 1
+                i += 1
     findings.sort(key=lambda f: (f.topic, f.start_ns, f.kind))
     return findings
 

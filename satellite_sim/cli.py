@@ -56,9 +56,16 @@ def _cmd_model(args: argparse.Namespace) -> int:
     return 0
 
 
-NOMINAL_RATES = {"/arm/joint_states": 1000.0, "/satellite/odom": 250.0, "/arm/effort_cmd": 1000.0,
-                 "/satellite/wrench_cmd": 250.0}
-"""Nominal rates (Hz) that ``info --check`` holds these topics to; other topics: their own median interval."""
+NOMINAL_RATES: dict[str, float | None] = {
+    "/arm/joint_states": 1000.0, "/satellite/odom": 250.0, "/arm/effort_cmd": 1000.0, "/satellite/wrench_cmd": 250.0,
+    # not periodic by design: contacts come in bursts, diagnostics from several nodes, latched topics once
+    "/contact/wrench": None, "/diagnostics": None, "/controller/target": None, "/controller/target_pose": None,
+    "/sim/contact_schedule": None, "/sim/satellite_config": None,
+    # std_msgs/Float64 has no stamp: its log time is the recorder's estimate (see satellite_sim.recorder_node)
+    "/controller/manipulability": None,
+}
+"""Nominal rates (Hz) that ``info --check`` holds these topics to (None: not checked); other topics: their own
+median interval."""
 
 
 def _cmd_info(args: argparse.Namespace) -> int:

@@ -25,9 +25,11 @@ Message time (MCAP log time)
 ----------------------------
 - Types whose first field is a ``std_msgs/Header`` or a ``builtin_interfaces/Time`` (all of the above except
   the manipulability): the header stamp, i.e. the publisher's ROS time (simulated time in lockstep).
-- ``std_msgs/Float64`` (``/controller/manipulability``) and any other type without one: this node's ROS time at
-  reception (simulated time when ``use_sim_time`` is true: then it is the last ``/clock`` received, which can
-  trail the controller's step by about a step).
+- ``std_msgs/Float64`` (``/controller/manipulability``), any other type without one, and ``/diagnostics`` (each
+  node stamps it on its own clock): the later of this node's ROS time at reception and the newest header stamp
+  recorded so far. Under ``use_sim_time`` the ROS time is the last ``/clock`` received, which can trail a step;
+  the controller publishes the manipulability right after its stamped telemetry of the same step, so in practice
+  the newest stamp is that step's time.
 - MCAP publish time: the DDS source timestamp (system clock) of the sample.
 
 QoS
@@ -76,6 +78,10 @@ from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp
 from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.ros_util import LeanExecutor, ParamSpec, declare_parameters
 
+#: Topics logged at the recorder's receive time (its ROS time: simulated time in lockstep) although they carry a
+#: header: every node stamps its ``/diagnostics`` with its own clock, and the simulator's clock master runs on the
+#: wall clock, so their stamps would put wall-clock times (decades) into a simulated-time bag.
+RECEIVE_TIME_TOPICS = frozenset({"/diagnostics"})
 #: Default of the ``topics`` parameter: every topic of the table, and the ``/sim/`` prefix.
 DEFAULT_TOPICS: list[str] = [*TOPIC_TYPES, "/sim/"]
 
@@ -159,6 +165,7 @@ class RecorderNode(Node):
         self._single_publisher: set[str] = set()
         self._offered: dict[str, list[dict[str, Any]]] = {}
         self.total_received = 0
+        self._newest_stamp = [-1]  # newest header stamp recorded (ns), shared by the callbacks
         self.total_written = 0
         self._closed = False
         for name, mtype in self._explicit.items():
@@ -201,6 +208,7 @@ class RecorderNode(Node):
         written.setdefault(topic, 0)
 
         first = [True]
+        newest = self._newest_stamp
 
         def callback(data: bytes, info: dict[str, Any]) -> None:
             if first[0]:  # once per topic: store the publishers' offers before the MCAP channel is created
@@ -220,8 +228,10 @@ class RecorderNode(Node):
                     t = cdr_leading_stamp_ns(data)
                 except ValueError:
                     t = -1
+                if t > newest[0]:
+                    newest[0] = t
             if t < 0:
-                t = clock.now().nanoseconds
+                t = max(clock.now().nanoseconds, newest[0])
             try:
                 write(topic, data, t, info.get("source_timestamp") or t)
             except ValueError as exc:
@@ -246,7 +256,8 @@ class RecorderNode(Node):
         # no QoS event handlers (incompatible-QoS warnings): discover() adapts the QoS itself, and each handler is
         # one more entity the executor polls per message
         self._subs[name] = self.create_subscription(
-            cls, name, self._make_callback(name, has_leading_stamp(msg_type)), qos, raw=True,
+            cls, name, self._make_callback(name, has_leading_stamp(msg_type) and name not in RECEIVE_TIME_TOPICS), qos,
+            raw=True,
             event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         if old is not None:
             self.destroy_subscription(old)

@@ -105,5 +105,10 @@ def test_experiment_lockstep_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-2000:]
     check_outputs(out)
     for strategy in ("momentum_dumping", "com_control"):
+        # every topic on one simulated time line, no gaps or rate drops on the periodic topics
+        info = subprocess.run([sys.executable, "-m", "satellite_sim.cli", "info", str(out / strategy), "--check"],
+                              capture_output=True, text=True, timeout=300)
+        assert info.returncode == 0, info.stdout[-3000:]
+        assert bag_info(out / strategy)["duration_s"] < 20.0
         assert (out / "logs" / strategy / "recorder_node.log").is_file()
         assert (out / "params" / strategy / "controller_node.yaml").is_file()
