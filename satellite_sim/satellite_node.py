@@ -71,6 +71,7 @@ from space_robot_control.ros_util import (
     StampedInbox,
     check_positive_definite,
     declare_parameters,
+    detach_clock_subscription,
     drain,
     inertia_matrix,
     run_node,
@@ -286,12 +287,9 @@ class SatelliteNode(Node):
         woke the node every simulated millisecond for nothing else, is dropped. ``use_sim_time`` stays true;
         between ticks the clock reads the last tick (it stamps only the 1 Hz diagnostics).
         """
-        ts = getattr(self, "_time_source", None)
-        sub = getattr(ts, "_clock_sub", None)
-        if ts is None or sub is None or not ts.ros_time_is_active:
+        ts = detach_clock_subscription(self)
+        if ts is None:
             return False
-        self.destroy_subscription(sub)
-        ts._clock_sub = None
         self._time_source_ = ts
         self._clock_msg = Clock()
         return True

@@ -97,6 +97,7 @@ from space_robot_control.ros_util import (
     ParamSpec,
     StampedCdr,
     declare_parameters,
+    detach_clock_subscription,
     effort_command_cdr,
     run_node,
     sec_to_ns,
@@ -295,12 +296,9 @@ class ControllerNode(Node):
         ``/clock`` subscription, which woke the node a second time every simulated millisecond. ``use_sim_time``
         stays true; a new run (stamps going backwards) sets the time back, as ``/clock`` would.
         """
-        ts = getattr(self, "_time_source", None)
-        sub = getattr(ts, "_clock_sub", None)
-        if ts is None or sub is None or not ts.ros_time_is_active:
+        ts = detach_clock_subscription(self)
+        if ts is None:
             return False
-        self.destroy_subscription(sub)
-        ts._clock_sub = None
         self._ts = ts
         self._clock_msg = ClockMsg()
         return True

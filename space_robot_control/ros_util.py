@@ -1102,3 +1102,19 @@ def ignore_sigpipe() -> None:
     """Restore the default SIGPIPE action (so a closed stdout pipe ends a node quietly)."""
     if hasattr(signal, "SIGPIPE"):
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+
+
+def detach_clock_subscription(node: Node) -> Any | None:
+    """Drop rclpy's ``/clock`` subscription of a ``use_sim_time`` node; return its TimeSource (None: nothing done).
+
+    For a node that knows the simulated time from the messages it handles (plant time, stamps): the caller then
+    feeds that time to the TimeSource itself, as a ``/clock`` message would, and is not woken every simulated
+    millisecond by ``/clock``. Relies on rclpy's private ``_time_source._clock_sub`` (rclpy 7.1.6).
+    """
+    ts = getattr(node, "_time_source", None)
+    sub = getattr(ts, "_clock_sub", None)
+    if ts is None or sub is None or not ts.ros_time_is_active:
+        return None
+    node.destroy_subscription(sub)
+    ts._clock_sub = None
+    return ts
