@@ -61,11 +61,12 @@ NOMINAL_RATES: dict[str, float | None] = {
     # not periodic by design: contacts come in bursts, diagnostics from several nodes, latched topics once
     "/contact/wrench": None, "/diagnostics": None, "/controller/target": None, "/controller/target_pose": None,
     "/sim/contact_schedule": None, "/sim/satellite_config": None,
-    # std_msgs/Float64 has no stamp: its log time is the recorder's estimate (see satellite_sim.recorder_node)
-    "/controller/manipulability": None,
 }
 """Nominal rates (Hz) that ``info --check`` holds these topics to (None: not checked); other topics: their own
-median interval."""
+median interval. Topics whose type has no header stamp (std_msgs/Float64, the Float64MultiArray ``/sim/``
+coupling topics) are not checked either: their log time is the recorder's estimate at receipt (see
+:mod:`satellite_sim.recorder_node`), which shows how busy the recorder was, not a gap in the data (a lost message
+is counted by the recorder itself, in its log and ``/diagnostics``)."""
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -78,8 +79,19 @@ def _cmd_info(args: argparse.Namespace) -> int:
         return 2
     findings = []
     if args.check:
-        present = {name: rate for name, rate in NOMINAL_RATES.items() if name in info["topics"]}
-        findings = check_bag(args.bag, expected_rates=present)
+        from satellite_sim.bag import has_leading_stamp
+
+        expected: dict[str, float | None] = {}
+        for name, topic in info["topics"].items():
+            try:
+                stamped = has_leading_stamp(topic["type"])
+            except (OSError, ValueError):  # a type without a definition here: checked on its own intervals
+                stamped = True
+            if not stamped:
+                expected[name] = None
+            elif name in NOMINAL_RATES:
+                expected[name] = NOMINAL_RATES[name]
+        findings = check_bag(args.bag, expected_rates=expected)
     if args.json:
         info = dict(info)
         if args.check:
@@ -121,7 +133,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     import datetime
     from pathlib import Path
 
-    from satellite_sim.experiment import format_summary, run_offline, summarize_bag
+    from satellite_sim.experiment import format_summary, summarize_bag
     from satellite_sim.figures import draw_figures, load_run
     from satellite_sim.scenario import load_scenario
 
@@ -139,31 +151,34 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
           f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)
-    bags: dict[str, Path] = {}
-    interrupted = False
-    for strategy in strategies:
-        try:
-            if args.mode == "offline":
-                bags[strategy] = run_offline(scenario, strategy, out / strategy, progress=True)
-            else:
-                from satellite_sim.suite import run_suite
+    from satellite_sim.runs import check_jobs, default_jobs, run_strategies
 
-                bags[strategy] = run_suite(scenario, strategy, out / strategy, mode=args.mode, progress=True)
-        except KeyboardInterrupt:
-            print(f"\ninterrupted: the bag of {strategy} was finalised in {out / strategy}", file=sys.stderr)
-            interrupted = True
-            if (out / strategy).exists():
-                bags[strategy] = out / strategy
-            break
+    jobs = args.jobs if args.jobs is not None else default_jobs(args.mode, len(strategies))
+    try:
+        check_jobs(args.mode, jobs)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if len(strategies) > 1:
+        print(f"{len(strategies)} runs, {min(jobs, len(strategies))} at a time", flush=True)
+    results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True)
+    bags = results.bags
+    interrupted = results.interrupted
+    if interrupted:
+        print(f"\ninterrupted: finalised bags: {', '.join(str(b) for b in bags.values()) or 'none'}", file=sys.stderr)
+    for strategy, error in results.errors.items():
+        print(f"error: {strategy}: {error}", file=sys.stderr)
+    if not bags:
+        return 130 if interrupted else 1
     summaries = {s: summarize_bag(b, scenario) for s, b in bags.items()}
-    (out / "summary.json").write_text(json.dumps({"scenario": scenario.to_dict(), "mode": args.mode,
+    (out / "summary.json").write_text(json.dumps({"scenario": scenario.to_dict(), "mode": args.mode, "jobs": jobs,
                                                   "strategies": summaries}, indent=2))
     figures = draw_figures([load_run(b, name=s) for s, b in bags.items()], out)
     print(format_summary(summaries))
     print(f"bags:     {', '.join(str(b) for b in bags.values())}")
     print(f"figures:  {', '.join(str(f) for f in figures)}")
     print(f"summary:  {out / 'summary.json'}")
-    return 130 if interrupted else 0
+    return 130 if interrupted else (1 if results.errors else 0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -183,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default: bags/<date-time>/)")
     p.add_argument("--mode", default="lockstep", choices=["lockstep", "realtime", "offline"],
                    help="the node suite in lockstep (default) or real time, or offline without ROS")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="strategies run side by side, each in its own process (default: one per core; real "
+                        "time: 1)")
     p.set_defaults(func=_cmd_experiment)
     p = sub.add_parser("info", help="summarise a bag like `ros2 bag info`")
     p.add_argument("bag", help="bag folder (with metadata.yaml) or .mcap file")

@@ -41,6 +41,7 @@ from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.control import ControllerGains, WorkspaceFixationController
 from space_robot_control.estimation import BaseStateEstimator
 from space_robot_control.model import SpaceRobotModel
+from space_robot_control.ros_util import effort_command_cdr
 
 ARM_DT = 1e-3
 SATELLITE_DT = 4e-3
@@ -65,18 +66,32 @@ def initial_configuration(robot: SpaceRobotModel, scenario: Scenario) -> np.ndar
     return robot.configuration(np.array(joints, dtype=float))
 
 
-class Progress:
-    """A one-line progress bar on stderr (silent when ``enabled`` is False)."""
+ProgressSink = Callable[[float], None]
+"""Where a run reports its simulated time (s) instead of drawing a bar (see :class:`Progress`)."""
 
-    def __init__(self, label: str, total: float, enabled: bool = True) -> None:
+
+class Progress:
+    """A one-line progress bar on stderr (silent when ``enabled`` is False).
+
+    With ``sink`` the bar is not drawn: ``sink(t)`` is called instead, at most 5 times per wall second and once
+    at the end (a parallel run reports its simulated time to the parent process that draws them all).
+    """
+
+    def __init__(self, label: str, total: float, enabled: bool = True, sink: ProgressSink | None = None) -> None:
         """``total``: simulated seconds of the run."""
-        self.label, self.total, self.enabled = label, total, enabled
+        self.label, self.total, self.enabled, self.sink = label, total, enabled, sink
         self.start = time.perf_counter()
         self._last = -1.0
         self._decile = -1
 
     def update(self, t: float, force: bool = False) -> None:
         """Redraw at most 5 times per wall second on a terminal; elsewhere (a log) a line every 10 %."""
+        if self.sink is not None:
+            now = time.perf_counter()
+            if force or now - self._last >= 0.2:
+                self._last = now
+                self.sink(t)
+            return
         if not self.enabled:
             return
         now = time.perf_counter()
@@ -101,10 +116,19 @@ class Progress:
 
     def done(self) -> None:
         """Finish the line."""
+        if self.sink is not None:
+            return
         if self.enabled:
             self.update(self.total, force=True)
             if sys.stderr.isatty():
                 sys.stderr.write("\n")
+
+
+def make_progress(label: str, total: float, progress: bool | ProgressSink) -> Progress:
+    """A :class:`Progress` drawn (``True``), silent (``False``) or reporting to a sink (a callable)."""
+    if callable(progress):
+        return Progress(label, total, enabled=False, sink=progress)
+    return Progress(label, total, enabled=bool(progress))
 
 
 @dataclass
@@ -126,14 +150,15 @@ def _stamp(t_ns: int) -> tuple[int, int]:
 
 def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str],
                 robot: SpaceRobotModel | None = None, gains: ControllerGains | None = None,
-                progress: bool = False, stop: Callable[[], bool] | None = None) -> Path:
+                progress: bool | ProgressSink = False, stop: Callable[[], bool] | None = None) -> Path:
     """Run ``scenario`` under ``strategy`` without ROS and record the bag into ``bag_dir``; return its path.
 
     The same objects as the node suite, in the same order per 1 ms step: the arm's joint state stamped t (and
     the satellite's odometry at the 4 ms ticks) feed the estimator, the controller answers with joint torques
     (and at the ticks the base wrench, held by the satellite over its step), the contact wrench of the scenario
     acts on the end effector over ``[t, t + 1 ms)``. ``stop()`` is polled every simulated 10 ms: when it returns
-    True the run ends early and the bag is still finalised (Ctrl-C does the same).
+    True the run ends early and the bag is still finalised (Ctrl-C does the same). ``progress``: draw a bar, or
+    a :data:`ProgressSink` to report the simulated time to.
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
@@ -151,15 +176,13 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
         vector=stamped_doubles_encoder("world", 3), pose=stamped_doubles_encoder("world", 7),
         float64=float64_encoder(),
     )
-    from rclpy.serialization import serialize_message
-    from sensor_msgs.msg import JointState
-
-    effort_msg = JointState()
-    effort_msg.name = list(names)
+    # the controller node's own encoder (rclpy's serialize_message leaves the CDR padding bytes uninitialised: the
+    # bag would differ from run to run)
+    effort_cdr = effort_command_cdr(names)
     cov = (0.0,) * 36
     n_steps = round(scenario.duration / ARM_DT)
     ratio = round(SATELLITE_DT / ARM_DT)
-    bar = Progress(strategy, scenario.duration, enabled=progress)
+    bar = make_progress(strategy, scenario.duration, progress)
     path = Path(bag_dir)
     writer = BagWriter(path)
     for name in RECORDED_TOPICS:
@@ -187,9 +210,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             q, v = estimator.estimate()
             state = robot.state(q, v, check=False)
             out = controller.compute(state)
-            effort_msg.header.stamp.sec, effort_msg.header.stamp.nanosec = sec, nsec
-            effort_msg.effort = out.tau.tolist()
-            write("/arm/effort_cmd", serialize_message(effort_msg), t_ns)
+            write("/arm/effort_cmd", effort_cdr.pack_array(sec, nsec, out.tau), t_ns)
             if tick:
                 base_wrench = out.base_wrench
                 estimator.add_wrench(t, base_wrench[:3], base_wrench[3:])

@@ -24,11 +24,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from satellite_sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from satellite_sim.experiment import ProgressSink
 
 NODES = ("recorder_node", "controller_node", "contact_node", "satellite_node", "arm_node")
 MODULES = {
@@ -151,7 +154,7 @@ class _Child:
 
 
 def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str], mode: str = "lockstep",
-              progress: bool = False, startup_timeout: float = 60.0, stall_timeout: float = 60.0,
+              progress: bool | ProgressSink = False, startup_timeout: float = 60.0, stall_timeout: float = 60.0,
               domain_id: int | None = None, settle: float = 2.0) -> Path:
     """Run ``scenario`` on the node suite and return the finalised bag folder (see the module docstring).
 
@@ -159,10 +162,11 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     recorder to the controller's publishers). ``stall_timeout``: wall seconds without simulated-time progress
     after which the run is ended as failed
     (``RuntimeError``, with the tail of each node's log); the bag recorded so far is still finalised.
+    ``progress``: draw a bar, or a callable that takes the simulated time (s) (a parallel run's report).
     """
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
-    from satellite_sim.experiment import Progress
+    from satellite_sim.experiment import make_progress
 
     bag = Path(bag_dir).resolve()
     if bag.exists():
@@ -175,7 +179,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
                PYTHONUNBUFFERED="1")
     env.pop("ROS_LOCALHOST_ONLY", None)
     children: dict[str, _Child] = {}
-    bar = Progress(f"{strategy} ({mode})", scenario.duration, enabled=progress)
+    bar = make_progress(f"{strategy} ({mode})", scenario.duration, progress)
 
     def start(node: str) -> None:
         override = _write_params(root / "params" / strategy / f"{node}.yaml", node, params[node])
@@ -229,6 +233,12 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=min(0.05, max(end - time.monotonic(), 0.0)))
 
+    def poll(seconds: float) -> None:
+        # sleep, then take what is there: a best-effort depth-1 /clock reader holds the newest sample, so the
+        # runner costs one take per poll, not a wake-up (~0.2 CPU ms) per simulated ms
+        time.sleep(seconds)
+        executor.spin_once(timeout_sec=0.0)
+
     error: Exception | None = None
     try:
         start("recorder_node")
@@ -256,7 +266,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
         wall_start: float | None = None
         last_progress, last_t = time.monotonic(), -1.0
         while True:
-            spin_for(0.1)
+            poll(0.05)
             for c in children.values():
                 if not c.alive():
                     raise failed(f"{c.name} exited early with code {c.proc.poll()}")

@@ -76,9 +76,11 @@ QOS_RECORD = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
-#: ``/clock`` publisher: RELIABLE, KEEP_LAST 1 (only the newest time matters; rclpy subscribes BEST_EFFORT 1).
+#: ``/clock`` publisher: RELIABLE, KEEP_LAST 1000. The nodes' time sources subscribe BEST_EFFORT depth 1 (only
+#: the newest time matters to them); the depth is for a reliable reader that records every sample (the recorder,
+#: ``ros2 bag record``): with depth 1 a reader that falls behind for a moment loses the samples in between.
 QOS_CLOCK = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+    history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
 #: Latched configuration topics (``/sim/contact_schedule``): RELIABLE, TRANSIENT_LOCAL, KEEP_LAST 1.

@@ -1,0 +1,205 @@
+"""Run one scenario under several strategies, one after the other or side by side in worker processes.
+
+:func:`run_strategies` is what ``space-robot experiment`` calls. With ``jobs`` = 1 each strategy runs in this
+process in turn (:func:`satellite_sim.experiment.run_offline` or :func:`satellite_sim.suite.run_suite`). With
+``jobs`` > 1 up to ``jobs`` strategies run at the same time, each in its own worker process (``spawn``: a fresh
+interpreter, nothing of this one's state), and in lockstep each node suite in its own ROS domain. The runs
+do not interact: the offline loop is deterministic, and a lockstep run depends only on its inputs (the bags are
+the same as those of a sequential run: ``test/test_experiment.py``). The lockstep protocol leaves cores idle
+(every simulated millisecond is a chain of process hops), so two suites on two cores finish sooner than one
+after the other (``bench/experiment.py``). Real-time runs are timed by the wall clock and are never run side by
+side: they would share the cores and each would miss its deadlines.
+
+Ctrl-C reaches the workers too (the terminal signals the whole foreground process group): each finalises its
+bag as in a sequential run, and this process waits for them before it returns. A worker that fails reports its
+error; the others go on.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from satellite_sim.scenario import Scenario
+
+MODES = ("lockstep", "realtime", "offline")
+
+
+@dataclass
+class RunResults:
+    """What :func:`run_strategies` produced: finished (or interrupted, finalised) bags and the failures."""
+
+    bags: dict[str, Path] = field(default_factory=dict)
+    errors: dict[str, str] = field(default_factory=dict)
+    interrupted: bool = False
+
+
+def default_jobs(mode: str, n_runs: int) -> int:
+    """Runs side by side when not asked: one per core up to ``n_runs``; real time: one."""
+    if mode == "realtime":
+        return 1
+    return max(1, min(n_runs, os.cpu_count() or 1))
+
+
+def check_jobs(mode: str, jobs: int) -> None:
+    """``ValueError`` naming the problem: a non-positive count, or more than one real-time run at a time."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if mode == "realtime" and jobs > 1:
+        raise ValueError("real-time runs are timed by the wall clock and run one at a time (jobs 1): side by side "
+                         "they would share the cores and miss their deadlines")
+
+
+def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progress: Any,
+             domain_id: int | None) -> Path:
+    if mode == "offline":
+        from satellite_sim.experiment import run_offline
+
+        return run_offline(scenario, strategy, bag_dir, progress=progress)
+    from satellite_sim.suite import run_suite
+
+    return run_suite(scenario, strategy, bag_dir, mode=mode, progress=progress, domain_id=domain_id)
+
+
+def _worker(scenario: Scenario, strategy: str, bag_dir: str, mode: str, domain_id: int | None,
+            reports: Any) -> None:
+    """A worker process: run one strategy, report progress and the outcome on ``reports``."""
+    try:
+        path = _run_one(scenario, strategy, Path(bag_dir), mode, lambda t: reports.put(("t", strategy, t)),
+                        domain_id)
+        reports.put(("done", strategy, str(path)))
+    except KeyboardInterrupt:
+        reports.put(("interrupted", strategy, bag_dir))
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which shows it
+        reports.put(("error", strategy, f"{type(exc).__name__}: {exc}"))
+
+
+class _Board:
+    """Progress of runs side by side: one line on a terminal, a line per run and 10 % in a log."""
+
+    def __init__(self, labels: list[str], total: float) -> None:
+        self.total = total
+        self.t = dict.fromkeys(labels, 0.0)
+        self.start = time.perf_counter()
+        self._decile = dict.fromkeys(labels, -1)
+        self._tty = sys.stderr.isatty()
+
+    def update(self, label: str, t: float) -> None:
+        self.t[label] = t
+        wall = time.perf_counter() - self.start
+        if self._tty:
+            parts = []
+            for name, tt in self.t.items():
+                frac = min(max(tt / self.total, 0.0), 1.0) if self.total > 0 else 1.0
+                parts.append(f"{name} [{'#' * int(15 * frac):-<15s}] {100 * frac:5.1f}%")
+            rate = sum(self.t.values()) / wall if wall > 0 else 0.0
+            sys.stderr.write("\r" + " | ".join(parts) + f" | {rate:4.2f}x real time (sum)")
+        else:
+            decile = int(10 * t / self.total) if self.total > 0 else 10
+            if decile == self._decile[label]:
+                return
+            self._decile[label] = decile
+            rate = t / wall if wall > 0 else 0.0
+            sys.stderr.write(f"{label:>18s} {100 * min(t / self.total, 1.0) if self.total > 0 else 100:5.1f}%  "
+                             f"t={t:7.2f} s  {rate:5.2f}x real time\n")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        if self._tty:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: str = "lockstep",
+                   jobs: int | None = None, progress: bool = True, finalise_timeout: float = 300.0) -> RunResults:
+    """Run ``scenario`` once per strategy into ``out/<strategy>/``; see the module docstring.
+
+    ``jobs``: runs at the same time (``None``: :func:`default_jobs`). ``finalise_timeout``: wall seconds a worker
+    is given after Ctrl-C to finalise its bag before it is terminated.
+    """
+    jobs = default_jobs(mode, len(strategies)) if jobs is None else jobs
+    check_jobs(mode, jobs)
+    results = RunResults()
+    if jobs == 1 or len(strategies) == 1:
+        for strategy in strategies:
+            try:
+                results.bags[strategy] = _run_one(scenario, strategy, out / strategy, mode, progress, None)
+            except KeyboardInterrupt:
+                results.interrupted = True
+                if (out / strategy).exists():
+                    results.bags[strategy] = out / strategy
+                break
+            except Exception as exc:  # noqa: BLE001 - reported with the others; the next strategy still runs
+                results.errors[strategy] = f"{type(exc).__name__}: {exc}"
+        return results
+
+    ctx = mp.get_context("spawn")
+    reports = ctx.Queue()
+    # distinct ROS domains, so that the suites do not see each other (and a random base, as run_suite's own)
+    base = random.Random(os.getpid() ^ time.time_ns()).randint(1, 100 - len(strategies))
+    pending = list(enumerate(strategies))
+    running: dict[str, Any] = {}
+    board = _Board(strategies, scenario.duration) if progress else None
+    interrupt_at: float | None = None
+
+    def launch() -> None:
+        while pending and len(running) < jobs and interrupt_at is None:
+            i, strategy = pending.pop(0)
+            proc = ctx.Process(target=_worker, name=f"run-{strategy}",
+                               args=(scenario, strategy, str(out / strategy), mode, base + i, reports))
+            proc.start()
+            running[strategy] = proc
+
+    launch()
+    while running:
+        try:
+            try:
+                kind, strategy, value = reports.get(timeout=0.5)
+            except queue_mod.Empty:
+                for strategy, proc in list(running.items()):
+                    if not proc.is_alive():  # ended without a report (killed): what it wrote is all there is
+                        proc.join()
+                        running.pop(strategy)
+                        if strategy not in results.bags and strategy not in results.errors:
+                            results.errors[strategy] = f"worker exited with code {proc.exitcode} without a report"
+                if interrupt_at is not None and time.monotonic() - interrupt_at > finalise_timeout:
+                    for proc in running.values():
+                        proc.terminate()
+                launch()
+                continue
+            if kind == "t":
+                if board is not None:
+                    board.update(strategy, float(value))
+                continue
+            if kind == "done":
+                results.bags[strategy] = Path(value)
+            elif kind == "interrupted":
+                results.interrupted = True
+                if Path(value).exists():
+                    results.bags[strategy] = Path(value)
+            else:
+                results.errors[strategy] = str(value)
+            proc = running.pop(strategy)
+            proc.join()
+            launch()
+        except KeyboardInterrupt:
+            # the workers got the same SIGINT and are finalising their bags: wait for them, start no more
+            if interrupt_at is None:
+                interrupt_at = time.monotonic()
+                results.interrupted = True
+                pending.clear()
+                print("\ninterrupted: waiting for the running bags to be finalised", file=sys.stderr, flush=True)
+    if board is not None:
+        board.done()
+    reports.close()
+    results.bags = {s: results.bags[s] for s in strategies if s in results.bags}  # the order asked for
+    return results

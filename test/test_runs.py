@@ -1,0 +1,105 @@
+"""Strategies side by side (satellite_sim.runs): same bags as one after the other, Ctrl-C finalises every bag."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from satellite_sim.bag import bag_info, read_messages
+from satellite_sim.runs import check_jobs, default_jobs, run_strategies
+from satellite_sim.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+QUICK = REPO / "config" / "scenarios" / "quick.yaml"
+STRATEGIES = ["momentum_dumping", "com_control"]
+
+
+def test_jobs_are_checked():
+    assert default_jobs("realtime", 2) == 1
+    assert 1 <= default_jobs("lockstep", 2) <= 2
+    assert default_jobs("offline", 1) == 1
+    with pytest.raises(ValueError, match="jobs must be >= 1"):
+        check_jobs("offline", 0)
+    with pytest.raises(ValueError, match="one at a time"):
+        check_jobs("realtime", 2)
+    with pytest.raises(ValueError, match="mode must be"):
+        check_jobs("fast", 1)
+
+
+def test_cli_refuses_parallel_real_time(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(QUICK),
+                           "--mode", "realtime", "--jobs", "2", "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "one at a time" in proc.stderr
+    assert not (tmp_path / "out" / "com_control").exists()
+
+
+def test_side_by_side_offline_runs_write_the_same_bags(tmp_path):
+    scenario_file = tmp_path / "short.yaml"
+    scenario_file.write_text("duration: 1.2\ncontacts:\n  - {start: 0.3, duration: 0.2, force: [-40.0, 0.0, 0.0]}\n")
+    scenario = load_scenario(scenario_file)
+    one = run_strategies(scenario, STRATEGIES, tmp_path / "one", mode="offline", jobs=1, progress=False)
+    two = run_strategies(scenario, STRATEGIES, tmp_path / "two", mode="offline", jobs=2, progress=False)
+    assert not one.errors and not two.errors and not one.interrupted and not two.interrupted
+    assert list(one.bags) == list(two.bags) == STRATEGIES  # in the order asked for
+    for strategy in STRATEGIES:
+        a = list(read_messages(one.bags[strategy], raw=True))
+        b = list(read_messages(two.bags[strategy], raw=True))
+        assert len(a) > 1200 * 9  # 9 to 10 topics per simulated ms
+        assert a == b, strategy  # every topic, log time and byte
+    # the two strategies differ (the runs did not write into each other's bags)
+    assert list(read_messages(two.bags["com_control"], topics=["/satellite/wrench_cmd"], raw=True)) != list(
+        read_messages(two.bags["momentum_dumping"], topics=["/satellite/wrench_cmd"], raw=True))
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text in (entry / "cmdline").read_bytes().decode(errors="replace"):
+                    pids.append(int(entry.name))
+            except OSError:
+                continue
+    return pids
+
+
+def test_ctrl_c_finalises_both_lockstep_bags_and_ends_every_node(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(QUICK),
+                             "--out", str(out), "--jobs", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        # wait until both suites are simulating (their bags hold joint states), then Ctrl-C the process group,
+        # as a terminal does
+        deadline = time.monotonic() + 180
+        started = set()
+        while len(started) < 2 and time.monotonic() < deadline and proc.poll() is None:
+            for strategy in STRATEGIES:
+                mcap = out / strategy / f"{strategy}_0.mcap"
+                if mcap.exists() and mcap.stat().st_size > 200_000:  # chunks of the running simulation
+                    started.add(strategy)
+            time.sleep(0.5)
+        assert started == set(STRATEGIES), "the two suites did not start"
+        time.sleep(2.0)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "interrupted" in stderr
+    assert "Traceback" not in stderr, stderr[-3000:]
+    for strategy in STRATEGIES:
+        info = bag_info(out / strategy)
+        assert info["complete"] and info["source"] == "metadata.yaml", strategy
+        assert info["topics"]["/arm/joint_states"]["count"] > 100, strategy
+    assert (out / "summary.json").exists()
+    time.sleep(1.0)
+    assert _processes_mentioning(str(out)) == [], "node processes left behind"
