@@ -352,6 +352,7 @@ class ArmNode(Node):
         assert self.part is not None
         if not self.lockstep:
             self.stamp_base_ns = self.get_clock().now().nanoseconds
+            self.diag.set("stamp_base_ns", self.stamp_base_ns)  # the stamp of step 0: misses are gaps after it
         self._publish(self.part.message())  # t = 0: the start signal of the satellite node
         if self.lockstep:
             self._run_lockstep()

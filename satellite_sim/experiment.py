@@ -209,7 +209,8 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
                 estimator.add_base(t, od.position, od.quaternion, od.twist)
             q, v = estimator.estimate()
             state = robot.state(q, v, check=False)
-            out = controller.compute(state)
+            # between the satellite's steps it holds the last base wrench: the joint torques compensate that one
+            out = controller.compute(state, held_base_wrench=None if tick else base_wrench)
             write("/arm/effort_cmd", effort_cdr.pack_array(sec, nsec, out.tau), t_ns)
             if tick:
                 base_wrench = out.base_wrench

@@ -491,6 +491,7 @@ class SatelliteNode(Node):
     def _run_realtime(self) -> None:
         ex = self.executor_
         self.stamp_base_ns = self._start_stamp_ns
+        self.diag.set("stamp_base_ns", self.stamp_base_ns)  # the stamp of step 0: misses are gaps after it
         wall0 = self._start_wall
         dt = self.dt_ns * 1e-9
         grace = self.arm_dt_ns * 1e-9

@@ -58,6 +58,13 @@ by inverting the first two rows of (27), and the third row compensates *those*, 
 dynamics stays decoupled from the thrusters even while they saturate. Joint torques are then clipped to the
 arm's limits (``robot.effort_limit``). Each active saturation is counted.
 
+Held base wrench: the satellite takes a base-wrench command every 4 ms and holds it over its step, while the
+joints are commanded every 1 ms. In the three steps between two base commands the wrench acting on the base is
+the held one, not the ``f_b, tau_b`` the law would command now; the torques that keep the end-effector dynamics
+decoupled are then those of the third row of (27) for the *held* wrench (as under saturation: the realised
+centroidal inputs, then the third row). ``compute(state, held_base_wrench=w)`` does exactly that; without it the
+end effector would feel ``J_v_bar^T (f_b - f_b,held) + ...``, up to the change of ``f_b`` over 4 ms.
+
 Evaluation (the same equations, fewer operations): :meth:`WorkspaceFixationController.compute` reads only the
 quantities :class:`~space_robot_control.model.SpaceRobotState` computes eagerly. The triangular map (27) is
 ``Gamma^T [f_c; I_C^-1 tau_c; w_e,int]`` and the first two block rows of Gamma (eq. 10) are ``A_g[:3] / m`` and
@@ -385,8 +392,14 @@ class WorkspaceFixationController:
         self.nonfinite_count = 0
 
     # ------------------------------------------------------------------ the law
-    def compute(self, state: SpaceRobotState) -> ControlOutput:
+    def compute(self, state: SpaceRobotState, held_base_wrench: np.ndarray | None = None) -> ControlOutput:
         """One control step from a consistent ``state`` (``robot.state(q, v)``); see the module docstring.
+
+        ``held_base_wrench``: ``[f_b; tau_b]`` (``base_link``; N, N m) that acts on the base during this step when
+        it is not this step's command (between the satellite's 4 ms steps: the command it holds). The output's
+        ``f_b, tau_b`` are then that wrench, ``f_c_applied, tau_c_applied`` what it realises, and ``tau``
+        compensates it (third row of (27)); ``f_c, tau_c`` are still the laws' values. Ignored under
+        ``free_floating``.
 
         Reads only the eagerly evaluated quantities of the state (``Ag``, ``momentum``, ``com_position``,
         ``I_C_inv``, ``R_cb``, ``ee_position``, ``ee_rotation``, ``ee_twist``, ``generalized_jacobian``,
@@ -505,6 +518,11 @@ class WorkspaceFixationController:
                 sc = g.max_base_torque / tn
                 tbx, tby, tbz = tbx * sc, tby * sc, tbz * sc
                 base_t_sat = True
+        realised = base_f_sat or base_t_sat
+        if held_base_wrench is not None and strategy != "free_floating":
+            fbx, fby, fbz, tbx, tby, tbz = (float(x) for x in held_base_wrench)
+            base_f_sat = base_t_sat = False  # counted when it was commanded
+            realised = True
         # the small output vectors as views of one array (one allocation instead of a dozen)
         buf = np.array((x0, x1, x2, x3, x4, x5, *w_e, ex, ey, ez, fcx, fcy, fcz, tcx, tcy, tcz,
                         fbx, fby, fbz, tbx, tby, tbz, q0, q1, q2, q3, q4, q5, g0, g1, g2, g3, g4, g5))
@@ -515,9 +533,9 @@ class WorkspaceFixationController:
         if strategy == "free_floating":
             f_c_app, tau_c_app = f_c, tau_c
             tau = tau_e
-        elif base_f_sat or base_t_sat:
-            # realised centroidal inputs: invert the first two rows of (27), f_c = R_cb f_b,
-            # tau_c = R_cb (tau_b - [p_bc]^ f_b); then the third row with those
+        elif realised:
+            # realised centroidal inputs (saturated or held f_b, tau_b): invert the first two rows of (27),
+            # f_c = R_cb f_b, tau_c = R_cb (tau_b - [p_bc]^ f_b); then the third row with those
             r = state.R_cb
             bx, by, bz = (r.T.dot(state.com_position - state.base_position)).tolist()  # p_bc, eq. (35)
             f_c_app = r.dot(f_b)

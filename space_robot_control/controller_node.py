@@ -324,6 +324,7 @@ class ControllerNode(Node):
         self._good_odoms: deque[int] = deque(maxlen=_HISTORY)
         self._est_joint_ns = -1  # newest joint stamp fed to the estimator
         self._waiting: _Sample | None = None  # a boundary joint state waiting for its odometry
+        self._held_wrench: np.ndarray | None = None  # [f_b; tau_b] the satellite holds until its next step
         self._steps = 0
         # real time: newest good samples and what the estimator has consumed
         self._rt_joint: _Sample | None = None
@@ -587,7 +588,8 @@ class ControllerNode(Node):
             self._answer_zero(j, None, "waiting_for_inputs")
             return
         q, v = self.est.estimate()
-        result = self._compute(q, v, j.stamp)
+        # the satellite holds the wrench of the last boundary over its 4 ms step: compensate that one
+        result = self._compute(q, v, j.stamp, self._held_wrench)
         if result is None:
             self._answer_zero(j, None, "compute_error")
             return
@@ -663,7 +665,7 @@ class ControllerNode(Node):
             self.diag.tick()
             return
         q, v = self.est.estimate()
-        result = self._compute(q, v, stamp)
+        result = self._compute(q, v, stamp, None if new_odom else self._held_wrench)
         if result is None:
             self._publish_zero_effort(stamp)
             zero = np.zeros(3)
@@ -682,12 +684,14 @@ class ControllerNode(Node):
             self.diag.count("overruns")
 
     # ================================================================== the core, commands, telemetry
-    def _compute(self, q: np.ndarray, v: np.ndarray, stamp: Any) -> tuple[SpaceRobotState, Any] | None:
+    def _compute(self, q: np.ndarray, v: np.ndarray, stamp: Any,
+                 held: np.ndarray | None = None) -> tuple[SpaceRobotState, Any] | None:
+        """Model state and control law; ``held``: the base wrench the satellite holds over this step (or None)."""
         try:
             state = self.robot.state(q, v, check=False)
             if self._start_pose is None:
                 self._capture(state, stamp)
-            out = self.ctl.compute(state)
+            out = self.ctl.compute(state, held_base_wrench=held)
         except Exception as exc:  # noqa: BLE001 - nothing may crash the node: zero commands, counted, logged
             self.diag.count("compute_errors")
             self.get_logger().error(f"control step failed, commanding zero: {exc!r}", throttle_duration_sec=1.0)
@@ -735,6 +739,7 @@ class ControllerNode(Node):
 
     def _record_wrench(self, t: float, f_b: np.ndarray, tau_b: np.ndarray) -> None:
         """The base wrench the satellite applies from ``t`` on (it holds each command for its step)."""
+        self._held_wrench = np.concatenate((f_b, tau_b))
         try:
             self.est.add_wrench(t, f_b, tau_b)
         except ValueError as exc:  # an older stamp than the last recorded one: a late answer; keep the newest

@@ -263,8 +263,10 @@ def test_saturation_counted_and_triangle_kept(robot):
 # The optimised law against a direct evaluation of the same equations (so an optimisation cannot change the physics)
 
 
-def reference_law(robot, s, gains, strategy, p_t, q_t, p_cd):
-    """Eqs. (15)-(20), (27), the ref. [12] design and the null space, written out with the lazy matrices."""
+def reference_law(robot, s, gains, strategy, p_t, q_t, p_cd, held=None):
+    """Eqs. (15)-(20), (27), the ref. [12] design and the null space, written out with the lazy matrices.
+
+    ``held``: the base wrench that acts instead of the command (the satellite holds its last one)."""
     k = np.array([gains.k_e_trans] * 3 + [gains.k_e_rot] * 3)
     ks = np.sqrt(k)
     eps, eta = quaternion_error(q_t, s.ee_quaternion)
@@ -294,7 +296,10 @@ def reference_law(robot, s, gains, strategy, p_t, q_t, p_cd):
     f_sat = np.linalg.norm(f_b) > gains.max_base_force
     t_sat = np.linalg.norm(tau_b) > gains.max_base_torque
     f_c_app, tau_c_app = f_c, tau_c
-    if strategy != "free_floating" and (f_sat or t_sat):
+    if strategy != "free_floating" and held is not None:
+        f_b, tau_b = held[:3], held[3:]
+        f_sat = t_sat = False
+    if strategy != "free_floating" and (f_sat or t_sat or held is not None):
         if f_sat:
             f_b = f_b * gains.max_base_force / np.linalg.norm(f_b)
         if t_sat:
@@ -331,7 +336,7 @@ def random_case(robot, rng, i):
 @pytest.mark.parametrize("strategy", ["com_control", "momentum_dumping", "free_floating"])
 def test_fast_law_matches_direct_evaluation(robot, strategy):
     rng = np.random.default_rng(11)
-    n_sat = n_reg = 0
+    n_sat = n_reg = n_held = 0
     for i in range(60):
         q, v = random_case(robot, rng, i)
         s = robot.state(q, v)
@@ -345,8 +350,10 @@ def test_fast_law_matches_direct_evaluation(robot, strategy):
         p_cd = s.com_position + rng.normal(scale=0.01, size=3)
         ctl.set_target(p_t, q_t)
         ctl.set_com_setpoint(p_cd)
-        out = ctl.compute(s)
-        ref = reference_law(robot, s, gains, strategy, p_t, q_t / np.linalg.norm(q_t), p_cd)
+        held = rng.normal(scale=3.0, size=6) if i % 4 == 1 else None  # between the satellite's steps
+        n_held += held is not None
+        out = ctl.compute(s, held_base_wrench=held)
+        ref = reference_law(robot, s, gains, strategy, p_t, q_t / np.linalg.norm(q_t), p_cd, held)
         n_sat += out.base_force_saturated or out.base_torque_saturated
         n_reg += bool(np.any(out.modes.p < gains.min_mode_frequency**2))
         for flag in ("joint_saturated", "base_force_saturated", "base_torque_saturated"):
@@ -369,6 +376,30 @@ def test_fast_law_matches_direct_evaluation(robot, strategy):
     if strategy != "free_floating":
         assert n_sat >= 10  # the saturated branch was exercised
     assert n_reg >= 3  # and the regularised damping design
+    assert n_held >= 10  # and the held base wrench
+
+
+def test_held_base_wrench_is_compensated_in_the_joint_torques(robot):
+    # between the satellite's 4 ms steps the base feels the held command: the output is that wrench, the
+    # realised centroidal inputs map back onto it through (27), and the joint torques are (27)'s third row for it
+    s = robot.state(robot.configuration(HOME), np.r_[0.02, -0.01, 0.01, 0.003, -0.002, 0.001, 0.1 * np.ones(7)])
+    ctl = WorkspaceFixationController(robot)
+    ctl.set_com_setpoint(s.com_position + np.array([0.01, -0.02, 0.005]))
+    free = ctl.compute(s)
+    held = np.array([1.5, -2.0, 0.5, 0.2, -0.1, 0.3])
+    o = ctl.compute(s, held_base_wrench=held)
+    assert np.array_equal(np.r_[o.f_b, o.tau_b], held)
+    assert np.array_equal(o.f_c, free.f_c) and np.array_equal(o.tau_c, free.tau_c)  # the laws' own values
+    fb, tb, tau = triangular_map(s, o.f_c_applied, o.tau_c_applied, o.w_e_int)
+    assert np.allclose(np.r_[fb, tb], held, atol=1e-12)
+    assert np.allclose(o.tau, tau + o.tau_null, atol=1e-10)
+    assert not (o.base_force_saturated or o.base_torque_saturated)
+    # the held wrench equal to this step's own command changes nothing
+    same = ctl.compute(s, held_base_wrench=np.r_[free.f_b, free.tau_b])
+    assert np.allclose(same.tau, free.tau, atol=1e-10)
+    # free floating has no base actuation to hold
+    ctl.set_strategy("free_floating")
+    assert np.all(ctl.compute(s, held_base_wrench=held).f_b == 0.0)
 
 
 def test_rotation_to_quaternion_is_pinocchios(robot):

@@ -586,7 +586,17 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
     # the module's lockstep node would answer this test's joint states on the same topics: stop it first
     code, err = _stop(lockstep.proc)
     assert code in (0, -15) and "Traceback" not in err, err
-    node, ex = ros
+    from rclpy.node import Node
+
+    from space_robot_control.ros_util import LeanExecutor
+
+    base_node, _ = ros
+    # a client node of its own on the project's LeanExecutor: with rclpy's SingleThreadedExecutor (one callback per
+    # spin_once, its wait set rebuilt each time) this loop takes fewer messages than the node sends at 1.25 kHz and
+    # the reader's history drops the oldest, so few diagnostics periods hold every command
+    node = Node("test_client_realtime", context=base_node.context)
+    ex = LeanExecutor(context=base_node.context)
+    ex.add_node(node)
     # another name: the module's lockstep node (controller_node) is still running and publishing diagnostics
     sim = Sim(node, ex, robot, name="controller_node_rt", telemetry=False)  # 6 kHz of telemetry would swamp us
     proc = _start("-p", "mode:=realtime", "-p", "state_timeout:=0.1", "-r", "__node:=controller_node_rt",
@@ -618,6 +628,8 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
     finally:
         code, err = _stop(proc)
         sim.close()
+        ex.shutdown()
+        node.destroy_node()
     assert code in (0, -15), err
     assert "Traceback" not in err, err
     stamps = sorted(sim.effort)
@@ -630,12 +642,18 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
     pairs = [(a, b) for a, b in zip(sim.diags, sim.diags[1:], strict=False) if a[0] > stamps[0]]
     assert len(pairs) >= 2, f"diagnostics after the first command received: {sim.diags}"
     total_gaps, checked = 0, 0
+    previous_complete = False  # the first period's predecessor is not known to be complete
     for (s1, kv1, _), (s2, kv2, _) in pairs:
         window = [s for s in stamps if s1 < s < s2]
-        if int(kv2["steps"]) - int(kv1["steps"]) != len(window):
-            # this test lost commands in that period (the publisher keeps the last 100 for a reader that stalls
-            # longer than 100 ms on a loaded machine): a lost command looks like a miss, so skip the period
+        complete = int(kv2["steps"]) - int(kv1["steps"]) == len(window)
+        if not complete:
+            # this test lost commands in that period (a reader that stalls for longer than its history on a
+            # loaded machine): a lost command looks like a miss, so skip the period
             assert int(kv2["steps"]) - int(kv1["steps"]) > len(window)
+        # the gap into the period starts at the last tick before it: known only if the period before is complete
+        checkable = complete and previous_complete
+        previous_complete = complete
+        if not checkable:
             continue
         prev = max(s for s in stamps if s < s1)
         gaps = 0

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import itertools
 import os
 import subprocess
 import sys
@@ -327,10 +326,12 @@ def test_realtime_rates_and_misses_match_stamp_gaps(ros):
     finally:
         stop(*procs)
         client.close()
-    base = min(client.js)
+    # step k is stamped base + k periods; the base (the stamp of step 0) from the nodes' diagnostics, since this
+    # client may have missed the first messages (published before it was matched)
+    base = int(snapshot["arm_node"]["stamp_base_ns"])
     arm_idx = sorted((t - base) // MS for t in client.js)
     assert all((t - base) % MS == 0 for t in client.js), "stamps on the 1 ms grid"
-    sat_base = min(client.odom)
+    sat_base = int(snapshot["satellite_node"]["stamp_base_ns"])
     sat_idx = sorted((t - sat_base) // (4 * MS) for t in client.odom)
     assert all((t - sat_base) % (4 * MS) == 0 for t in client.odom), "stamps on the 4 ms grid"
     # step rate over >= 5 s of the nodes' own monotonic clock (from their diagnostics), within 2 % of nominal
@@ -346,17 +347,21 @@ def test_realtime_rates_and_misses_match_stamp_gaps(ros):
         # which the node must report (overrun_steps): what it did plus what it reported fills the wall clock
         assert abs((steps + overrun) / span / nominal - 1.0) < 0.02, (name, steps, overrun, span)
         assert steps / span > 0.5 * nominal, (name, steps / span)  # generous: the mode runs (machine-dependent)
-    # misses honestly counted: every step up to the diagnostics' snapshot either published or counted a miss
-    for name, idx in (("arm_node", arm_idx), ("satellite_node", sat_idx)):
-        d = snapshot[name]
-        steps, misses = int(d["steps"]), int(d.get("misses", "0"))
-        published = len([k for k in idx if 1 <= k <= steps])
-        absent = sorted(set(range(1, steps + 1)) - set(idx))
-        assert published == steps - misses, (name, steps, misses, published, absent[:20])
-        upto = [k for k in idx if k <= steps]
-        gaps = sum(b - a - 1 for a, b in itertools.pairwise(upto)) + (steps - upto[-1])  # with trailing misses
-        assert gaps == misses, (name, gaps, misses)
-
+    # misses honestly counted: between two diagnostics A and B (the snapshot) every step either was published or
+    # counted a miss. A is the first diagnostics sent >= 1 s after this client got its first message of that node
+    # (a message published before the node's writer had matched this reader is lost to it, not missed).
+    # The last step done at a diagnostics: the arm's n-th tick is its step n (state n published before it), the
+    # satellite's first tick is its command at t = 0, so its n-th tick ends step n - 1.
+    first_rx = {"arm_node": min(client.js_wall), "satellite_node": min(w for _, w in client.odom_wall)}
+    for name, idx, first_tick in (("arm_node", arm_idx, 1), ("satellite_node", sat_idx, 0)):
+        d_a = next(x for x in client.diag[name] if float(x["monotonic_s"]) > first_rx[name] + 1.0)
+        d_b = snapshot[name]
+        last_a, last_b = (int(x["steps"]) - 1 + first_tick for x in (d_a, d_b))
+        misses = int(d_b.get("misses", "0")) - int(d_a.get("misses", "0"))
+        assert last_b - last_a > 2.0 * (250 if name == "satellite_node" else 1000), (name, last_a, last_b)  # >= 2 s
+        window = set(range(last_a + 1, last_b + 1))
+        absent = sorted(window - set(idx))
+        assert len(absent) == misses, (name, last_a, last_b, misses, absent[:20])
 
 def test_realtime_command_timeout_gives_zero(ros):
     from satellite_sim.plant import SatelliteToArm
