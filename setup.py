@@ -40,7 +40,7 @@ setup(
     ],
     extras_require={
         "test": ["pytest", "rosbags", "ruff", "colcon-core", "colcon-ros", "colcon-python-setup-py",
-                 "ros-ament-package"],
+                 "ros-ament-package", "mujoco==3.3.7"],
     },
     zip_safe=True,
     maintainer="space_robot_control team",

@@ -71,9 +71,12 @@ def _processes_mentioning(text: str) -> list[int]:
 
 def test_ctrl_c_finalises_both_lockstep_bags_and_ends_every_node(tmp_path):
     out = tmp_path / "run"
+    # SIGINT back to its default in the child: a test run started in the background by a non-interactive shell
+    # inherits SIGINT ignored, and Python then keeps ignoring it (no KeyboardInterrupt), as a terminal would not
     proc = subprocess.Popen([sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(QUICK),
                              "--out", str(out), "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         # wait until both suites are simulating (their bags hold joint states), then Ctrl-C the process group,
         # as a terminal does
