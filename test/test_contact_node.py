@@ -6,14 +6,13 @@ participant. conftest.py isolates the ROS domain.
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from nodeproc import start_node, stop_node
 
 from satellite_sim.contact_node import Contact, ContactSchedule
 
@@ -71,21 +70,10 @@ def test_bad_schedule_refused_with_reason(arrays, needle):
 
 
 def _start(*ros_args: str, sim_time: bool = False) -> subprocess.Popen:
-    args = [sys.executable, "-m", "satellite_sim.contact_node", "--ros-args", "--params-file", str(CONFIG),
-            "-p", f"use_sim_time:={'true' if sim_time else 'false'}", *ros_args]
-    return subprocess.Popen(args, cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    return start_node("satellite_sim.contact_node", CONFIG, *ros_args, sim_time=sim_time)
 
 
-def _stop(proc: subprocess.Popen) -> tuple[int, str]:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode, proc.stderr.read() if proc.stderr else ""
+_stop = stop_node
 
 
 

@@ -12,15 +12,14 @@ The lockstep tests share one node process and run in file order (they restore wh
 from __future__ import annotations
 
 import math
-import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from nodeproc import start_node, stop_node
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "controller.yaml"
@@ -37,21 +36,10 @@ RTOL, ATOL = 1e-9, 1e-9
 
 
 def _start(*ros_args: str, sim_time: bool = True) -> subprocess.Popen:
-    args = [sys.executable, "-m", "space_robot_control.controller_node", "--ros-args", "--params-file", str(CONFIG),
-            "-p", f"use_sim_time:={'true' if sim_time else 'false'}", *ros_args]
-    return subprocess.Popen(args, cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    return start_node("space_robot_control.controller_node", CONFIG, *ros_args, sim_time=sim_time)
 
 
-def _stop(proc: subprocess.Popen) -> tuple[int, str]:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode, proc.stderr.read() if proc.stderr else ""
+_stop = stop_node
 
 
 def _gains():
