@@ -4,9 +4,10 @@
 process in turn (:func:`satellite_sim.experiment.run_offline` or :func:`satellite_sim.suite.run_suite`). With
 ``jobs`` > 1 up to ``jobs`` strategies run at the same time, each in its own worker process (``spawn``: a fresh
 interpreter, nothing of this one's state), and in lockstep each node suite in its own ROS domain. The runs
-do not interact: the offline loop is deterministic, and a lockstep run depends only on its inputs (the bags are
-the same as those of a sequential run: ``test/test_experiment.py``). The lockstep protocol leaves cores idle
-(every simulated millisecond is a chain of process hops), so two suites on two cores finish sooner than one
+do not interact: an offline bag is the same, byte for byte, as one written one after the other
+(``test/test_runs.py``), and a lockstep run's joint states, odometry and commands depend only on its inputs
+(measured: the same bytes side by side as one after the other on ``quick.yaml``). The lockstep protocol leaves
+cores idle (every simulated millisecond is a chain of process hops), so two suites on two cores finish sooner than one
 after the other (``bench/experiment.py``). Real-time runs are timed by the wall clock and are never run side by
 side: they would share the cores and each would miss its deadlines.
 
