@@ -48,6 +48,8 @@ from space_robot_control.ros_util import (
 #: Columns of one row of ``/sim/contact_schedule``.
 SCHEDULE_FIELDS = ("start", "duration", "fx", "fy", "fz", "tx", "ty", "tz")
 SCHEDULE_TOPIC = "/sim/contact_schedule"
+CATCH_UP_STEPS = 10_000
+"""Sim time: grid steps published at most in one tick after a jump of the clock (10 s at 1 kHz)."""
 CONTACT_TOPIC = "/contact/wrench"
 
 
@@ -224,6 +226,7 @@ class ContactNode(Node):
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self._t0_ns: int | None = 0 if self._sim_time else None  # schedule origin (ROS time, ns)
         self._was_active = False
+        self._next_ns: int | None = None  # sim time: the next grid step to publish (since the origin, ns)
         self._period_ns = round(1e9 / self.params["rate"])
         self.diag = Diagnostics(self, expected_rate=None, warn_keys=())
         self._schedule_pub.publish(self.schedule.to_msg())
@@ -242,8 +245,27 @@ class ContactNode(Node):
         if self._t0_ns is None:
             self._t0_ns = now_ns
         t_ns = now_ns - self._t0_ns
-        if self._sim_time:
-            t_ns -= t_ns % self._period_ns  # stamp on the simulation grid: the wrench of that step
+        if not self._sim_time:  # real time: the wrench of now (a late tick is a late sample, as on the facility)
+            self._sample(t_ns)
+            return
+        t_ns -= t_ns % self._period_ns  # stamp on the simulation grid: the wrench of that step
+        # Sim time: every step of the grid, also those this node's /clock subscription (best effort, depth 1)
+        # skipped while it was busy: one tick after a jump publishes the samples of the steps in between, so the
+        # record of what the plant applied (the plant evaluates the same schedule) has no holes. A clock that went
+        # back (a new run) restarts the grid; at most CATCH_UP_STEPS are caught up.
+        nxt = self._next_ns
+        if nxt is None or t_ns < nxt - self._period_ns:  # the first tick, or the clock went back (a new run)
+            first = t_ns
+        elif t_ns < nxt:  # this step is published already (a second tick at the same time)
+            return
+        else:
+            first = max(nxt, t_ns - (CATCH_UP_STEPS - 1) * self._period_ns)
+        for step_ns in range(first, t_ns + 1, self._period_ns):
+            self._sample(step_ns)
+        self._next_ns = t_ns + self._period_ns
+
+    def _sample(self, t_ns: int) -> None:
+        """Publish the wrench of time ``t_ns`` (since the schedule origin) if a contact lasts or just ended."""
         active = self.schedule.active_at_ns(t_ns)
         if active or self._was_active:
             w = self.schedule.wrench_at_ns(t_ns)

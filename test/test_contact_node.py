@@ -118,8 +118,9 @@ def test_lockstep_contact_on_clock_is_on_the_grid_and_latched_schedule(ros):
         assert sched[-1].contacts == ContactSchedule.from_arrays(
             [0.3, 0.6], [0.02, 0.01], [20.0, 0.0], [0.0, -5.0], [0.0, 0.0]).contacts
         time.sleep(0.3)
-        # drive sim time 0.28 .. 0.64 s at 1 ms per /clock, slowly enough for the node to see each tick
-        for k in range(280, 641):
+        # drive sim time 0.28 .. 0.64 s at 1 ms per /clock, slowly enough for the node to see each tick, but with
+        # jumps inside both contacts (as when the node's best-effort /clock reader drops samples while busy)
+        for k in [k for k in range(280, 641) if not (305 < k < 309 or 602 < k < 607)]:
             clock_pub.publish(Clock(clock=ns_to_stamp(k * 1_000_000)))
             _spin_for(ex, 0.003)
         _spin_for(ex, 0.5)
@@ -133,18 +134,14 @@ def test_lockstep_contact_on_clock_is_on_the_grid_and_latched_schedule(ros):
     ms = 1_000_000
     assert all(s % ms == 0 for s in stamps), "stamps must lie on the simulation grid"
     first = {s: w for s, w in got}
-    # contact 1 : [300, 320) ms at 20 N x; contact 2 : [600, 610) ms at -5 N y (a tick may be skipped
-    # if a /clock message is overwritten, so check what was published, not that every ms was)
+    # contact 1 : [300, 320) ms at 20 N x; contact 2 : [600, 610) ms at -5 N y: every step of each contact (the
+    # skipped ones published at the next tick), and one zero wrench at the step each ends
     for s, w in got:
         expected = sched[-1].wrench_at_ns(s)
         np.testing.assert_array_equal(w, expected)
-    assert any(300 * ms <= s < 320 * ms for s in stamps)
-    assert any(600 * ms <= s < 610 * ms for s in stamps)
-    # a zero wrench is published after each contact ends
-    zeros = [s for s, w in got if not any(w)]
-    assert any(320 * ms <= s < 600 * ms for s in zeros) and any(s >= 610 * ms for s in zeros)
-    assert not any(s < 300 * ms for s in stamps), "nothing published before the first contact"
-    assert len(first) == len(got), "one message per tick"
+    assert sorted(stamps) == [k * ms for k in [*range(300, 321), *range(600, 611)]]
+    assert [s for s, w in got if not any(w)] == [320 * ms, 610 * ms]
+    assert len(first) == len(got), "one message per step"
 
 
 def test_realtime_contact_rate_and_end(ros):

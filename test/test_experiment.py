@@ -50,13 +50,18 @@ def check_outputs(out: Path) -> None:
         assert info["complete"] and info["source"] == "metadata.yaml"
         # one joint state per simulated ms and one odometry per 4 ms, from t = 0 to the end with no gap (the
         # suite stops its clock master a few ms after the duration: later messages are allowed, not gaps)
-        stamps: dict[str, list[int]] = {"/arm/joint_states": [], "/satellite/odom": []}
+        stamps: dict[str, list[int]] = {"/arm/joint_states": [], "/satellite/odom": [], "/contact/wrench": []}
         for topic, _, t_ns, _ in read_messages(bag, topics=list(stamps), raw=True):
             stamps[topic].append(t_ns)
         end_ns = round(scenario.duration * 1e9)
         for topic, period_ns in (("/arm/joint_states", 1_000_000), ("/satellite/odom", 4_000_000)):
             within = [t for t in stamps[topic] if t <= end_ns]
             assert within == list(range(0, end_ns + 1, period_ns)), f"{topic}: missing or extra stamps"
+        # the contact wrench: every 1 ms step of each contact and the zero wrench at the step it ends, no more
+        ms = 1_000_000
+        expected = sorted(k * ms for c in scenario.contacts
+                          for k in range(round(c.start * 1e3), round((c.start + c.duration) * 1e3) + 1))
+        assert sorted(stamps["/contact/wrench"]) == expected, "contact wrench samples missing or extra"
         s = summarize_bag(bag, scenario)
         assert s["base_force_impulse_before_first_contact_Ns"] < 1e-9
         assert s["base_torque_impulse_before_first_contact_Nms"] < 1e-9
