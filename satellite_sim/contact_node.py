@@ -16,7 +16,8 @@ accepted parameter change, and the simulator nodes evaluate the *same* :class:`C
 plant time (integer nanoseconds; the wrench of step k is the one active at t_k, held over [t_k, t_k + dt)).
 No extra process hop per step is needed, and the lockstep result depends only on the schedule. In lockstep the
 node runs on ``/clock`` (``use_sim_time: true``) and its ``/contact/wrench`` messages are the record of what the
-plant applies (stamped with sim time); the schedule times are simulated seconds since the start (t = 0).
+plant applies (stamped with sim time, one per 1 ms step of a contact: steps its best-effort ``/clock`` reader
+skipped are published at the next tick); the schedule times are simulated seconds since the start (t = 0).
 
 In real-time mode (``use_sim_time: false``) the schedule times count from this node's start-up, and the
 simulator nodes apply the newest ``/contact/wrench`` (zero-order hold), as on the facility.
