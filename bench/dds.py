@@ -1,0 +1,171 @@
+"""Benchmark of one message's cost over rclpy + Fast DDS on this machine: the publish, and the receiving side.
+
+Run: ``/tmp/venv/bin/python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4]``.
+
+* ``publish``: a sensor_msgs/JointState of 7 joints (pre-serialized bytes, as the nodes publish them) from this
+  process with 0, 1 or 2 reader processes matched (RELIABLE, KEEP_LAST 1000, the project's QoS), paced at
+  2 kHz; median and p90 microseconds per ``publish`` call.
+* ``receive``: 8 topics at 1 kHz from a publisher process into one reader process spinning the project's
+  :class:`~space_robot_control.ros_util.LeanExecutor` with a callback that does nothing (raw bytes); CPU
+  microseconds per message of the reader process (its main thread and the DDS threads), over 6 s.
+
+Each for the Fast DDS built-in transports named (``FASTDDS_BUILTIN_TRANSPORTS``: default = UDPv4 + SHM). The
+numbers explain where the lockstep suite's CPU goes (README, Performance): a node's per-message cost is about
+this, times the messages per simulated millisecond.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+DURATION = 6.0
+TOPICS = 8
+
+
+def _qos() -> Any:  # an rclpy QoSProfile (rclpy imported in the process that runs)
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def _payload() -> bytes:
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    js = JointState()
+    js.name = [f"lwr_joint_{i}" for i in range(1, 8)]
+    js.position, js.velocity, js.effort = [0.1] * 7, [0.2] * 7, [0.3] * 7
+    return serialize_message(js)
+
+
+def reader(topics: int, seconds: float, report: bool) -> None:
+    """A reader process: subscribe raw to ``topics`` topics, spin, print CPU us per message if ``report``."""
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from space_robot_control.ros_util import LeanExecutor
+
+    rclpy.init()
+    node = Node(f"bench_reader_{os.getpid()}")
+    ex = LeanExecutor()
+    ex.add_node(node)
+    count = [0]
+
+    def on_message(_data: bytes) -> None:
+        count[0] += 1
+
+    subs = [node.create_subscription(JointState, f"/bench_dds_{i}", on_message, _qos(), raw=True)
+            for i in range(topics)]
+    deadline = time.monotonic() + 20.0
+    while min(s.get_publisher_count() for s in subs) < 1 and time.monotonic() < deadline:
+        ex.spin_once(0.05)
+    time.sleep(1.0)
+    c0, n0, w0 = time.process_time(), count[0], time.monotonic()
+    while time.monotonic() - w0 < seconds:
+        ex.spin_once(0.1)
+    c1, n1 = time.process_time(), count[0]
+    if report:
+        print(f"{1e6 * (c1 - c0) / max(n1 - n0, 1):.1f} {n1 - n0}", flush=True)
+    rclpy.try_shutdown()
+
+
+def publish_cost(readers: int) -> tuple[float, float]:
+    """(median, p90) microseconds per publish with ``readers`` reader processes matched."""
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    rclpy.init()
+    node = Node("bench_publisher")
+    pub = node.create_publisher(JointState, "/bench_dds_0", _qos())
+    data = _payload()
+    procs = [subprocess.Popen([sys.executable, __file__, "--reader", "1", "--seconds", "12", "--quiet"])
+             for _ in range(readers)]
+    deadline = time.monotonic() + 20.0
+    while pub.get_subscription_count() < readers and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    times = []
+    for _ in range(4000):
+        t = time.perf_counter()
+        pub.publish(data)
+        times.append(time.perf_counter() - t)
+        until = time.perf_counter() + 0.0005
+        while time.perf_counter() < until:
+            pass
+    for p in procs:
+        p.terminate()
+        p.wait()
+    rclpy.try_shutdown()
+    times.sort()
+    return 1e6 * times[len(times) // 2], 1e6 * times[int(0.9 * len(times))]
+
+
+def receive_cost() -> tuple[float, int]:
+    """(reader CPU us per message, messages) for TOPICS topics at 1 kHz."""
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    rclpy.init()
+    node = Node("bench_publisher")
+    pubs = [node.create_publisher(JointState, f"/bench_dds_{i}", _qos()) for i in range(TOPICS)]
+    data = _payload()
+    proc = subprocess.Popen([sys.executable, __file__, "--reader", str(TOPICS), "--seconds", str(DURATION)],
+                            stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 20.0
+    while min(p.get_subscription_count() for p in pubs) < 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    t_next = time.perf_counter()
+    while proc.poll() is None:
+        for p in pubs:
+            p.publish(data)
+        t_next += 0.001
+        while time.perf_counter() < t_next:
+            pass
+    out = (proc.stdout.read() if proc.stdout else "").split()
+    rclpy.try_shutdown()
+    return float(out[0]), int(out[1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--readers", default="0,1,2")
+    ap.add_argument("--transports", default="default,SHM,UDPv4")
+    ap.add_argument("--reader", type=int, default=0, help=argparse.SUPPRESS)  # internal: run as a reader
+    ap.add_argument("--seconds", type=float, default=DURATION, help=argparse.SUPPRESS)
+    ap.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--only", choices=("publish", "receive"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.reader:
+        reader(a.reader, a.seconds, not a.quiet)
+        return
+    if a.only == "publish":
+        for n in (int(x) for x in a.readers.split(",")):
+            med, p90 = publish_cost(n)
+            print(f"  publish, {n} reader(s): median {med:5.1f} us, p90 {p90:5.1f} us", flush=True)
+        return
+    if a.only == "receive":
+        us, n = receive_cost()
+        print(f"  receive, {TOPICS} topics at 1 kHz: reader CPU {us:5.1f} us per message ({n} messages)", flush=True)
+        return
+    print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
+    for transport in a.transports.split(","):
+        env = dict(os.environ)
+        if transport != "default":
+            env["FASTDDS_BUILTIN_TRANSPORTS"] = transport
+        print(f"transports {transport}:", flush=True)
+        for what in ("publish", "receive"):  # each in a fresh process: rclpy is initialised once per process
+            subprocess.run([sys.executable, __file__, "--only", what, "--readers", a.readers], env=env, check=True)
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
