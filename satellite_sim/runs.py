@@ -160,37 +160,39 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
             proc.start()
             running[strategy] = proc
 
+    def handle(kind: str, strategy: str, value: Any) -> None:
+        if kind == "t":
+            if board is not None:
+                board.update(strategy, float(value))
+            return
+        results.errors.pop(strategy, None)  # a report after its process was seen gone (the queue was slower)
+        if kind == "done":
+            results.bags[strategy] = Path(value)
+        elif kind == "interrupted":
+            results.interrupted = True
+            if Path(value).exists():
+                results.bags[strategy] = Path(value)
+        else:
+            results.errors[strategy] = str(value)
+        proc = running.pop(strategy, None)
+        if proc is not None:
+            proc.join()
+
     launch()
     while running:
         try:
             try:
-                kind, strategy, value = reports.get(timeout=0.5)
+                handle(*reports.get(timeout=0.5))
             except queue_mod.Empty:
                 for strategy, proc in list(running.items()):
-                    if not proc.is_alive():  # ended without a report (killed): what it wrote is all there is
+                    if not proc.is_alive():  # ended without a report (yet): what it wrote is all there is
                         proc.join()
                         running.pop(strategy)
-                        if strategy not in results.bags and strategy not in results.errors:
+                        if strategy not in results.bags:
                             results.errors[strategy] = f"worker exited with code {proc.exitcode} without a report"
                 if interrupt_at is not None and time.monotonic() - interrupt_at > finalise_timeout:
                     for proc in running.values():
                         proc.terminate()
-                launch()
-                continue
-            if kind == "t":
-                if board is not None:
-                    board.update(strategy, float(value))
-                continue
-            if kind == "done":
-                results.bags[strategy] = Path(value)
-            elif kind == "interrupted":
-                results.interrupted = True
-                if Path(value).exists():
-                    results.bags[strategy] = Path(value)
-            else:
-                results.errors[strategy] = str(value)
-            proc = running.pop(strategy)
-            proc.join()
             launch()
         except KeyboardInterrupt:
             # the workers got the same SIGINT and are finalising their bags: wait for them, start no more
@@ -199,6 +201,11 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
                 results.interrupted = True
                 pending.clear()
                 print("\ninterrupted: waiting for the running bags to be finalised", file=sys.stderr, flush=True)
+    while True:  # reports still in the queue from workers that have exited
+        try:
+            handle(*reports.get(timeout=0.2))
+        except queue_mod.Empty:
+            break
     if board is not None:
         board.done()
     reports.close()
