@@ -9,8 +9,8 @@ Lockstep (DESIGN.md protocol; this node is the clock master and publishes ``/clo
 ``t`` (1 ms grid)
 
 1. at a satellite tick (``t`` a multiple of the satellite period, when a satellite node takes part) wait for
-   ``/sim/satellite_to_arm`` stamped ``t`` and re-anchor on it (``coupling_timeout``: then go on without it,
-   counted);
+   ``/sim/satellite_to_arm`` stamped ``t`` and re-anchor on it (``coupling_timeout``, for ``t = 0``
+   ``startup_timeout`` if longer: then go on without it, counted);
 2. wait up to ``lockstep_timeout`` wall seconds for ``/arm/effort_cmd`` stamped ``t`` (a miss: zero torque,
    counted; no wait when nobody publishes effort commands, so the simulation advances without a controller);
 3. ``ArmPart.step(tau, contact(t))``, then publish ``/arm/joint_states`` and ``/clock`` stamped ``t + 1 ms``
@@ -367,7 +367,10 @@ class ArmNode(Node):
         while self.context.ok():
             t = self._t_ns()
             if self.satellite_present and part.steps % self.ratio == 0:
-                spin_until(ex, lambda t=t: self.sat_inbox.has(t), params["coupling_timeout"])
+                # the first one comes after the satellite's own start-up (it waits for its controller): as long as
+                # startup_timeout on a loaded machine, so that is the wait for t = 0
+                timeout = params["startup_timeout"] if part.steps == 0 else params["coupling_timeout"]
+                spin_until(ex, lambda t=t: self.sat_inbox.has(t), max(timeout, params["coupling_timeout"]))
                 m = self.sat_inbox.take(t)
                 if m is None:
                     self.diag.count("coupling_misses")
