@@ -21,7 +21,7 @@ topic                          publisher -> subscriber     content              
 ``/sim/arm_to_satellite`` carries one or more samples concatenated (22 float64 each, oldest first): in lockstep the
 arm node sends the samples of a satellite period together at the tick (one message per 4 ms), in real time each
 sample as it is computed. Everything is published as pre-serialized CDR bytes, and in lockstep with
-``use_sim_time`` the node's ROS time is its plant time (no ``/clock`` subscription; see ``_use_plant_clock``).
+``use_sim_time`` the node's ROS time is its plant time (no ``/clock`` subscription; see ``_set_plant_time``).
 
 The momentum split needs the full mass properties in both nodes: the satellite node owns the satellite's mass,
 inertia and initial base state (its parameters) and publishes them latched on ``/sim/satellite_config``; the arm
@@ -53,7 +53,6 @@ import pinocchio as pin
 from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
 from satellite_sim.effects import FacilityEffects
@@ -64,6 +63,7 @@ from space_robot_control.ros_util import (
     QOS_LATCHED,
     QOS_PUB,
     QOS_SUB,
+    ClockFeed,
     Diagnostics,
     LeanExecutor,
     ParamSpec,
@@ -71,7 +71,6 @@ from space_robot_control.ros_util import (
     StampedInbox,
     check_positive_definite,
     declare_parameters,
-    detach_clock_subscription,
     drain,
     inertia_matrix,
     run_node,
@@ -257,7 +256,8 @@ class SatelliteNode(Node):
         self.executor_.add_node(self)
         self._set_covariance()
         self._odom_cdr = StampedCdr("world", 85, lambda w: w.string("base_link"))  # pose 7, cov 36, twist 6, cov 36
-        self._plant_clock = self.lockstep and self._use_plant_clock()
+        # lockstep with use_sim_time: the ROS time is the plant time, not /clock (see _set_plant_time)
+        self._clock_feed = ClockFeed.detach(self) if self.lockstep else None
         self.stamp_base_ns = 0  # lockstep: stamps are the plant time; real time: system time at the start
         inertia = inertia_matrix(p["inertia"])
         cfg = np.concatenate([[self.dt_ns * 1e-9, p["mass"]], np.diag(inertia), [inertia[0, 1], inertia[0, 2],
@@ -278,8 +278,8 @@ class SatelliteNode(Node):
         self._pose_cov = np.array(pc)
         self._twist_cov = np.array(tc)
 
-    def _use_plant_clock(self) -> bool:
-        """Lockstep with ``use_sim_time``: take the ROS time from the plant instead of ``/clock``.
+    def _set_plant_time(self, t_ns: int) -> None:
+        """Lockstep with ``use_sim_time``: the ROS time from the plant instead of ``/clock``.
 
         In lockstep this node's plant time at a tick is the simulated time itself (the arm node's ``/clock`` at
         that step carries the same integer nanoseconds), so the node's ROS time is set from it at every tick
@@ -287,18 +287,8 @@ class SatelliteNode(Node):
         woke the node every simulated millisecond for nothing else, is dropped. ``use_sim_time`` stays true;
         between ticks the clock reads the last tick (it stamps only the 1 Hz diagnostics).
         """
-        ts = detach_clock_subscription(self)
-        if ts is None:
-            return False
-        self._time_source_ = ts
-        self._clock_msg = Clock()
-        return True
-
-    def _set_plant_time(self, t_ns: int) -> None:
-        if self._plant_clock:
-            c = self._clock_msg.clock
-            c.sec, c.nanosec = t_ns // 1_000_000_000, t_ns % 1_000_000_000
-            self._time_source_.clock_callback(self._clock_msg)
+        if self._clock_feed is not None:
+            self._clock_feed.set_ns(t_ns)
 
     def _drop(self, key: str, reason: str) -> None:
         self.diag.count(key)

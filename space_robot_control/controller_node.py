@@ -37,7 +37,7 @@ wrench the satellite node actually holds: each published ``/satellite/wrench_cmd
 If a boundary's odometry never comes (the satellite missed it), the next joint state abandons that step
 (counted ``abandoned_steps``; the arm node has already counted a miss). A late odometry is still answered.
 With ``use_sim_time`` the node's ROS time follows the stamps of the states it answers (they are the simulated
-time), so it does not subscribe to ``/clock`` (see ``_use_stamp_clock``). Commands and telemetry are published
+time), so it does not subscribe to ``/clock`` (see ``_advance_clock``). Commands and telemetry are published
 as pre-serialized CDR bytes and the node spins a :class:`~space_robot_control.ros_util.LeanExecutor`
 (``run_node``); both are measured in ``bench/lockstep.py``.
 
@@ -82,7 +82,6 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
@@ -93,11 +92,11 @@ from space_robot_control.ros_util import (
     QOS_LATCHED,
     QOS_PUB,
     QOS_SUB,
+    ClockFeed,
     Diagnostics,
     ParamSpec,
     StampedCdr,
     declare_parameters,
-    detach_clock_subscription,
     effort_command_cdr,
     run_node,
     sec_to_ns,
@@ -277,7 +276,8 @@ class ControllerNode(Node):
         self.create_subscription(JointState, "/arm/joint_states", self._on_joint_state, QOS_SUB)
         self.create_subscription(Odometry, "/satellite/odom", self._on_odom, QOS_SUB)
         self.create_subscription(PoseStamped, "/controller/target_pose", self._on_target_pose, QOS_SUB)
-        self._stamp_clock = self.mode == "lockstep" and self._use_stamp_clock()
+        # lockstep with use_sim_time: the ROS time is the newest state's stamp, not /clock (see _advance_clock)
+        self._clock_feed = ClockFeed.detach(self) if self.mode == "lockstep" else None
         self._timer = None
         if self.mode == "realtime":
             self._last_tick_ns: int | None = None
@@ -287,7 +287,7 @@ class ControllerNode(Node):
             f"state timeout {p['state_timeout']} s, {self.n} joints {self._names}")
 
     # ================================================================== bookkeeping
-    def _use_stamp_clock(self) -> bool:
+    def _advance_clock(self, t: int, stamp: Any) -> None:
         """Lockstep with ``use_sim_time``: the node's ROS time is the stamp of the newest state, not ``/clock``.
 
         In lockstep the simulator stamps every joint state with the simulated time it publishes on ``/clock`` for
@@ -296,23 +296,14 @@ class ControllerNode(Node):
         ``/clock`` subscription, which woke the node a second time every simulated millisecond. ``use_sim_time``
         stays true; a new run (stamps going backwards) sets the time back, as ``/clock`` would.
         """
-        ts = detach_clock_subscription(self)
-        if ts is None:
-            return False
-        self._ts = ts
-        self._clock_msg = ClockMsg()
-        return True
-
-    def _advance_clock(self, t: int, stamp: Any) -> None:
-        if self._stamp_clock and t > self._clock_ns:
+        if self._clock_feed is not None and t > self._clock_ns:
             self._clock_ns = t
-            self._clock_msg.clock = stamp
-            self._ts.clock_callback(self._clock_msg)
+            self._clock_feed.set(stamp)
 
     def _reset_run_state(self) -> None:
         """Forget every sample and the estimate (start-up, or a stamp that went backwards: a new run)."""
         self.est = BaseStateEstimator(self.robot)
-        self._clock_ns = -1  # lockstep: the newest stamp the ROS time was set to (see _use_stamp_clock)
+        self._clock_ns = -1  # lockstep: the newest stamp the ROS time was set to (see _advance_clock)
         self._joints: dict[int, _Sample] = {}
         self._odoms: dict[int, _Sample] = {}
         self._first_ns: int | None = None

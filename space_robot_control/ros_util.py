@@ -1106,17 +1106,40 @@ def ignore_sigpipe() -> None:
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
 
 
-def detach_clock_subscription(node: Node) -> Any | None:
-    """Drop rclpy's ``/clock`` subscription of a ``use_sim_time`` node; return its TimeSource (None: nothing done).
+class ClockFeed:
+    """The ROS time of a ``use_sim_time`` node fed from the time it already knows, instead of ``/clock``.
 
-    For a node that knows the simulated time from the messages it handles (plant time, stamps): the caller then
-    feeds that time to the TimeSource itself, as a ``/clock`` message would, and is not woken every simulated
-    millisecond by ``/clock``. Relies on rclpy's private ``_time_source._clock_sub`` (rclpy 7.1.6).
+    For a node that knows the simulated time from the messages it handles (plant time, stamps): :meth:`detach`
+    drops rclpy's ``/clock`` subscription, so the node is not woken every simulated millisecond by ``/clock``, and
+    :meth:`set` gives that time to the node's TimeSource, as a ``/clock`` message would. Relies on rclpy's
+    private ``_time_source._clock_sub`` (rclpy 7.1.6).
     """
-    ts = getattr(node, "_time_source", None)
-    sub = getattr(ts, "_clock_sub", None)
-    if ts is None or sub is None or not ts.ros_time_is_active:
-        return None
-    node.destroy_subscription(sub)
-    ts._clock_sub = None
-    return ts
+
+    def __init__(self, time_source: Any) -> None:
+        """Feed ``time_source`` (use :meth:`detach`)."""
+        from rosgraph_msgs.msg import Clock as ClockMsg
+
+        self._ts = time_source
+        self._msg = ClockMsg()
+
+    @classmethod
+    def detach(cls, node: Node) -> ClockFeed | None:
+        """Drop ``node``'s ``/clock`` subscription and return a feed for its time (None: nothing done)."""
+        ts = getattr(node, "_time_source", None)
+        sub = getattr(ts, "_clock_sub", None)
+        if ts is None or sub is None or not ts.ros_time_is_active:
+            return None
+        node.destroy_subscription(sub)
+        ts._clock_sub = None
+        return cls(ts)
+
+    def set(self, stamp: Any) -> None:
+        """Set the ROS time to ``stamp`` (builtin_interfaces/Time)."""
+        self._msg.clock = stamp
+        self._ts.clock_callback(self._msg)
+
+    def set_ns(self, t_ns: int) -> None:
+        """Set the ROS time to ``t_ns`` (integer nanoseconds)."""
+        c = self._msg.clock
+        c.sec, c.nanosec = t_ns // 1_000_000_000, t_ns % 1_000_000_000
+        self._ts.clock_callback(self._msg)
