@@ -369,8 +369,8 @@ class ArmNode(Node):
             if self.satellite_present and part.steps % self.ratio == 0:
                 # the first one comes after the satellite's own start-up (it waits for its controller): as long as
                 # startup_timeout on a loaded machine, so that is the wait for t = 0
-                timeout = params["startup_timeout"] if part.steps == 0 else params["coupling_timeout"]
-                spin_until(ex, lambda t=t: self.sat_inbox.has(t), max(timeout, params["coupling_timeout"]))
+                timeout = max(params["coupling_timeout"], params["startup_timeout"] if part.steps == 0 else 0.0)
+                spin_until(ex, lambda t=t: self.sat_inbox.has(t), timeout)
                 m = self.sat_inbox.take(t)
                 if m is None:
                     self.diag.count("coupling_misses")
