@@ -11,7 +11,8 @@ Two measurements:
   and to the telemetry published (``total``); these are the numbers its ``/diagnostics`` report
   (``callback_commands_median_us`` ...). The published messages have no subscriber here (a publish is ~7 us).
   The state moves (joint rates, base twist) so the base-state estimator propagates with a non-zero base wrench.
-  A breakdown by part (estimator, model state, control laws, publishing) is measured by wrapping those calls.
+  A breakdown by part (estimator inputs and propagation, model state, control laws, publishing) is measured by
+  wrapping those calls.
 * ``round trip``: a simulator node in the same process publishes the joint state (and odometry) over Fast DDS
   and spins one SingleThreadedExecutor until the effort command comes back: publish to effort received, which
   adds serialization, DDS delivery and executor dispatch both ways to the callback time.
@@ -39,8 +40,10 @@ from space_robot_control.ros_util import QOS_PUB, QOS_SUB, ns_to_stamp, stamp_to
 
 HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
 MS = 1_000_000
-PARTS = ("add_joints", "add_base", "state", "compute", "_publish_effort", "_publish_wrench", "_publish_telemetry")
-"""Wrapped calls of the breakdown: the estimator, the model state, the laws, the publications."""
+PARTS = ("add_joints", "add_base", "estimate", "state", "compute", "_publish_effort", "_publish_wrench",
+         "_publish_telemetry")
+"""Wrapped calls of the breakdown: the estimator's inputs and its propagation (``estimate``, between base samples),
+the model state, the laws, the publications."""
 
 
 def stats(a_us: np.ndarray) -> str:
@@ -101,6 +104,7 @@ def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown:
         if breakdown:
             wrap(node.est, "add_joints", acc)
             wrap(node.est, "add_base", acc)
+            wrap(node.est, "estimate", acc)
             wrap(node.robot, "state", acc)
             wrap(node.ctl, "compute", acc)
             wrap(node, "_publish_effort", acc)
@@ -197,7 +201,7 @@ def main() -> None:
         r = bench_callback(robot, "com_control", args.steps, breakdown=True)
         for key in PARTS:
             print(f"  {key:20s} mean {np.mean(r[key]):7.1f} us   median {np.median(r[key]):7.1f} us")
-        core = sum(r[key] for key in PARTS[:4])
+        core = sum(r[key] for key in PARTS[:5])
         glue = r["commands"][: len(core)] - core - r["_publish_effort"] - r["_publish_wrench"]
         print(f"  {'core (est+state+laws)':20s} {stats(core)}")
         print(f"  {'node glue (parse, bookkeeping, message fill)':20s}: {stats(glue)}")

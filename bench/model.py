@@ -14,7 +14,7 @@ import numpy as np
 
 from space_robot_control.model import SpaceRobotModel
 
-CONTROLLER_SET = ("com_position", "com_velocity", "momentum", "I_C_inv", "generalized_jacobian", "M_e_star",
+CONTROLLER_SET = ("com_position", "com_velocity", "momentum", "I_C_inv", "generalized_jacobian", "M_e_star_inv",
                   "ee_twist", "ee_position", "ee_rotation", "manipulability", "Ag")
 QUANTITIES = ("M", "M_m_star", "p_bc", "J_v_bar", "J_w_bar", "G_r", "Gamma", "A_cb", "ee_quaternion")
 

@@ -262,7 +262,7 @@ class SpaceRobotState:
     and placement, and ``computeMinverse``; a few fused numpy products), because the controller reads all of
     them every step and plain attributes are the cheapest to read: ``Ag``, ``momentum``, ``com_position``,
     ``com_velocity``, ``I_C``, ``I_C_inv``, ``R_cb``, ``J_e``, ``ee_position``, ``ee_rotation``, ``ee_twist``,
-    ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``, ``M_e_star``, ``manipulability``.
+    ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``, ``manipulability``.
     Everything else (``M``, ``M_b``, ``M_bm``, ``p_bc``, ``J_v_bar``, ``J_w_bar``, ``G_c``, ``G_r``, ``Gamma``, ...) is
     computed lazily on first access and cached. The object keeps its own copies: later evaluations of the same
     model do not change it.
@@ -321,14 +321,6 @@ class SpaceRobotState:
         ``M_b`` in ``M``. From Pinocchio's ``computeMinverse`` (an O(n) pass), not by inverting ``M_m*``."""
         self.M_e_star_inv = jm @ self.M_m_star_inv @ jm.T
         """``J_m* M_m*^-1 J_m*^T`` (6 x 6), the inverse of eq. (8b)'s ``M_e*``; finite even at singularities."""
-        try:
-            self.M_e_star = np.linalg.inv(self.M_e_star_inv)
-            """End-effector inertia in internal coordinates ``M_e* = (J_m* M_m*^-1 J_m*^T)^-1`` (6 x 6), eq. (8b).
-
-            Unbounded at a singularity of ``J_m*``; exactly there the pseudo-inverse is used (finite, rank
-            deficient)."""
-        except np.linalg.LinAlgError:
-            self.M_e_star = np.linalg.pinv(self.M_e_star_inv)
         self.manipulability = math.sqrt(max(float(np.linalg.det(jm @ jm.T)), 0.0))
         """Manipulability ``sqrt(det(J_m* J_m*^T))``, eq. (29) (units of ``J_m*``; 0 at a singularity)."""
 
@@ -404,6 +396,18 @@ class SpaceRobotState:
     def M_m_star(self) -> np.ndarray:
         """Free-floating arm inertia ``M_m* = M_m - M_bm^T M_b^-1 M_bm`` (n x n), eq. (8b)."""
         return self.M_m - self.M_bm.T @ self._Mb_inv_Mbm
+
+    @cached_property
+    def M_e_star(self) -> np.ndarray:
+        """End-effector inertia in internal coordinates ``M_e* = (J_m* M_m*^-1 J_m*^T)^-1`` (6 x 6), eq. (8b).
+
+        Unbounded at a singularity of ``J_m*``; exactly there the pseudo-inverse is used (finite, rank deficient).
+        Lazy: the controller works with :attr:`M_e_star_inv` (its damping design regularises near singularities).
+        """
+        try:
+            return np.linalg.inv(self.M_e_star_inv)
+        except np.linalg.LinAlgError:
+            return np.linalg.pinv(self.M_e_star_inv)
 
     @cached_property
     def ee_twist_internal(self) -> np.ndarray:
