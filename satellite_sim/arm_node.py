@@ -68,6 +68,7 @@ from satellite_sim.satellite_node import (
     wait_for_graph,
     wrench_of,
 )
+from space_robot_control.cdr import JointStateCdr, serialize_clock, serialize_float64_multiarray
 from space_robot_control.ros_util import (
     QOS_CLOCK,
     QOS_COUPLING,
@@ -75,15 +76,12 @@ from space_robot_control.ros_util import (
     QOS_PUB,
     QOS_SUB,
     Diagnostics,
-    JointStateCdr,
     LeanExecutor,
     ParamSpec,
     StampedInbox,
     declare_parameters,
     drain,
     run_node,
-    serialize_clock,
-    serialize_float64_multiarray,
     spin_until,
     stamp_to_ns,
 )

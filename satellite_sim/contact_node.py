@@ -35,6 +35,7 @@ from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from space_robot_control.cdr import serialize_wrench_stamped
 from space_robot_control.ros_util import (
     QOS_LATCHED,
     QOS_PUB,
@@ -43,7 +44,6 @@ from space_robot_control.ros_util import (
     declare_parameters,
     run_node,
     sec_to_ns,
-    serialize_wrench_stamped,
 )
 
 #: Columns of one row of ``/sim/contact_schedule``.
@@ -270,7 +270,7 @@ class ContactNode(Node):
         active = self.schedule.active_at_ns(t_ns)
         if active or self._was_active:
             w = self.schedule.wrench_at_ns(t_ns)
-            # bytes with zeroed CDR padding (deterministic on the wire, see ros_util.CdrWriter)
+            # bytes with zeroed CDR padding (deterministic on the wire, see space_robot_control.cdr)
             self._pub.publish(serialize_wrench_stamped(t_ns + self._t0_ns, self.params["frame_id"], w))
             self.diag.count("published")
             self.diag.tick()

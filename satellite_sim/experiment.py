@@ -4,8 +4,9 @@ Two ways to run the same scenario, writing the same bag layout (rosbag2 folder, 
 
 * :func:`run_offline`: no ROS. The split plant (:class:`satellite_sim.plant.SplitPlant`, the objects the
   satellite and arm nodes run), the base-state estimator and the controller core (the objects the controller
-  node runs) stepped in one Python loop; the messages the nodes would publish are encoded with the fast CDR
-  encoders of :mod:`satellite_sim.cdr` and written by :class:`satellite_sim.bag.BagWriter`.
+  node runs) stepped in one Python loop; the messages the nodes would publish are encoded with the nodes' own
+  CDR packers (:mod:`space_robot_control.cdr`, so the bytes are those the nodes publish) and written by
+  :class:`satellite_sim.bag.BagWriter`.
 * the node suite over ROS (lockstep or real time): :mod:`satellite_sim.suite`.
 
 :func:`summarize_bag` reads a bag back and computes, per contact, what the paper's Figs. 3-7 show: the contact
@@ -20,28 +21,27 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from satellite_sim.bag import BagWriter
-from satellite_sim.cdr import (
-    clock_encoder,
-    float64_encoder,
-    joint_state_encoder,
-    odometry_encoder,
-    stamped_doubles_encoder,
-)
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.plant import SplitPlant
 from satellite_sim.scenario import Scenario
 from satellite_sim.topics import TOPIC_TYPES
+from space_robot_control.cdr import (
+    JointStateCdr,
+    StampedCdr,
+    effort_command_cdr,
+    odometry_cdr,
+    serialize_clock,
+    serialize_float64,
+)
 from space_robot_control.control import ControllerGains, WorkspaceFixationController
 from space_robot_control.estimation import BaseStateEstimator
 from space_robot_control.model import SpaceRobotModel
-from space_robot_control.ros_util import effort_command_cdr
 
 ARM_DT = 1e-3
 SATELLITE_DT = 4e-3
@@ -131,19 +131,6 @@ def make_progress(label: str, total: float, progress: bool | ProgressSink) -> Pr
     return Progress(label, total, enabled=bool(progress))
 
 
-@dataclass
-class _Encoders:
-    clock: Any
-    joint_states: Any
-    odom: Any
-    wrench: Any
-    contact: Any
-    point: Any
-    vector: Any
-    pose: Any
-    float64: Any
-
-
 def _stamp(t_ns: int) -> tuple[int, int]:
     return t_ns // NS, t_ns % NS
 
@@ -169,17 +156,16 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     controller = WorkspaceFixationController(robot, gains=gains, strategy=strategy)
     estimator = BaseStateEstimator(robot)
     names = robot.joint_names
-    enc = _Encoders(
-        clock=clock_encoder(), joint_states=joint_state_encoder("", names, robot.n, robot.n, robot.n),
-        odom=odometry_encoder("world", "base_link"), wrench=stamped_doubles_encoder("base_link", 6),
-        contact=stamped_doubles_encoder("world", 6), point=stamped_doubles_encoder("world", 3),
-        vector=stamped_doubles_encoder("world", 3), pose=stamped_doubles_encoder("world", 7),
-        float64=float64_encoder(),
-    )
-    # the controller node's own encoder (rclpy's serialize_message leaves the CDR padding bytes uninitialised: the
-    # bag would differ from run to run)
+    # the nodes' own packers: the bag holds the bytes the nodes publish (zeroed CDR padding; rclpy's
+    # serialize_message leaves the padding uninitialised, and the bag would differ from run to run)
+    js_cdr = JointStateCdr("", names)
+    odom_cdr = odometry_cdr("world", "base_link")
     effort_cdr = effort_command_cdr(names)
-    cov = (0.0,) * 36
+    wrench_cdr = StampedCdr("base_link", 6)
+    contact_cdr = StampedCdr("world", 6)
+    vec3_cdr = StampedCdr("world", 3)  # PointStamped and Vector3Stamped: the same layout
+    pose_cdr = StampedCdr("world", 7)
+    cov = np.zeros(36)
     n_steps = round(scenario.duration / ARM_DT)
     ratio = round(SATELLITE_DT / ARM_DT)
     bar = make_progress(strategy, scenario.duration, progress)
@@ -197,15 +183,14 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             t = k * ARM_DT
             sec, nsec = _stamp(t_ns)
             tick = k % ratio == 0
-            write("/clock", enc.clock.encode(sec, nsec), t_ns)
+            write("/clock", serialize_clock(t_ns), t_ns)
             js = plant.joint_state
-            write("/arm/joint_states", enc.joint_states.encode(sec, nsec, *js.position, *js.velocity, *js.effort),
-                  t_ns)
+            write("/arm/joint_states", js_cdr.pack(t_ns, js.position, js.velocity, js.effort), t_ns)
             estimator.add_joints(t, js.position, js.velocity)
             if tick:
                 od = plant.odometry
-                write("/satellite/odom", enc.odom.encode(sec, nsec, *od.position, *od.quaternion, *cov,
-                                                         *od.twist, *cov), t_ns)
+                write("/satellite/odom", odom_cdr.pack_array(
+                    sec, nsec, np.concatenate((od.position, od.quaternion, cov, od.twist, cov))), t_ns)
                 estimator.add_base(t, od.position, od.quaternion, od.twist)
             q, v = estimator.estimate()
             state = robot.state(q, v, check=False)
@@ -215,22 +200,23 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             if tick:
                 base_wrench = out.base_wrench
                 estimator.add_wrench(t, base_wrench[:3], base_wrench[3:])
-                write("/satellite/wrench_cmd", enc.wrench.encode(sec, nsec, *base_wrench), t_ns)
+                write("/satellite/wrench_cmd", wrench_cdr.pack_array(sec, nsec, base_wrench), t_ns)
             if not target_written:
                 tp, tq = controller.target
-                write("/controller/target", enc.pose.encode(sec, nsec, *tp, *tq), t_ns)
+                write("/controller/target", pose_cdr.pack_array(sec, nsec, np.concatenate((tp, tq))), t_ns)
                 target_written = True
             h = state.momentum
-            write("/controller/com", enc.point.encode(sec, nsec, *state.com_position), t_ns)
-            write("/controller/com_velocity", enc.vector.encode(sec, nsec, *state.com_velocity), t_ns)
-            write("/controller/linear_momentum", enc.vector.encode(sec, nsec, *h[:3]), t_ns)
-            write("/controller/angular_momentum", enc.vector.encode(sec, nsec, *h[3:]), t_ns)
-            write("/controller/ee_pose", enc.pose.encode(sec, nsec, *state.ee_position, *state.ee_quaternion), t_ns)
-            write("/controller/manipulability", enc.float64.encode(state.manipulability), t_ns)
+            write("/controller/com", vec3_cdr.pack_array(sec, nsec, state.com_position), t_ns)
+            write("/controller/com_velocity", vec3_cdr.pack_array(sec, nsec, state.com_velocity), t_ns)
+            write("/controller/linear_momentum", vec3_cdr.pack_array(sec, nsec, h[:3]), t_ns)
+            write("/controller/angular_momentum", vec3_cdr.pack_array(sec, nsec, h[3:]), t_ns)
+            write("/controller/ee_pose", pose_cdr.pack_array(
+                sec, nsec, np.concatenate((state.ee_position, state.ee_quaternion))), t_ns)
+            write("/controller/manipulability", serialize_float64(float(state.manipulability)), t_ns)
             contact = scenario.contact_wrench_at(t)
             active = bool(np.any(contact))
             if active or in_contact:  # while a contact lasts, and one zero wrench when it ends
-                write("/contact/wrench", enc.contact.encode(sec, nsec, *contact), t_ns)
+                write("/contact/wrench", contact_cdr.pack_array(sec, nsec, contact), t_ns)
             in_contact = active
             if k == n_steps:
                 break

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from satellite_sim import cdr
 from satellite_sim.bag import read_messages
+from space_robot_control import cdr
 
 TOPICS = {
     "contact": "/contact/wrench",

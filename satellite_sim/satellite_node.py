@@ -57,6 +57,7 @@ from std_msgs.msg import Float64MultiArray
 
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.plant import ArmToSatellite, SatellitePart
+from space_robot_control.cdr import odometry_cdr, serialize_float64_multiarray
 from space_robot_control.model import SpaceRobotModel
 from space_robot_control.ros_util import (
     QOS_COUPLING,
@@ -67,14 +68,12 @@ from space_robot_control.ros_util import (
     Diagnostics,
     LeanExecutor,
     ParamSpec,
-    StampedCdr,
     StampedInbox,
     check_positive_definite,
     declare_parameters,
     drain,
     inertia_matrix,
     run_node,
-    serialize_float64_multiarray,
     spin_until,
     stamp_to_ns,
 )
@@ -255,7 +254,7 @@ class SatelliteNode(Node):
         self.executor_ = LeanExecutor()
         self.executor_.add_node(self)
         self._set_covariance()
-        self._odom_cdr = StampedCdr("world", 85, lambda w: w.string("base_link"))  # pose 7, cov 36, twist 6, cov 36
+        self._odom_cdr = odometry_cdr("world", "base_link")
         # lockstep with use_sim_time: the ROS time is the plant time, not /clock (see _set_plant_time)
         self._clock_feed = ClockFeed.detach(self) if self.lockstep else None
         self.stamp_base_ns = 0  # lockstep: stamps are the plant time; real time: system time at the start

@@ -85,6 +85,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
+from space_robot_control.cdr import StampedCdr, effort_command_cdr, serialize_float64
 from space_robot_control.control import QUAT_TOLERANCE, STRATEGIES, ControllerGains, WorkspaceFixationController
 from space_robot_control.estimation import BaseStateEstimator
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState
@@ -95,12 +96,9 @@ from space_robot_control.ros_util import (
     ClockFeed,
     Diagnostics,
     ParamSpec,
-    StampedCdr,
     declare_parameters,
-    effort_command_cdr,
     run_node,
     sec_to_ns,
-    serialize_float64,
 )
 
 NODE_NAME = "controller_node"
@@ -757,7 +755,7 @@ class ControllerNode(Node):
         point = self._point_cdr
         self._com_pub.publish(point.pack_array(sec, nsec, state.com_position))
         h = state.momentum
-        self._vc_pub.publish(point.pack_array(sec, nsec, h[:3] * (1.0 / self.robot.mass)))
+        self._vc_pub.publish(point.pack_array(sec, nsec, state.com_velocity))
         self._ht_pub.publish(point.pack_array(sec, nsec, h[:3]))
         self._hr_pub.publish(point.pack_array(sec, nsec, h[3:]))
         self._ee_pub.publish(self._pose_cdr.pack_array(sec, nsec, np.concatenate((state.ee_position,

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 import signal
-import struct
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -49,6 +48,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from space_robot_control.cdr import NS_PER_S
 
 # --------------------------------------------------------------------------------------------------------------
 # QoS
@@ -112,8 +113,6 @@ TOPIC_QOS: dict[str, tuple[QoSProfile, QoSProfile]] = {
 # --------------------------------------------------------------------------------------------------------------
 # Time
 # --------------------------------------------------------------------------------------------------------------
-
-NS_PER_S = 1_000_000_000
 
 
 def stamp_to_ns(stamp: TimeMsg) -> int:
@@ -522,217 +521,6 @@ def parse_diagnostics(msg: DiagnosticArray, node_name: str) -> dict[str, str] | 
         if st.name == node_name or st.name.endswith("/" + node_name):
             return {kv.key: kv.value for kv in st.values}
     return None
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Deterministic serialization
-# --------------------------------------------------------------------------------------------------------------
-
-
-class CdrWriter:
-    """A minimal little-endian CDR (XCDR1, the ROS 2 ``cdr`` encoding) writer with ZEROED alignment padding.
-
-    Why: rmw_fastrtps leaves the alignment padding bytes of a serialized message uninitialised (measured: two
-    serializations of the same nav_msgs/Odometry differ in the 2 + 6 padding bytes after ``frame_id`` and
-    ``child_frame_id``), so the bytes on the wire, and in a bag, differ from run to run even when every field is
-    identical. Publishing bytes written by this class (``publisher.publish(bytes)``) makes the wire bytes a
-    function of the field values only. Alignment is relative to the end of the 4-byte encapsulation header.
-    """
-
-    def __init__(self) -> None:
-        self.buf = bytearray(b"\x00\x01\x00\x00")  # CDR_LE encapsulation, options 0
-
-    def _align(self, n: int) -> None:
-        pad = (-(len(self.buf) - 4)) % n
-        if pad:
-            self.buf += b"\x00" * pad
-
-    def u32(self, x: int) -> None:
-        """An unsigned 32-bit integer."""
-        self._align(4)
-        self.buf += struct.pack("<I", x)
-
-    def i32(self, x: int) -> None:
-        """A signed 32-bit integer."""
-        self._align(4)
-        self.buf += struct.pack("<i", x)
-
-    def f64(self, x: float) -> None:
-        """A double."""
-        self._align(8)
-        self.buf += struct.pack("<d", x)
-
-    def f64_array(self, values: Any) -> None:
-        """A fixed-size array of doubles (no length prefix), e.g. a covariance[36] or a Vector3's x, y, z."""
-        a = np.ascontiguousarray(values, dtype="<f8")
-        if a.size:
-            self._align(8)
-            self.buf += a.tobytes()
-
-    def f64_seq(self, values: Any) -> None:
-        """A sequence of doubles (uint32 length, then the elements)."""
-        a = np.ascontiguousarray(values, dtype="<f8")
-        self.u32(a.size)
-        self.f64_array(a)
-
-    def string(self, text: str) -> None:
-        """A string (uint32 length including the NUL, the bytes, the NUL)."""
-        b = text.encode() + b"\x00"
-        self.u32(len(b))
-        self.buf += b
-
-    def string_seq(self, texts: Sequence[str]) -> None:
-        """A sequence of strings."""
-        self.u32(len(texts))
-        for t in texts:
-            self.string(t)
-
-    def header(self, stamp_ns: int, frame_id: str) -> None:
-        """A std_msgs/Header (builtin_interfaces/Time sec, nanosec; frame_id)."""
-        self.i32(stamp_ns // NS_PER_S)
-        self.u32(stamp_ns % NS_PER_S)
-        self.string(frame_id)
-
-    def bytes(self) -> bytes:
-        """The serialized message."""
-        return bytes(self.buf)
-
-
-def serialize_joint_state(stamp_ns: int, frame_id: str, names: Sequence[str], position: Any, velocity: Any,
-                          effort: Any) -> bytes:
-    """CDR bytes of a sensor_msgs/JointState with zeroed padding (see :class:`CdrWriter`)."""
-    w = CdrWriter()
-    w.header(stamp_ns, frame_id)
-    w.string_seq(names)
-    w.f64_seq(position)
-    w.f64_seq(velocity)
-    w.f64_seq(effort)
-    return w.bytes()
-
-
-_ZERO36 = np.zeros(36)
-
-
-def serialize_odometry(stamp_ns: int, frame_id: str, child_frame_id: str, position: Any, quaternion: Any,
-                       twist: Any, pose_covariance: Any = _ZERO36, twist_covariance: Any = _ZERO36) -> bytes:
-    """CDR bytes of a nav_msgs/Odometry with zeroed padding: pose (position, quaternion x y z w), twist [v; w]."""
-    w = CdrWriter()
-    w.header(stamp_ns, frame_id)
-    w.string(child_frame_id)
-    w.f64_array(np.concatenate([position, quaternion]))
-    w.f64_array(pose_covariance)
-    w.f64_array(twist)
-    w.f64_array(twist_covariance)
-    return w.bytes()
-
-
-def serialize_wrench_stamped(stamp_ns: int, frame_id: str, wrench: Any) -> bytes:
-    """CDR bytes of a geometry_msgs/WrenchStamped ``[f; tau]`` with zeroed padding."""
-    w = CdrWriter()
-    w.header(stamp_ns, frame_id)
-    w.f64_array(wrench)
-    return w.bytes()
-
-
-_CDR_LE = b"\x00\x01\x00\x00"
-_STAMP = struct.Struct("<iI")
-_SEQ_HEAD = struct.Struct("<III")
-
-
-def serialize_clock(stamp_ns: int) -> bytes:
-    """CDR bytes of a rosgraph_msgs/Clock (no padding at all: 4 + 8 bytes)."""
-    return _CDR_LE + _STAMP.pack(stamp_ns // NS_PER_S, stamp_ns % NS_PER_S)
-
-
-def serialize_float64_multiarray(values: Any) -> bytes:
-    """CDR bytes of a std_msgs/Float64MultiArray with an empty layout and ``values`` as data (zeroed padding)."""
-    a = np.ascontiguousarray(values, dtype="<f8").ravel()
-    if a.size == 0:
-        return _CDR_LE + _SEQ_HEAD.pack(0, 0, 0)
-    return _CDR_LE + _SEQ_HEAD.pack(0, 0, a.size) + b"\x00\x00\x00\x00" + a.tobytes()
-
-
-class StampedCdr:
-    """Fast CDR bytes of a message laid out as a ``std_msgs/Header``, constant fields, then ``n`` float64.
-
-    The constant part (``frame_id`` and what ``middle(writer)`` writes, e.g. a JointState's names) is serialized
-    once with :class:`CdrWriter` (zeroed padding); each :meth:`pack` only writes the stamp and the doubles, so the
-    bytes are those :class:`CdrWriter` would produce, about 10x faster. Covers PointStamped, Vector3Stamped
-    (n = 3), PoseStamped (7), WrenchStamped (6), Odometry (child_frame_id as ``middle``; 7 + 36 + 6 + 36) and a
-    JointState with only ``name`` and ``effort`` (``middle`` writes the names and the two empty sequences and the
-    effort length). ``n`` must be > 0 (the doubles are 8-aligned after the constant part).
-    """
-
-    def __init__(self, frame_id: str, n: int, middle: Callable[[CdrWriter], None] | None = None) -> None:
-        if n <= 0:
-            raise ValueError(f"StampedCdr needs n > 0 doubles, got {n}")
-        w = CdrWriter()
-        w.header(0, frame_id)
-        if middle is not None:
-            middle(w)
-        w._align(8)
-        self._prefix = bytearray(w.buf)
-        self.n = n
-        self._doubles = struct.Struct(f"<{n}d")
-
-    def pack(self, sec: int, nanosec: int, values: Sequence[float]) -> bytes:
-        """The message bytes for stamp ``(sec, nanosec)`` and the ``n`` doubles ``values`` (a sequence of floats)."""
-        _STAMP.pack_into(self._prefix, 4, sec, nanosec)
-        return bytes(self._prefix) + self._doubles.pack(*values)
-
-    def pack_array(self, sec: int, nanosec: int, values: np.ndarray) -> bytes:
-        """Like :meth:`pack`, the doubles from a float64 array of size ``n`` (no Python floats made)."""
-        a = np.ascontiguousarray(values, dtype="<f8")
-        if a.size != self.n:
-            raise ValueError(f"expected {self.n} doubles, got {a.size}")
-        _STAMP.pack_into(self._prefix, 4, sec, nanosec)
-        return bytes(self._prefix) + a.tobytes()
-
-
-class JointStateCdr:
-    """Fast CDR bytes of a sensor_msgs/JointState with fixed names and ``n`` positions, velocities and efforts.
-
-    Same bytes as :func:`serialize_joint_state` (zeroed padding), the names serialized once.
-    """
-
-    def __init__(self, frame_id: str, names: Sequence[str]) -> None:
-        n = len(names)
-        w = CdrWriter()
-        w.header(0, frame_id)
-        w.string_seq(names)
-        w.u32(n)
-        if n:
-            w._align(8)
-        self._prefix = bytearray(w.buf)
-        self.n = n
-        self._between = struct.pack("<II", n, 0) if n else struct.pack("<I", 0)  # the next length, its padding
-
-    def pack(self, stamp_ns: int, position: np.ndarray, velocity: np.ndarray, effort: np.ndarray) -> bytes:
-        """The message bytes (``stamp_ns`` integer ns; the three float64 arrays of size ``n``)."""
-        n = self.n
-        p, v, e = (np.ascontiguousarray(x, dtype="<f8") for x in (position, velocity, effort))
-        if p.size != n or v.size != n or e.size != n:
-            raise ValueError(f"JointState of {n} joints: got {p.size}, {v.size}, {e.size} values")
-        _STAMP.pack_into(self._prefix, 4, stamp_ns // NS_PER_S, stamp_ns % NS_PER_S)
-        b = self._between
-        return b"".join((self._prefix, p.tobytes(), b, v.tobytes(), b, e.tobytes()))
-
-
-def effort_command_cdr(names: Sequence[str]) -> StampedCdr:
-    """A :class:`StampedCdr` for a sensor_msgs/JointState command: ``name`` and ``effort`` filled (frame "")."""
-
-    def middle(w: CdrWriter) -> None:
-        w.string_seq(names)
-        w.u32(0)  # position
-        w.u32(0)  # velocity
-        w.u32(len(names))  # effort length; the doubles follow
-
-    return StampedCdr("", len(names), middle)
-
-
-def serialize_float64(value: float) -> bytes:
-    """CDR bytes of a std_msgs/Float64."""
-    return _CDR_LE + struct.pack("<d", value)
 
 
 # --------------------------------------------------------------------------------------------------------------

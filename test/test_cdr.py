@@ -1,8 +1,8 @@
-"""The fast CDR encoders give the bytes of rclpy's serialize_message.
+"""The project's CDR bytes (:mod:`space_robot_control.cdr`) are what rclpy writes, with zeroed padding.
 
 rmw_fastrtps leaves the alignment padding bytes uninitialised (they hold whatever was in its buffer), so the
-comparison is: same length, and the bytes deserialise to a message equal to the original field by field. Our
-encoders write zero padding, so their output is deterministic.
+comparison with rclpy is: same length, and the bytes deserialise to a message equal to the original field by
+field. Against :class:`CdrWriter` (zeroed padding, field by field) the fast packers must give the same bytes.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Float64MultiArray
 
-from satellite_sim import cdr
+from space_robot_control import cdr
 
 NAMES = [f"lwr_joint_{i}" for i in range(1, 8)]
 
@@ -26,69 +26,94 @@ def same(data: bytes, msg) -> bool:
     return len(data) == len(reference) and deserialize_message(data, type(msg)) == msg
 
 
+def reads_back(data: bytes, msg) -> bool:
+    """For layouts where Fast CDR appends trailing padding beyond the last field (measured: 4 to 8 bytes after an
+    empty sequence or a Float64MultiArray's data), which no reader looks at: equal fields, no longer than rclpy's."""
+    return len(data) <= len(serialize_message(msg)) and deserialize_message(data, type(msg)) == msg
+
+
 @pytest.mark.parametrize("frame", ["world", "base_link", "", "ee"])
 def test_stamped_doubles(frame, rng):
-    v = rng.normal(size=7).tolist()
+    v = rng.normal(size=7)
     m = PointStamped()
     m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = 12, 345000000, frame
-    m.point.x, m.point.y, m.point.z = v[:3]
-    assert same(cdr.stamped_doubles_encoder(frame, 3).encode(12, 345000000, *v[:3]), m)
+    m.point.x, m.point.y, m.point.z = v[:3].tolist()
+    assert same(cdr.StampedCdr(frame, 3).pack_array(12, 345000000, v[:3]), m)
     m = Vector3Stamped()
     m.header.frame_id = frame
-    m.vector.x, m.vector.y, m.vector.z = v[:3]
-    assert same(cdr.stamped_doubles_encoder(frame, 3).encode(0, 0, *v[:3]), m)
+    m.vector.x, m.vector.y, m.vector.z = v[:3].tolist()
+    assert same(cdr.StampedCdr(frame, 3).pack(0, 0, v[:3].tolist()), m)
     m = WrenchStamped()
     m.header.stamp.sec, m.header.frame_id = 7, frame
-    m.wrench.force.x, m.wrench.force.y, m.wrench.force.z = v[:3]
-    m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z = v[3:6]
-    assert same(cdr.stamped_doubles_encoder(frame, 6).encode(7, 0, *v[:6]), m)
+    m.wrench.force.x, m.wrench.force.y, m.wrench.force.z = v[:3].tolist()
+    m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z = v[3:6].tolist()
+    packed = cdr.StampedCdr(frame, 6).pack_array(7, 0, v[:6])
+    assert same(packed, m)
+    assert packed == cdr.serialize_wrench_stamped(7 * 10**9, frame, v[:6])
     m = PoseStamped()
     m.header.stamp.nanosec, m.header.frame_id = 1000, frame
     p, o = m.pose.position, m.pose.orientation
-    p.x, p.y, p.z, o.x, o.y, o.z, o.w = v
-    assert same(cdr.stamped_doubles_encoder(frame, 7).encode(0, 1000, *v), m)
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = v.tolist()
+    assert same(cdr.StampedCdr(frame, 7).pack_array(0, 1000, v), m)
 
 
-def test_float64_and_clock():
-    assert same(cdr.float64_encoder().encode(0.25), Float64(data=0.25))
+def test_float64_clock_multiarray(rng):
+    assert same(cdr.serialize_float64(0.25), Float64(data=0.25))
     c = Clock()
     c.clock.sec, c.clock.nanosec = 250, 999000000
-    assert same(cdr.clock_encoder().encode(250, 999000000), c)
+    assert same(cdr.serialize_clock(250_999_000_000), c)
+    for n in (0, 1, 22, 88):
+        a = rng.normal(size=n)
+        assert reads_back(cdr.serialize_float64_multiarray(a), Float64MultiArray(data=a.tolist()))
 
 
 def test_odometry(rng):
-    v = rng.normal(size=85).tolist()
+    v = rng.normal(size=85)
     m = Odometry()
     m.header.stamp.sec, m.header.frame_id, m.child_frame_id = 3, "world", "base_link"
     p, o = m.pose.pose.position, m.pose.pose.orientation
-    p.x, p.y, p.z, o.x, o.y, o.z, o.w = v[:7]
-    m.pose.covariance = np.array(v[7:43])
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = v[:7].tolist()
+    m.pose.covariance = v[7:43]
     tw = m.twist.twist
-    tw.linear.x, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y, tw.angular.z = v[43:49]
-    m.twist.covariance = np.array(v[49:85])
-    assert same(cdr.odometry_encoder("world", "base_link").encode(3, 0, *v), m)
+    tw.linear.x, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y, tw.angular.z = v[43:49].tolist()
+    m.twist.covariance = v[49:85]
+    packed = cdr.odometry_cdr("world", "base_link").pack_array(3, 0, v)
+    assert same(packed, m)
+    assert packed == cdr.serialize_odometry(3 * 10**9, "world", "base_link", v[:3], v[3:7], v[43:49], v[7:43],
+                                            v[49:85])
 
 
-@pytest.mark.parametrize("lengths", [(7, 7, 7), (7, 0, 0), (1, 0, 0), (0, 0, 0), (7, 7, 0)])
-def test_joint_state(lengths, rng):
-    n_p, n_v, n_e = lengths
-    pos, vel, eff = (rng.normal(size=n).tolist() for n in lengths)
+@pytest.mark.parametrize("names", [NAMES, NAMES[:1], []])
+def test_joint_state(names, rng):
+    n = len(names)
+    pos, vel, eff = rng.normal(size=(3, n))
     m = JointState()
     m.header.stamp.sec, m.header.stamp.nanosec = 1, 2
-    m.name = NAMES
-    m.position, m.velocity, m.effort = pos, vel, eff
-    enc = cdr.joint_state_encoder("", NAMES, n_p, n_v, n_e)
-    assert same(enc.encode(1, 2, *pos, *vel, *eff), m)
+    m.name = names
+    m.position, m.velocity, m.effort = pos.tolist(), vel.tolist(), eff.tolist()
+    packed = cdr.JointStateCdr("", names).pack(1_000_000_002, pos, vel, eff)
+    assert same(packed, m) if n else reads_back(packed, m)
+    assert packed == cdr.serialize_joint_state(1_000_000_002, "", names, pos, vel, eff)
 
 
-def test_unverified_joint_state_layout_is_refused():
-    with pytest.raises(ValueError, match="not supported"):
-        cdr.joint_state_encoder("", NAMES, 0, 0, 7)
+def test_effort_command(rng):
+    """A command: name and effort filled, position and velocity empty (Fast CDR pads that layout at the end)."""
+    e = rng.normal(size=7)
+    m = JointState()
+    m.header.stamp.sec, m.header.stamp.nanosec = 3, 4
+    m.name, m.effort = NAMES, e.tolist()
+    packed = cdr.effort_command_cdr(NAMES).pack_array(3, 4, e)
+    assert reads_back(packed, m)
+    assert packed == cdr.serialize_joint_state(3_000_000_004, "", NAMES, [], [], e)
 
 
 def test_wrong_number_of_values():
-    with pytest.raises(ValueError, match="expected 5 values"):
-        cdr.stamped_doubles_encoder("world", 3).encode(1.0)
+    with pytest.raises(ValueError, match="expected 6 doubles"):
+        cdr.StampedCdr("base_link", 6).pack_array(0, 0, np.zeros(5))
+    with pytest.raises(ValueError, match="JointState of 7 joints"):
+        cdr.JointStateCdr("", NAMES).pack(0, np.zeros(7), np.zeros(6), np.zeros(7))
+    with pytest.raises(ValueError, match="n > 0"):
+        cdr.StampedCdr("world", 0)
 
 
 def test_decoders_read_what_rclpy_wrote(rng):

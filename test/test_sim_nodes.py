@@ -508,39 +508,3 @@ def test_bad_parameters_refused_at_run_time(ros):
         stop(p)
 
 
-# ----------------------------------------------------------------------------------------------- fast CDR
-def test_fast_cdr_templates_match_cdr_writer_and_rclpy():
-    """The pre-serialized publishers' bytes: equal to CdrWriter's (zeroed padding) and read back exactly by rclpy."""
-    from geometry_msgs.msg import PoseStamped
-    from rclpy.serialization import deserialize_message
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64, Float64MultiArray
-
-    from space_robot_control import ros_util as ru
-
-    rng = np.random.default_rng(7)
-    p, v, e = rng.normal(size=(3, 7))
-    t = 12_345_678_901
-    assert ru.JointStateCdr("", NAMES).pack(t, p, v, e) == ru.serialize_joint_state(t, "", NAMES, p, v, e)
-    pos, quat, tw = rng.normal(size=3), rng.normal(size=4), rng.normal(size=6)
-    pc, tc = rng.normal(size=36), rng.normal(size=36)
-    odom = ru.StampedCdr("world", 85, lambda w: w.string("base_link")).pack_array(
-        t // 10**9, t % 10**9, np.concatenate([pos, quat, pc, tw, tc]))
-    assert odom == ru.serialize_odometry(t, "world", "base_link", pos, quat, tw, pc, tc)
-    w = rng.normal(size=6)
-    assert ru.StampedCdr("base_link", 6).pack(12, 345, w.tolist()) == ru.serialize_wrench_stamped(
-        12 * 10**9 + 345, "base_link", w)
-    m = deserialize_message(ru.effort_command_cdr(NAMES).pack_array(3, 4, e), JointState)
-    assert list(m.name) == NAMES and np.array_equal(m.effort, e) and len(m.position) == len(m.velocity) == 0
-    assert (m.header.stamp.sec, m.header.stamp.nanosec) == (3, 4)
-    pose = deserialize_message(ru.StampedCdr("world", 7).pack_array(5, 6, np.concatenate([pos, quat])), PoseStamped)
-    assert pose.header.frame_id == "world" and pose.pose.orientation.w == quat[3] and pose.pose.position.x == pos[0]
-    for n in (0, 1, 22, 88):
-        a = rng.normal(size=n)
-        assert np.array_equal(deserialize_message(ru.serialize_float64_multiarray(a), Float64MultiArray).data, a)
-    c = deserialize_message(ru.serialize_clock(t), Clock).clock
-    assert (c.sec, c.nanosec) == (12, 345_678_901)
-    assert deserialize_message(ru.serialize_float64(2.5), Float64).data == 2.5
-    with pytest.raises(ValueError, match="expected 6 doubles"):
-        ru.StampedCdr("base_link", 6).pack_array(0, 0, np.zeros(5))
