@@ -845,16 +845,55 @@ def spin_until(executor: Any, done: Callable[[], bool], timeout: float) -> bool:
 # --------------------------------------------------------------------------------------------------------------
 
 
+FLUSH_TIMEOUT = 2.0
+"""On SIGINT/SIGTERM: longest wait (s, all publishers together) for the reliable readers to acknowledge."""
+
+
+def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
+    """Wait until every reliable reader acknowledged what ``node`` published (at most ``timeout`` s in all).
+
+    A reliable writer keeps each sample until its readers have it; a process that exits first takes the samples
+    still in flight with it. The recorder, a few ms behind on a loaded machine, would miss the last messages of
+    a run (seen: the last 40 joint states of a lockstep run). Returns False if some publisher timed out.
+    """
+    from rclpy.duration import Duration
+
+    deadline = time.monotonic() + timeout
+    ok = True
+    for pub in list(node.publishers):
+        left = deadline - time.monotonic()
+        try:
+            ok = pub.wait_for_all_acked(Duration(nanoseconds=max(0, int(left * 1e9)))) and ok
+        except Exception:  # noqa: BLE001 - a publisher destroyed or a context gone: nothing left to wait for
+            ok = False
+    return ok
+
+
 def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> int:
     """Build ``node_cls()``, spin it, and shut down cleanly on SIGINT/SIGTERM; return the exit code.
 
     A node may define ``run()`` (its own loop, e.g. the lockstep loop; it must return when ``rclpy.ok()`` is
     false); otherwise it is spun with a :class:`LeanExecutor`. A ``ValueError`` from the constructor (refused
     parameters) is printed as ``<node>: refused: <reason>`` on stderr and gives exit code 2.
+
+    SIGINT/SIGTERM: this function's own handlers (rclpy's are off), which first let the reliable readers
+    acknowledge what the node published (:func:`flush_publishers`, at most :data:`FLUSH_TIMEOUT` s; a second
+    signal skips it), then shut the context down, which ends the node's loop. The handler runs in the main
+    thread between two of its Python steps, within a wait of the executor (at most its housekeeping period).
     """
-    rclpy.init(args=args if args is not None else sys.argv)
-    # rclpy installs SIGINT/SIGTERM handlers that shut the context down; spinning then ends.
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     node: Node | None = None
+    signals: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        signals.append(signum)
+        if len(signals) == 1 and node is not None:
+            flush_publishers(node)
+        rclpy.try_shutdown()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
         try:
@@ -885,6 +924,8 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
             except Exception:  # noqa: BLE001 - best effort at shutdown
                 pass
         rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
     return code
 
 

@@ -1,0 +1,87 @@
+"""A node stopped with SIGINT first lets its reliable readers acknowledge what it published (ros_util.run_node).
+
+The failure it prevents: the experiment runner stops the arm node (the clock master) at the end of a run, then
+the recorder. A recorder a few ms behind on a loaded machine had not yet received the last joint states when the
+arm node's process, and its DDS writer with the samples in flight, went away: a lockstep bag of quick.yaml ended
+40 ms early. Here the reader is a process of its own, frozen with SIGSTOP, so its DDS threads cannot acknowledge
+anything; the arm node gets SIGINT while the reader is frozen, and the reader is let go 0.5 s later. Measured
+without the flush: the reader never gets the last 300 ms of joint states (the whole time it was frozen).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+from nodeproc import ROOT, start_node, stop_node
+
+CONFIG = ROOT / "config"
+
+READER = r'''
+import json, signal, sys, time
+import rclpy
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
+from space_robot_control.ros_util import QOS_RECORD, LeanExecutor
+
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+node = rclpy.create_node("flush_reader")
+stamps = []
+node.create_subscription(JointState, "/arm/joint_states",
+                         lambda m: stamps.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), QOS_RECORD)
+ex = LeanExecutor()
+ex.add_node(node)
+while not stop and len(stamps) < 500:
+    ex.spin_once(0.05)
+print("receiving", flush=True)
+while not stop:
+    ex.spin_once(0.05)
+end = time.monotonic() + 1.0  # take what is still queued
+while time.monotonic() < end:
+    ex.spin_once(0.05)
+print(json.dumps(stamps), flush=True)
+'''
+
+
+def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
+    reader = subprocess.Popen([sys.executable, "-c", READER], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    procs = [start_node("satellite_sim.satellite_node", CONFIG / "satellite.yaml", "-p", "mode:=realtime",
+                        sim_time=False),
+             start_node("satellite_sim.arm_node", CONFIG / "arm.yaml", "-p", "mode:=realtime",
+                        "-p", "wait_for:=[satellite]", sim_time=False)]
+    arm = procs[1]
+    try:
+        assert reader.stdout is not None
+        assert reader.stdout.readline().strip() == "receiving"  # 500 joint states arrived: matched and running
+        reader.send_signal(signal.SIGSTOP)
+        t_freeze = time.time_ns()
+        time.sleep(0.3)  # the arm publishes ~300 joint states the frozen reader does not acknowledge
+        t_signal = time.time_ns()
+        arm.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+        assert arm.poll() is None, "the arm node exited with samples unacknowledged"
+        reader.send_signal(signal.SIGCONT)
+        code = arm.wait(timeout=10)
+        t_exit = time.time_ns()
+        reader.send_signal(signal.SIGTERM)
+        stamps = json.loads(reader.stdout.readline())
+    finally:
+        reader.send_signal(signal.SIGCONT)
+        reader.kill()
+        reader.wait()
+        for p in procs:
+            stop_node(p)
+    assert code == 0
+    # real time: stamps are the system clock on the 1 ms grid
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    # what the arm published while the reader was frozen reached it (without the flush: none of it); a step the
+    # arm was late for publishes no joint state, so on a loaded machine a part of the 1 kHz steps is missing
+    frozen = [t for t in stamps if t_freeze <= t <= t_signal]
+    assert len(frozen) >= 0.5 * (t_signal - t_freeze) / 1e6, (len(frozen), (t_signal - t_freeze) / 1e6)
+    # the last joint state is about the one published when the signal came (the loop stops after the flush)
+    assert t_signal - 20_000_000 <= stamps[-1] <= t_exit, (stamps[-1] - t_signal) / 1e6
