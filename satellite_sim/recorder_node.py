@@ -16,9 +16,10 @@ appears (except ``exclude`` and hidden ``/_...`` topics), like ``ros2 bag record
 
 Hot path: raw subscriptions (``raw=True``: CDR bytes, never deserialised); the message time is read from the
 first 8 bytes of the CDR payload (header.stamp, or Clock.clock) and the bytes go straight into the MCAP chunk
-(about 0.5 us + 5-9 us per message in-process). The rest of the cost is rclpy's SingleThreadedExecutor, which
-rebuilds its wait set from every entity for each message taken: so the node has one housekeeping timer and no
-QoS event handlers. Measured with bench/recorder.py on this 2-core machine: about 10 k messages/s sustained
+(about 0.5 us + 5-9 us per message in-process). The rest of the cost is the wait loop (one ``rcl`` wait per
+message taken, with :class:`~space_robot_control.ros_util.LeanExecutor`: rclpy's SingleThreadedExecutor would
+rebuild its wait set from every entity for each message): so the node has one housekeeping timer and no QoS
+event handlers. Measured with bench/recorder.py on this 2-core machine: about 10 k messages/s sustained
 without loss at about one core (100 us per message), 460 us per message at 1 k messages/s (the wait loop).
 
 Message time (MCAP log time)
@@ -38,8 +39,8 @@ Every subscription is RELIABLE, VOLATILE, KEEP_LAST ``history_depth`` (default 1
 recorder's worst pauses are a chunk write (< 5 ms for 256 KiB), a discovery pass (a few ms), Python's garbage
 collector (tens of ms) and being starved of CPU on a loaded 2-core machine (hundreds of ms); 1 s covers them
 with margin. Note that a reliable *publisher* with KEEP_LAST n overwrites samples not yet acknowledged, so the
-pause the whole chain survives is min(publisher depth, ``history_depth``) / rate (100 ms for the project's
-KEEP_LAST 100 publishers at 1 kHz). When a topic's publishers are discovered, the request is adapted to their
+pause the whole chain survives is min(publisher depth, ``history_depth``) / rate (1 s for the project's
+KEEP_LAST 1000 publishers at 1 kHz). When a topic's publishers are discovered, the request is adapted to their
 offers as rosbag2 does: BEST_EFFORT if any publisher is best effort (a RELIABLE reader would silently never match
 it; the subscription is replaced and a warning logged), TRANSIENT_LOCAL if all are (latched ``/sim/`` topics).
 The offered profiles of the publishers are stored in the bag's metadata.

@@ -24,7 +24,8 @@ overwriting a sample before it is acknowledged. Control-path subscribers are REL
 changes the trajectory), and in real-time mode the node uses the newest sample only. Consequence for users:
 commands to the simulator (``/satellite/wrench_cmd``, ``/arm/effort_cmd``) and ``/contact/wrench`` must be
 published RELIABLE.
-``/clock`` is published RELIABLE, KEEP_LAST 1 (rclpy's time source subscribes BEST_EFFORT depth 1; compatible).
+``/clock`` is published RELIABLE, KEEP_LAST 1000 like the other topics (the recorder must not lose a sample); the
+time sources subscribe BEST_EFFORT depth 1 (compatible: they only want the newest).
 ``/sim/contact_schedule`` is RELIABLE + TRANSIENT_LOCAL (latched), so a node that starts later still gets it.
 """
 
