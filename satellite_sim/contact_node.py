@@ -16,8 +16,15 @@ accepted parameter change, and the simulator nodes evaluate the *same* :class:`C
 plant time (integer nanoseconds; the wrench of step k is the one active at t_k, held over [t_k, t_k + dt)).
 No extra process hop per step is needed, and the lockstep result depends only on the schedule. In lockstep the
 node runs on ``/clock`` (``use_sim_time: true``) and its ``/contact/wrench`` messages are the record of what the
-plant applies (stamped with sim time, one per 1 ms step of a contact: steps its best-effort ``/clock`` reader
-skipped are published at the next tick); the schedule times are simulated seconds since the start (t = 0).
+plant applies (stamped with sim time, one per 1 ms step of a contact, each exactly once); the schedule times are
+simulated seconds since the start (t = 0).
+
+Sim time costs little: the record need not be published at the instant of its step (the plant does not wait
+for it), so instead of waking for every ``/clock`` sample (1 kHz, two callbacks each: rclpy's time source and a
+ROS-time timer) the node sleeps :data:`SIM_POLL_PERIOD` wall seconds, takes the newest ``/clock`` sample (its own
+best-effort, depth-1 reader; rclpy's is dropped, :class:`~space_robot_control.ros_util.ClockFeed`) and publishes
+every grid step from the last one it published up to that time. Measured with ``bench/lockstep.py --modes
+suite``: see the README.
 
 In real-time mode (``use_sim_time: false``) the schedule times count from this node's start-up, and the
 simulator nodes apply the newest ``/contact/wrench`` (zero-order hold), as on the facility.
@@ -26,6 +33,7 @@ simulator nodes apply the newest ``/contact/wrench`` (zero-order hold), as on th
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -33,15 +41,20 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from space_robot_control.cdr import serialize_wrench_stamped
+from space_robot_control.cdr import StampedCdr
 from space_robot_control.ros_util import (
     QOS_LATCHED,
     QOS_PUB,
+    TOPIC_QOS,
+    ClockFeed,
     Diagnostics,
+    LeanExecutor,
     ParamSpec,
     declare_parameters,
+    drain,
     run_node,
     sec_to_ns,
 )
@@ -52,6 +65,8 @@ SCHEDULE_TOPIC = "/sim/contact_schedule"
 CATCH_UP_STEPS = 10_000
 """Sim time: grid steps published at most in one tick after a jump of the clock (10 s at 1 kHz)."""
 CONTACT_TOPIC = "/contact/wrench"
+SIM_POLL_PERIOD = 0.01
+"""Sim time: wall seconds between two looks at ``/clock`` (each publishes the steps since the last one)."""
 
 
 @dataclass(frozen=True)
@@ -223,6 +238,7 @@ class ContactNode(Node):
                                          on_change=self._on_change)
         self.schedule = _schedule_from(self.params.values)
         self._pub = self.create_publisher(WrenchStamped, CONTACT_TOPIC, QOS_PUB)
+        self._wrench_cdr = StampedCdr(self.params["frame_id"], 6)  # frame_id is read-only
         self._schedule_pub = self.create_publisher(Float64MultiArray, SCHEDULE_TOPIC, QOS_LATCHED)
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self._t0_ns: int | None = 0 if self._sim_time else None  # schedule origin (ROS time, ns)
@@ -231,7 +247,14 @@ class ContactNode(Node):
         self._period_ns = round(1e9 / self.params["rate"])
         self.diag = Diagnostics(self, expected_rate=None, warn_keys=())
         self._schedule_pub.publish(self.schedule.to_msg())
-        self._timer = self.create_timer(1.0 / self.params["rate"], self._tick)
+        self._clock_ns: int | None = None  # sim time: the newest /clock sample taken
+        self._clock_seen = 0
+        self._clock_feed: ClockFeed | None = None
+        if self._sim_time:  # polled (see run()): no timer, and rclpy's /clock reader replaced by one polled here
+            self._clock_feed = ClockFeed.detach(self)
+            self.create_subscription(Clock, "/clock", self._on_clock, TOPIC_QOS["/clock"][1])
+        else:
+            self._timer = self.create_timer(1.0 / self.params["rate"], self._tick)
         self.get_logger().info(f"{len(self.schedule)} contacts, impulse {self.schedule.impulse()[:3].tolist()} N s, "
                                f"{'sim time' if self._sim_time else 'wall time from start-up'}")
 
@@ -240,6 +263,27 @@ class ContactNode(Node):
         self.schedule = _schedule_from({**self.params.values, **changes})
         self._schedule_pub.publish(self.schedule.to_msg())
         self.diag.count("schedule_updates")
+
+    def _on_clock(self, msg: Clock) -> None:
+        self._clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+        self._clock_seen += 1
+
+    def run(self) -> None:
+        """Spin (called by :func:`run_node`): real time, a 1 kHz wall timer; sim time, poll ``/clock``."""
+        executor = LeanExecutor(context=self.context)
+        executor.add_node(self)
+        if not self._sim_time:
+            executor.spin()
+            return
+        seen = 0
+        while self.context.ok():
+            time.sleep(SIM_POLL_PERIOD)
+            drain(executor, lambda: self._clock_seen)  # the newest /clock sample, services, diagnostics
+            if self._clock_seen != seen and self._clock_ns is not None:
+                seen = self._clock_seen
+                if self._clock_feed is not None:
+                    self._clock_feed.set_ns(self._clock_ns)  # the node's ROS time, as /clock would set it
+                self._tick()
 
     def _tick(self) -> None:
         now_ns = self.get_clock().now().nanoseconds
@@ -250,17 +294,16 @@ class ContactNode(Node):
             self._sample(t_ns)
             return
         t_ns -= t_ns % self._period_ns  # stamp on the simulation grid: the wrench of that step
-        # Sim time: every step of the grid, also those this node's /clock subscription (best effort, depth 1)
-        # skipped while it was busy: one tick after a jump publishes the samples of the steps in between, so the
-        # record of what the plant applied (the plant evaluates the same schedule) has no holes. A clock that went
-        # back (a new run) restarts the grid; at most CATCH_UP_STEPS are caught up.
+        # Sim time: every step of the grid since the last tick (run() looks at /clock every SIM_POLL_PERIOD): one
+        # tick publishes the samples of the steps in between, so the record of what the plant applied (the plant
+        # evaluates the same schedule) has no holes. A clock that went back (a new run) restarts the grid; at most
+        # CATCH_UP_STEPS are caught up.
         nxt = self._next_ns
-        if nxt is None or t_ns < nxt - self._period_ns:  # the first tick, or the clock went back (a new run)
-            first = t_ns
+        if nxt is None or t_ns < nxt - self._period_ns:  # the first tick, or the clock went back (a new run):
+            nxt = 0  # from the origin (the first /clock this node sees may come a few steps after t = 0)
         elif t_ns < nxt:  # this step is published already (a second tick at the same time)
             return
-        else:
-            first = max(nxt, t_ns - (CATCH_UP_STEPS - 1) * self._period_ns)
+        first = max(nxt, t_ns - (CATCH_UP_STEPS - 1) * self._period_ns)
         for step_ns in range(first, t_ns + 1, self._period_ns):
             self._sample(step_ns)
         self._next_ns = t_ns + self._period_ns
@@ -271,7 +314,8 @@ class ContactNode(Node):
         if active or self._was_active:
             w = self.schedule.wrench_at_ns(t_ns)
             # bytes with zeroed CDR padding (deterministic on the wire, see space_robot_control.cdr)
-            self._pub.publish(serialize_wrench_stamped(t_ns + self._t0_ns, self.params["frame_id"], w))
+            stamp_ns = t_ns + self._t0_ns
+            self._pub.publish(self._wrench_cdr.pack_array(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, w))
             self.diag.count("published")
             self.diag.tick()
         self._was_active = active

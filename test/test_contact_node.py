@@ -119,7 +119,7 @@ def test_lockstep_contact_on_clock_is_on_the_grid_and_latched_schedule(ros):
             [0.3, 0.6], [0.02, 0.01], [20.0, 0.0], [0.0, -5.0], [0.0, 0.0]).contacts
         time.sleep(0.3)
         # drive sim time 0.28 .. 0.64 s at 1 ms per /clock, slowly enough for the node to see each tick, but with
-        # jumps inside both contacts (as when the node's best-effort /clock reader drops samples while busy)
+        # jumps inside both contacts (the node looks at /clock every 10 ms and publishes the steps in between)
         for k in [k for k in range(280, 641) if not (305 < k < 309 or 602 < k < 607)]:
             clock_pub.publish(Clock(clock=ns_to_stamp(k * 1_000_000)))
             _spin_for(ex, 0.003)
