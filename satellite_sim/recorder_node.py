@@ -77,7 +77,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
 from satellite_sim.topics import TOPIC_TYPES
-from space_robot_control.ros_util import LeanExecutor, ParamSpec, declare_parameters
+from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters
 
 #: Topics logged at the recorder's receive time (its ROS time: simulated time in lockstep) although they carry a
 #: header: every node stamps its ``/diagnostics`` with its own clock, and the simulator's clock master runs on the
@@ -402,40 +402,34 @@ class RecorderNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``recorder_node``: record until SIGINT/SIGTERM, then finalise the bag."""
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
-    signals: list[int] = []
-
-    def on_signal(signum: int, _frame: object) -> None:
-        signals.append(signum)
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    node: RecorderNode | None = None
-    code = 0
-    try:
+    with StopSignals() as stop_signals:
+        signals = stop_signals.received
+        node: RecorderNode | None = None
+        code = 0
         try:
-            node = RecorderNode()
-        except ValueError as exc:
-            print(f"recorder_node: refused: {exc}", file=sys.stderr, flush=True)
-            return 2
-        # ros_util.LeanExecutor: one reused wait set (rclpy's SingleThreadedExecutor rebuilds it for every message
-        # taken; rclpy 7.1.6's EventsExecutor: spin_once raises SystemError)
-        executor = LeanExecutor()
-        executor.add_node(node)
-        while not signals and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-        if signals:
-            node.get_logger().info(f"signal {signal.Signals(signals[0]).name}: draining and closing the bag")
-        node.drain(executor, stop_now=lambda: len(signals) > 1)
-        code = 0 if node.close() else 1
-        executor.remove_node(node)
-    finally:
-        if node is not None:
             try:
-                node.close()
-            finally:
-                node.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+                node = RecorderNode()
+            except ValueError as exc:
+                print(f"recorder_node: refused: {exc}", file=sys.stderr, flush=True)
+                return 2
+            # ros_util.LeanExecutor: one reused wait set (rclpy's SingleThreadedExecutor rebuilds it per message
+            # taken; rclpy 7.1.6's EventsExecutor: spin_once raises SystemError)
+            executor = LeanExecutor()
+            executor.add_node(node)
+            while not signals and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+            if signals:
+                node.get_logger().info(f"signal {signal.Signals(signals[0]).name}: draining and closing the bag")
+            node.drain(executor, stop_now=lambda: len(signals) > 1)
+            code = 0 if node.close() else 1
+            executor.remove_node(node)
+        finally:
+            if node is not None:
+                try:
+                    node.close()
+                finally:
+                    node.destroy_node()
+            rclpy.try_shutdown()
     return code
 
 

@@ -846,6 +846,33 @@ def spin_until(executor: Any, done: Callable[[], bool], timeout: float) -> bool:
 # --------------------------------------------------------------------------------------------------------------
 
 
+class StopSignals:
+    """SIGINT and SIGTERM handled by the process itself (start rclpy with ``SignalHandlerOptions.NO``).
+
+    A context manager: inside, each signal is appended to :attr:`received` and ``action(count)`` is called with
+    the number received so far (in the main thread, between two Python steps); on exit the previous handlers are
+    restored. Used by :func:`run_node` (flush, then shut down) and the recorder (drain, then close the bag).
+    """
+
+    def __init__(self, action: Callable[[int], None] | None = None) -> None:
+        self.received: list[int] = []
+        self._action = action
+        self._old: dict[int, Any] = {}
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.received.append(signum)
+        if self._action is not None:
+            self._action(len(self.received))
+
+    def __enter__(self) -> StopSignals:
+        self._old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
 FLUSH_TIMEOUT = 2.0
 """On SIGINT/SIGTERM: longest wait (s, all publishers together) for the reliable readers to acknowledge."""
 
@@ -886,47 +913,43 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     node: Node | None = None
-    signals: list[int] = []
 
-    def on_signal(signum: int, _frame: object) -> None:
-        signals.append(signum)
-        if len(signals) == 1 and node is not None:
+    def on_signal(count: int) -> None:
+        if count == 1 and node is not None:
             flush_publishers(node)
         rclpy.try_shutdown()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    code = 0
-    try:
+    with StopSignals(on_signal):
+        code = 0
         try:
-            node = node_cls()
-        except ValueError as exc:
-            print(f"{getattr(node_cls, '__name__', 'node')}: refused: {exc}", file=sys.stderr, flush=True)
-            return 2
-        runner = getattr(node, "run", None)
-        if callable(runner):
-            runner()
-        else:
-            executor = LeanExecutor(context=node.context)
-            executor.add_node(node)
-            executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM shut the context down under a running loop (e.g. mid-publish): a clean stop
-    finally:
-        if node is not None:
             try:
-                closer = getattr(node, "close", None)
-                if callable(closer):
-                    closer()
-                node.destroy_node()
-            except Exception:  # noqa: BLE001 - best effort at shutdown
-                pass
-        rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+                node = node_cls()
+            except ValueError as exc:
+                print(f"{getattr(node_cls, '__name__', 'node')}: refused: {exc}", file=sys.stderr, flush=True)
+                return 2
+            runner = getattr(node, "run", None)
+            if callable(runner):
+                runner()
+            else:
+                executor = LeanExecutor(context=node.context)
+                executor.add_node(node)
+                executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except Exception:
+            if rclpy.ok():
+                raise
+            # SIGINT/SIGTERM shut the context down under a running loop (e.g. mid-publish): a clean stop
+        finally:
+            if node is not None:
+                try:
+                    closer = getattr(node, "close", None)
+                    if callable(closer):
+                        closer()
+                    node.destroy_node()
+                except Exception:  # noqa: BLE001 - best effort at shutdown
+                    pass
+            rclpy.try_shutdown()
     return code
 
 
