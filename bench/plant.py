@@ -195,6 +195,9 @@ def main() -> None:
         print(f"\n[{label}] per call (us)                     median      p99      n   per simulated ms (mean)")
         per_ms = 0.0
         for name, us in part_timings(p, robot, s).items():
+            if us.size == 0:  # e.g. the contact steps of a run shorter than 2 s
+                print(f"  {name:38s} {'-':>7s} {'-':>8s} {0:6d}   (no such call in {s:g} s)")
+                continue
             share = us.sum() / (s * 1e3)
             per_ms += share
             print(f"  {name:38s} {np.median(us):7.1f} {np.percentile(us, 99):8.1f} {us.size:6d}   {share:6.1f}")
