@@ -245,14 +245,22 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     """Per-contact figures of merit of one run, from its bag (see the module docstring).
 
     Contact ``i`` spans ``[start_i, end_i)``; its *window* runs from ``start_i`` to the next contact's start (or
-    the end). "Before" is the last sample before ``start_i``; "settled" is the last sample of the window; the
-    end-effector error and the angular momentum are taken there too. Base impulses integrate the recorded
-    ``/satellite/wrench_cmd`` (zero-order hold) over the window. ``settle_s``: the first this-many seconds of the
+    the end of the scenario's ``duration``: what a bag holds after it is not read). "Before" is the last sample
+    before ``start_i``; "settled" is the last sample of the window; the end-effector error and the angular
+    momentum are taken there too. Base impulses integrate the recorded ``/satellite/wrench_cmd`` (zero-order
+    hold) over the window. ``settle_s``: the first this-many seconds of the
     run are skipped for nothing; the value is recorded for the reader.
     """
-    from satellite_sim.figures import read_series
+    from satellite_sim.figures import Series, read_series
 
     run = read_series(bag, SUMMARY_TOPICS)
+    # the run's t = 0: the earliest stamp of any topic (0 in lockstep and offline; the start time in real time)
+    starts = [series.t[0] for series in run.values() if len(series.t)]
+    if starts:
+        # the scenario's duration only: the suite stops its clock master a few steps after it, a number that
+        # varies from run to run, and the last contact's window must not depend on it
+        t_last = min(starts) + scenario.duration + 1e-9
+        run = {name: Series(series.t[series.t <= t_last], series.y[series.t <= t_last]) for name, series in run.items()}
     com_t, com = run["/controller/com"].t, run["/controller/com"].y
     hr_t, hr = run["/controller/angular_momentum"].t, run["/controller/angular_momentum"].y
     man_t, man = run["/controller/manipulability"].t, run["/controller/manipulability"].y[:, 0]
@@ -261,8 +269,7 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     w_t, w = run["/satellite/wrench_cmd"].t, run["/satellite/wrench_cmd"].y
     if len(com_t) == 0:
         raise ValueError(f"{bag}: no /controller/com messages: not a run of this project's controller?")
-    # the run's t = 0: the earliest stamp of any topic (0 in lockstep and offline; the start time in real time)
-    t0 = min(series.t[0] for series in run.values() if len(series.t))
+    t0 = min(starts)
     ends = [c.start for c in scenario.contacts[1:]] + [com_t[-1] - t0 + 1e-3]
 
     def base_impulse(a: float, b: float) -> tuple[float, float]:

@@ -117,3 +117,26 @@ def test_experiment_lockstep_end_to_end(tmp_path):
         assert bag_info(out / strategy)["duration_s"] < 20.0
         assert (out / "logs" / strategy / "recorder_node.log").is_file()
         assert (out / "params" / strategy / "controller_node.yaml").is_file()
+
+
+def test_summary_ignores_what_the_run_recorded_after_its_duration(tmp_path):
+    """The suite stops its clock master a few steps after the scenario's duration, a number that varies: the
+    summary of a run that went on 0.3 s longer equals that of a run that stopped exactly at the end (the last
+    contact's window, the final values and the total base impulse are all cut at the duration)."""
+    import dataclasses
+
+    from satellite_sim.experiment import run_offline
+    from satellite_sim.scenario import Scenario
+
+    scenario = Scenario.from_dict({"duration": 1.2, "contacts": [
+        {"start": 0.4, "duration": 0.05, "force": [30.0, 0.0, 0.0]}]})
+    exact = run_offline(scenario, "com_control", tmp_path / "exact")
+    longer = run_offline(dataclasses.replace(scenario, duration=1.5), "com_control", tmp_path / "longer")
+    a = summarize_bag(exact, scenario)
+    b = summarize_bag(longer, scenario)
+    a.pop("bag"), b.pop("bag")
+    assert a["duration_s"] == pytest.approx(1.2)
+    assert a == b
+    # and the cut matters here: read to its end, the longer bag has a later final state
+    assert summarize_bag(longer, dataclasses.replace(scenario, duration=1.5)) != {**a, "bag": str(longer)}
+
