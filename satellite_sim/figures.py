@@ -132,7 +132,7 @@ def load_run(bag: str | os.PathLike[str], name: str | None = None, decimate_s: f
     """Read the figure topics of ``bag`` into a :class:`RunData` (times relative to its first sample).
 
     ``decimate_s``: keep one sample per this many seconds per topic (the figures span minutes; 0 keeps all).
-    The contact wrench keeps every sample where it changes.
+    The contact wrench keeps every sample where it changes, and starts with a zero at t = 0.
     """
     path = Path(bag)
     series = read_series(path, list(TOPICS.values()), decimate_s, keep_changes=(TOPICS["contact"],))
@@ -142,7 +142,12 @@ def load_run(bag: str | os.PathLike[str], name: str | None = None, decimate_s: f
     for key, topic in TOPICS.items():
         s = series[topic]
         if len(s.t):
-            run.series[key] = Series(s.t - t0, s.y)
+            t, y = s.t - t0, s.y
+            if key == "contact" and t[0] > 0.0:
+                # published only while a contact lasts: the wrench is zero before the first one (without this
+                # sample the plot would start at the first contact's force, its rising edge not drawn)
+                t, y = np.concatenate(([0.0], t)), np.vstack((np.zeros((1, y.shape[1])), y))
+            run.series[key] = Series(t, y)
     return run
 
 

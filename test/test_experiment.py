@@ -140,3 +140,21 @@ def test_summary_ignores_what_the_run_recorded_after_its_duration(tmp_path):
     # and the cut matters here: read to its end, the longer bag has a later final state
     assert summarize_bag(longer, dataclasses.replace(scenario, duration=1.5)) != {**a, "bag": str(longer)}
 
+
+def test_figure_data_start_the_contact_force_at_zero(tmp_path):
+    """/contact/wrench is published only while a contact lasts; the figures' series starts with a zero at t = 0,
+    so the first contact's rising edge is drawn (it was not: the plot began at the contact's force)."""
+    import numpy as np
+
+    from satellite_sim.experiment import run_offline
+    from satellite_sim.figures import load_run
+    from satellite_sim.scenario import Scenario
+
+    scenario = Scenario.from_dict({"duration": 0.6, "contacts": [
+        {"start": 0.4, "duration": 0.05, "force": [30.0, 0.0, -10.0]}]})
+    run = load_run(run_offline(scenario, "com_control", tmp_path / "bag"))
+    contact = run.get("contact", 6)
+    assert contact.t[0] == 0.0 and not np.any(contact.y[0])
+    first = int(np.argmax(np.any(contact.y != 0.0, axis=1)))
+    assert contact.t[first] == pytest.approx(0.4) and contact.y[first].tolist() == [30.0, 0.0, -10.0, 0.0, 0.0, 0.0]
+    assert not np.any(contact.y[:first])
