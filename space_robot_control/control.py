@@ -503,26 +503,25 @@ class WorkspaceFixationController:
             # f_b = R_cb^T f_c, tau_b = [p_bc]^ R_cb^T f_c + R_cb^T tau_c, tau_base = J_v_bar^T f_b + J_w_bar^T ...)
             (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = i_inv = state.I_C_inv.tolist()
             m = self.robot.mass
-            y = np.array((fcx / m, fcy / m, fcz / m,
-                          n00 * tcx + n01 * tcy + n02 * tcz,
-                          n10 * tcx + n11 * tcy + n12 * tcz,
-                          n20 * tcx + n21 * tcy + n22 * tcz)).dot(state.Ag)
-            fbx, fby, fbz, tbx, tby, tbz = y[:6].tolist()
-            fn = math.sqrt(fbx * fbx + fby * fby + fbz * fbz)
-            if fn > g.max_base_force:
-                sc = g.max_base_force / fn
-                fbx, fby, fbz = fbx * sc, fby * sc, fbz * sc
-                base_f_sat = True
-            tn = math.sqrt(tbx * tbx + tby * tby + tbz * tbz)
-            if tn > g.max_base_torque:
-                sc = g.max_base_torque / tn
-                tbx, tby, tbz = tbx * sc, tby * sc, tbz * sc
-                base_t_sat = True
-        realised = base_f_sat or base_t_sat
-        if held_base_wrench is not None and strategy != "free_floating":
-            fbx, fby, fbz, tbx, tby, tbz = (float(x) for x in held_base_wrench)
-            base_f_sat = base_t_sat = False  # counted when it was commanded
-            realised = True
+            if held_base_wrench is None:  # else the base gets the held wrench, and the laws' f_b, tau_b are unused
+                y = np.array((fcx / m, fcy / m, fcz / m,
+                              n00 * tcx + n01 * tcy + n02 * tcz,
+                              n10 * tcx + n11 * tcy + n12 * tcz,
+                              n20 * tcx + n21 * tcy + n22 * tcz)).dot(state.Ag)
+                fbx, fby, fbz, tbx, tby, tbz = y[:6].tolist()
+                fn = math.sqrt(fbx * fbx + fby * fby + fbz * fbz)
+                if fn > g.max_base_force:
+                    sc = g.max_base_force / fn
+                    fbx, fby, fbz = fbx * sc, fby * sc, fbz * sc
+                    base_f_sat = True
+                tn = math.sqrt(tbx * tbx + tby * tby + tbz * tbz)
+                if tn > g.max_base_torque:
+                    sc = g.max_base_torque / tn
+                    tbx, tby, tbz = tbx * sc, tby * sc, tbz * sc
+                    base_t_sat = True
+            else:  # saturation was counted when it was commanded
+                fbx, fby, fbz, tbx, tby, tbz = (float(x) for x in held_base_wrench)
+        realised = base_f_sat or base_t_sat or (held_base_wrench is not None and strategy != "free_floating")
         # the small output vectors as views of one array (one allocation instead of a dozen)
         buf = np.array((x0, x1, x2, x3, x4, x5, *w_e, ex, ey, ez, fcx, fcy, fcz, tcx, tcy, tcz,
                         fbx, fby, fbz, tbx, tby, tbz, q0, q1, q2, q3, q4, q5, g0, g1, g2, g3, g4, g5))

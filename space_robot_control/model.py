@@ -262,7 +262,7 @@ class SpaceRobotState:
     and placement, and ``computeMinverse``; a few fused numpy products), because the controller reads all of
     them every step and plain attributes are the cheapest to read: ``Ag``, ``momentum``, ``com_position``,
     ``com_velocity``, ``I_C``, ``I_C_inv``, ``R_cb``, ``J_e``, ``ee_position``, ``ee_rotation``, ``ee_twist``,
-    ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``, ``manipulability``.
+    ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``.
     Everything else (``M``, ``M_b``, ``M_bm``, ``p_bc``, ``J_v_bar``, ``J_w_bar``, ``G_c``, ``G_r``, ``Gamma``, ...) is
     computed lazily on first access and cached. The object keeps its own copies: later evaluations of the same
     model do not change it.
@@ -321,8 +321,6 @@ class SpaceRobotState:
         ``M_b`` in ``M``. From Pinocchio's ``computeMinverse`` (an O(n) pass), not by inverting ``M_m*``."""
         self.M_e_star_inv = jm @ self.M_m_star_inv @ jm.T
         """``J_m* M_m*^-1 J_m*^T`` (6 x 6), the inverse of eq. (8b)'s ``M_e*``; finite even at singularities."""
-        self.manipulability = math.sqrt(max(float(np.linalg.det(jm @ jm.T)), 0.0))
-        """Manipulability ``sqrt(det(J_m* J_m*^T))``, eq. (29) (units of ``J_m*``; 0 at a singularity)."""
 
     # ------------------------------------------------------------------ whole system
     @cached_property
@@ -396,6 +394,15 @@ class SpaceRobotState:
     def M_m_star(self) -> np.ndarray:
         """Free-floating arm inertia ``M_m* = M_m - M_bm^T M_b^-1 M_bm`` (n x n), eq. (8b)."""
         return self.M_m - self.M_bm.T @ self._Mb_inv_Mbm
+
+    @cached_property
+    def manipulability(self) -> float:
+        """Manipulability ``sqrt(det(J_m* J_m*^T))``, eq. (29) (units of ``J_m*``; 0 at a singularity).
+
+        Lazy: the controller node publishes it with the telemetry, after the commands.
+        """
+        jm = self.generalized_jacobian
+        return math.sqrt(max(float(np.linalg.det(jm @ jm.T)), 0.0))
 
     @cached_property
     def M_e_star(self) -> np.ndarray:
