@@ -877,24 +877,31 @@ FLUSH_TIMEOUT = 2.0
 """On SIGINT/SIGTERM: longest wait (s, all publishers together) for the reliable readers to acknowledge."""
 
 
-def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
+def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT,
+                     cancelled: Callable[[], bool] | None = None) -> bool:
     """Wait until every reliable reader acknowledged what ``node`` published (at most ``timeout`` s in all).
 
     A reliable writer keeps each sample until its readers have it; a process that exits first takes the samples
     still in flight with it. The recorder, a few ms behind on a loaded machine, would miss the last messages of
-    a run (seen: the last 40 joint states of a lockstep run). Returns False if some publisher timed out.
+    a run (seen: the last 40 joint states of a lockstep run). Waits in slices of at most 50 ms and gives up as
+    soon as ``cancelled()`` is true (a second signal). Returns False if it timed out or was cancelled.
     """
     from rclpy.duration import Duration
 
     deadline = time.monotonic() + timeout
-    ok = True
     for pub in list(node.publishers):
-        left = deadline - time.monotonic()
-        try:
-            ok = pub.wait_for_all_acked(Duration(nanoseconds=max(0, int(left * 1e9)))) and ok
-        except Exception:  # noqa: BLE001 - a publisher destroyed or a context gone: nothing left to wait for
-            ok = False
-    return ok
+        while True:
+            if cancelled is not None and cancelled():
+                return False
+            left = deadline - time.monotonic()
+            try:
+                if pub.wait_for_all_acked(Duration(nanoseconds=int(max(0.0, min(left, 0.05)) * 1e9))):
+                    break
+            except Exception:  # noqa: BLE001 - a publisher destroyed or a context gone: nothing left to wait for
+                return False
+            if left <= 0.05:
+                return False
+    return True
 
 
 def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> int:
@@ -906,8 +913,9 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     SIGINT/SIGTERM: this function's own handlers (rclpy's are off), which first let the reliable readers
     acknowledge what the node published (:func:`flush_publishers`, at most :data:`FLUSH_TIMEOUT` s; a second
-    signal skips it), then shut the context down, which ends the node's loop. The handler runs in the main
-    thread between two of its Python steps, within a wait of the executor (at most its housekeeping period).
+    signal cuts it short within 50 ms), then shut the context down, which ends the node's loop. The handler runs
+    in the main thread between two of its Python steps, within a wait of the executor (at most its housekeeping
+    period).
     """
     from rclpy.signals import SignalHandlerOptions
 
@@ -916,10 +924,10 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     def on_signal(count: int) -> None:
         if count == 1 and node is not None:
-            flush_publishers(node)
+            flush_publishers(node, cancelled=lambda: len(stops.received) > 1)
         rclpy.try_shutdown()
 
-    with StopSignals(on_signal):
+    with StopSignals(on_signal) as stops:
         code = 0
         try:
             try:

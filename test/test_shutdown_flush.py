@@ -85,3 +85,34 @@ def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
     # lie in the second half of the frozen window or later (and not after the arm's exit)
     assert stamps[-1] >= t_freeze + (t_signal - t_freeze) // 2, (stamps[-1] - t_signal) / 1e6
     assert stamps[-1] <= t_exit
+
+
+def test_a_second_sigint_cuts_the_wait_short():
+    """With the reader frozen for good, a second SIGINT ends the wait at once (else it lasts FLUSH_TIMEOUT, 2 s)."""
+    reader = subprocess.Popen([sys.executable, "-c", READER], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    procs = [start_node("satellite_sim.satellite_node", CONFIG / "satellite.yaml", "-p", "mode:=realtime",
+                        sim_time=False),
+             start_node("satellite_sim.arm_node", CONFIG / "arm.yaml", "-p", "mode:=realtime",
+                        "-p", "wait_for:=[satellite]", sim_time=False)]
+    arm = procs[1]
+    try:
+        assert reader.stdout is not None
+        assert reader.stdout.readline().strip() == "receiving"
+        reader.send_signal(signal.SIGSTOP)
+        time.sleep(0.2)
+        arm.send_signal(signal.SIGINT)
+        time.sleep(0.3)
+        assert arm.poll() is None, "the arm node did not wait for the frozen reader"
+        t_second = time.monotonic()
+        arm.send_signal(signal.SIGINT)
+        code = arm.wait(timeout=10)
+        after_second = time.monotonic() - t_second
+    finally:
+        reader.send_signal(signal.SIGCONT)
+        reader.kill()
+        reader.wait()
+        for p in procs:
+            stop_node(p)
+    assert code == 0
+    # the flush had 1.7 s left; the exit itself (destroying the node, rclpy shutdown) takes a few 100 ms
+    assert after_second < 1.2, after_second
