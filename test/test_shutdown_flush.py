@@ -15,6 +15,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from nodeproc import ROOT, start_node, stop_node
 
@@ -48,16 +50,28 @@ print(json.dumps(stamps), flush=True)
 '''
 
 
-def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
+@contextmanager
+def frozen_reader_setup() -> Iterator[tuple[subprocess.Popen, subprocess.Popen]]:
+    """The reader process (receiving) and the satellite + arm nodes in real time; ``(reader, arm)``. Cleans up."""
     reader = subprocess.Popen([sys.executable, "-c", READER], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     procs = [start_node("satellite_sim.satellite_node", CONFIG / "satellite.yaml", "-p", "mode:=realtime",
                         sim_time=False),
              start_node("satellite_sim.arm_node", CONFIG / "arm.yaml", "-p", "mode:=realtime",
                         "-p", "wait_for:=[satellite]", sim_time=False)]
-    arm = procs[1]
     try:
         assert reader.stdout is not None
         assert reader.stdout.readline().strip() == "receiving"  # 500 joint states arrived: matched and running
+        yield reader, procs[1]
+    finally:
+        reader.send_signal(signal.SIGCONT)
+        reader.kill()
+        reader.wait()
+        for p in procs:
+            stop_node(p)
+
+
+def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
+    with frozen_reader_setup() as (reader, arm):
         reader.send_signal(signal.SIGSTOP)
         t_freeze = time.time_ns()
         time.sleep(0.3)  # the arm publishes ~300 joint states the frozen reader does not acknowledge
@@ -70,12 +84,6 @@ def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
         t_exit = time.time_ns()
         reader.send_signal(signal.SIGTERM)
         stamps = json.loads(reader.stdout.readline())
-    finally:
-        reader.send_signal(signal.SIGCONT)
-        reader.kill()
-        reader.wait()
-        for p in procs:
-            stop_node(p)
     assert code == 0
     # real time: stamps are the system clock on the 1 ms grid, each step once
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
@@ -89,15 +97,7 @@ def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
 
 def test_a_second_sigint_cuts_the_wait_short():
     """With the reader frozen for good, a second SIGINT ends the wait at once (else it lasts FLUSH_TIMEOUT, 2 s)."""
-    reader = subprocess.Popen([sys.executable, "-c", READER], cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    procs = [start_node("satellite_sim.satellite_node", CONFIG / "satellite.yaml", "-p", "mode:=realtime",
-                        sim_time=False),
-             start_node("satellite_sim.arm_node", CONFIG / "arm.yaml", "-p", "mode:=realtime",
-                        "-p", "wait_for:=[satellite]", sim_time=False)]
-    arm = procs[1]
-    try:
-        assert reader.stdout is not None
-        assert reader.stdout.readline().strip() == "receiving"
+    with frozen_reader_setup() as (reader, arm):
         reader.send_signal(signal.SIGSTOP)
         time.sleep(0.2)
         arm.send_signal(signal.SIGINT)
@@ -107,12 +107,6 @@ def test_a_second_sigint_cuts_the_wait_short():
         arm.send_signal(signal.SIGINT)
         code = arm.wait(timeout=10)
         after_second = time.monotonic() - t_second
-    finally:
-        reader.send_signal(signal.SIGCONT)
-        reader.kill()
-        reader.wait()
-        for p in procs:
-            stop_node(p)
     assert code == 0
     # the flush had 1.7 s left; the exit itself (destroying the node, rclpy shutdown) takes a few 100 ms
     assert after_second < 1.2, after_second
