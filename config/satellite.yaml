@@ -16,5 +16,6 @@
     effects: ideal              # ideal | facility (satellite_sim.effects.FacilityEffects.facility())
     effects_seed: 0
     wait_for: [controller]      # lockstep start-up; an empty list starts without waiting
+    min_state_subscribers: 0    # lockstep start-up: also wait for this many matched /satellite/odom readers
     startup_timeout: 10.0
     start_delay: 0.5

@@ -207,6 +207,9 @@ def _satellite_specs() -> list[ParamSpec]:
         ParamSpec("wait_for", ["controller"], "lockstep start-up: wait for these participants (controller; none: "
                   "do not wait)",
                   choices=("controller", "none"), read_only=True),
+        ParamSpec("min_state_subscribers", 0, "lockstep start-up: also wait until this many readers are matched to "
+                  "/satellite/odom (e.g. 2: the controller and a recorder, so the bag holds t = 0)", lo=0, hi=100,
+                  read_only=True),
     ]
 
 
@@ -445,12 +448,17 @@ class SatelliteNode(Node):
     def run(self) -> None:
         """The node's main loop (called by :func:`run_node`)."""
         ex = self.executor_
+        checks: dict[str, Any] = {}
         if self.lockstep and "controller" in self.params["wait_for"]:
             # the controller must be matched both ways before odom(0) goes out (a VOLATILE sample published
             # before the reader is matched is lost, and the run would start with a miss)
-            wait_for_graph(self, ex, {"controller": lambda: (self.count_publishers(WRENCH_CMD_TOPIC) > 0
-                                                             and self.count_subscribers(ODOM_TOPIC) > 0)},
-                           self.params["startup_timeout"], self.params["start_delay"])
+            checks["controller"] = lambda: (self.count_publishers(WRENCH_CMD_TOPIC) > 0
+                                            and self.count_subscribers(ODOM_TOPIC) > 0)
+        n_readers = self.params["min_state_subscribers"]
+        if self.lockstep and n_readers > 0:  # e.g. the recorder too: matched to this writer, not only discovered
+            checks[f"{n_readers} readers of {ODOM_TOPIC}"] = lambda: self.odom_pub.get_subscription_count() >= n_readers
+        if checks:
+            wait_for_graph(self, ex, checks, self.params["startup_timeout"], self.params["start_delay"])
         while self.context.ok():
             if not self._wait_start():
                 return

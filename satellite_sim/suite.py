@@ -80,9 +80,12 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
     params: dict[str, dict[str, Any]] = {
         "recorder_node": {"output": str(bag_dir), "use_sim_time": lockstep},
         "controller_node": {"strategy": strategy, "mode": mode, "use_sim_time": lockstep},
-        "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep},
-        # before t = 0 the arm waits until the controller and the recorder are matched to its joint states (and
-        # then start_delay for the other topics' matches), so that the bag holds the run from its first message
+        # before t = 0 the satellite and the arm wait until the controller and the recorder are matched to their
+        # odometry and joint states (and then start_delay for the other topics' matches), so that the bag holds
+        # the run from its first message (seen without the satellite's wait, once in a loaded CI run: the
+        # recorder matched the odometry writer after 33 samples had gone out)
+        "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep,
+                           "min_state_subscribers": 2 if lockstep else 0},
         "arm_node": {"mode": mode, "effects": scenario.effects_name, "initial_joint_positions": col(joints),
                      "use_sim_time": False, "start_delay": 1.0, "min_state_subscribers": 2},
         "contact_node": {"use_sim_time": lockstep},

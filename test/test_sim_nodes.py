@@ -67,8 +67,6 @@ def stop(*procs: subprocess.Popen) -> list[str]:
     return errs
 
 
-
-
 def spin(ex, seconds: float, until=None) -> bool:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -508,3 +506,24 @@ def test_bad_parameters_refused_at_run_time(ros):
         stop(p)
 
 
+def test_satellite_waits_for_its_odometry_readers(ros):
+    """``min_state_subscribers``: the lockstep start-up waits until that many readers are matched to the odometry
+    writer (the suite asks for 2, the controller and the recorder, so the bag holds t = 0)."""
+    from nav_msgs.msg import Odometry
+
+    from space_robot_control.ros_util import QOS_SUB
+
+    node, ex = ros
+    sub = node.create_subscription(Odometry, "/satellite/odom", lambda m: None, QOS_SUB)  # one reader: this one
+    common = ("-p", "wait_for:=[none]", "-p", "startup_timeout:=1.5", "-p", "start_delay:=0.0")
+    procs = [start("satellite_node", "satellite.yaml", "-r", "__node:=sat_two", "-p", "min_state_subscribers:=2",
+                   *common),
+             start("satellite_node", "satellite.yaml", "-r", "__node:=sat_one", "-p", "min_state_subscribers:=1",
+                   *common)]
+    try:
+        spin(ex, 6.0)
+    finally:
+        errs = stop(*procs)
+        node.destroy_subscription(sub)
+    assert "starting without ['2 readers of /satellite/odom'] after 1.5 s" in errs[0], errs[0][-2000:]
+    assert "starting without" not in errs[1], errs[1][-2000:]
