@@ -873,35 +873,41 @@ class StopSignals:
             signal.signal(s, h)
 
 
-FLUSH_TIMEOUT = 2.0
-"""On SIGINT/SIGTERM: longest wait (s, all publishers together) for the reliable readers to acknowledge."""
+FLUSH_TIMEOUT = 5.0
+"""On SIGINT/SIGTERM: longest wait (s, all publishers together) for the reliable readers to acknowledge.
+
+Normally they have everything within a few ms. A reader that could not take a sample when it came (it was
+frozen, or its queue was full) gets it again only after the writer's next heartbeat, up to Fast DDS's default
+heartbeat period of 3 s later: the wait covers that."""
 
 
 def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT,
-                     cancelled: Callable[[], bool] | None = None) -> bool:
+                     cancelled: Callable[[], bool] | None = None) -> list[str]:
     """Wait until every reliable reader acknowledged what ``node`` published (at most ``timeout`` s in all).
 
     A reliable writer keeps each sample until its readers have it; a process that exits first takes the samples
     still in flight with it. The recorder, a few ms behind on a loaded machine, would miss the last messages of
     a run (seen: the last 40 joint states of a lockstep run). Waits in slices of at most 50 ms and gives up as
-    soon as ``cancelled()`` is true (a second signal). Returns False if it timed out or was cancelled.
+    soon as ``cancelled()`` is true (a second signal). Returns the topics whose readers did not acknowledge
+    everything (empty: all did).
     """
     from rclpy.duration import Duration
 
     deadline = time.monotonic() + timeout
-    for pub in list(node.publishers):
+    pubs = list(node.publishers)
+    for i, pub in enumerate(pubs):
         while True:
             if cancelled is not None and cancelled():
-                return False
+                return [p.topic_name for p in pubs[i:]]
             left = deadline - time.monotonic()
             try:
                 if pub.wait_for_all_acked(Duration(nanoseconds=int(max(0.0, min(left, 0.05)) * 1e9))):
                     break
             except Exception:  # noqa: BLE001 - a publisher destroyed or a context gone: nothing left to wait for
-                return False
+                return [p.topic_name for p in pubs[i:]]
             if left <= 0.05:
-                return False
-    return True
+                return [p.topic_name for p in pubs[i:]]
+    return []
 
 
 def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> int:
@@ -924,7 +930,9 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     def on_signal(count: int) -> None:
         if count == 1 and node is not None:
-            flush_publishers(node, cancelled=lambda: len(stops.received) > 1)
+            left = flush_publishers(node, cancelled=lambda: len(stops.received) > 1)
+            if left:
+                node.get_logger().warning(f"stopping with samples not acknowledged by every reliable reader of {left}")
         rclpy.try_shutdown()
 
     with StopSignals(on_signal) as stops:

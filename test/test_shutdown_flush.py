@@ -82,21 +82,23 @@ def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
         reader.send_signal(signal.SIGCONT)
         code = arm.wait(timeout=10)
         t_exit = time.time_ns()
+        err = arm.stderr.read() if arm.stderr else ""
         reader.send_signal(signal.SIGTERM)
         stamps = json.loads(reader.stdout.readline())
-    assert code == 0
+    assert code == 0, err[-2000:]
+    assert "not acknowledged" not in err, err[-2000:]
     # real time: stamps are the system clock on the 1 ms grid, each step once
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
     # what the arm published while the reader was frozen reached it: without the flush none of it does (measured:
     # the last stamp received is the one at the freeze). The arm publishes no joint state for a step it is late
     # for, and a loaded machine makes it late often, so the check is on the last stamp, not on a count: it must
     # lie in the second half of the frozen window or later (and not after the arm's exit)
-    assert stamps[-1] >= t_freeze + (t_signal - t_freeze) // 2, (stamps[-1] - t_signal) / 1e6
+    assert stamps[-1] >= t_freeze + (t_signal - t_freeze) // 2, ((stamps[-1] - t_signal) / 1e6, err[-2000:])
     assert stamps[-1] <= t_exit
 
 
 def test_a_second_sigint_cuts_the_wait_short():
-    """With the reader frozen for good, a second SIGINT ends the wait at once (else it lasts FLUSH_TIMEOUT, 2 s)."""
+    """With the reader frozen for good, a second SIGINT ends the wait at once (else it lasts FLUSH_TIMEOUT, 5 s)."""
     with frozen_reader_setup() as (reader, arm):
         reader.send_signal(signal.SIGSTOP)
         time.sleep(0.2)
@@ -108,5 +110,5 @@ def test_a_second_sigint_cuts_the_wait_short():
         code = arm.wait(timeout=10)
         after_second = time.monotonic() - t_second
     assert code == 0
-    # the flush had 1.7 s left; the exit itself (destroying the node, rclpy shutdown) takes a few 100 ms
+    # the flush had 4.7 s left; the exit itself (destroying the node, rclpy shutdown) takes a few 100 ms
     assert after_second < 1.2, after_second
