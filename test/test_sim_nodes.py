@@ -515,13 +515,15 @@ def test_satellite_waits_for_its_odometry_readers(ros):
 
     node, ex = ros
     sub = node.create_subscription(Odometry, "/satellite/odom", lambda m: None, QOS_SUB)  # one reader: this one
-    common = ("-p", "wait_for:=[none]", "-p", "startup_timeout:=1.5", "-p", "start_delay:=0.0")
+    common = ("-p", "wait_for:=[none]", "-p", "start_delay:=0.0")
     procs = [start("satellite_node", "satellite.yaml", "-r", "__node:=sat_two", "-p", "min_state_subscribers:=2",
-                   *common),
+                   "-p", "startup_timeout:=1.5", *common),
              start("satellite_node", "satellite.yaml", "-r", "__node:=sat_one", "-p", "min_state_subscribers:=1",
-                   *common)]
+                   "-p", "startup_timeout:=30.0", *common)]
     try:
-        spin(ex, 6.0)
+        # both writers matched to this reader (a loaded machine can take seconds), then time for sat_two to give up
+        assert spin(ex, 30.0, until=lambda: sub.get_publisher_count() >= 2), sub.get_publisher_count()
+        spin(ex, 2.0)
     finally:
         errs = stop(*procs)
         node.destroy_subscription(sub)
