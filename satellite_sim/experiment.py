@@ -254,6 +254,12 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     from satellite_sim.figures import Series, read_series
 
     run = read_series(bag, SUMMARY_TOPICS)
+    man, com = run["/controller/manipulability"], run["/controller/com"]
+    if len(man.t) == len(com.t):
+        # std_msgs/Float64 has no stamp: its log time is the recorder's time of receipt, which may trail its step
+        # by one, differently from run to run. The controller publishes one with each /controller/com, in step
+        # order, so the i-th belongs to the step of the i-th (the recorder loses nothing, DDS keeps the order).
+        run["/controller/manipulability"] = Series(com.t, man.y)
     # the run's t = 0: the earliest stamp of any topic (0 in lockstep and offline; the start time in real time)
     starts = [series.t[0] for series in run.values() if len(series.t)]
     if starts:

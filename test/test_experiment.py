@@ -158,3 +158,37 @@ def test_figure_data_start_the_contact_force_at_zero(tmp_path):
     first = int(np.argmax(np.any(contact.y != 0.0, axis=1)))
     assert contact.t[first] == pytest.approx(0.4) and contact.y[first].tolist() == [30.0, 0.0, -10.0, 0.0, 0.0, 0.0]
     assert not np.any(contact.y[:first])
+
+
+def test_summary_does_not_depend_on_when_the_recorder_got_the_manipulability(tmp_path):
+    """/controller/manipulability (std_msgs/Float64) has no stamp: the recorder logs it at its time of receipt,
+    which may trail its step by one, differently from run to run. The summary pairs the i-th with the i-th
+    /controller/com, so a copy of a bag with those log times shifted gives the same summary."""
+    import numpy as np
+
+    from satellite_sim.bag import BagWriter
+    from satellite_sim.experiment import run_offline
+    from satellite_sim.scenario import Scenario
+    from satellite_sim.topics import TOPIC_TYPES
+
+    scenario = Scenario.from_dict({"duration": 0.8, "contacts": [
+        {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
+    bag = run_offline(scenario, "momentum_dumping", tmp_path / "bag")
+    rng = np.random.default_rng(5)
+    writer = BagWriter(tmp_path / "shifted")
+    for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)}):
+        writer.add_topic(name, TOPIC_TYPES[name])
+    n_man = 0
+    for topic, _, t_ns, data in read_messages(bag, raw=True):
+        if topic == "/controller/manipulability":
+            n_man += 1
+            # logged with the next step's time: the last one always (then it lies after the duration), the
+            # others at random
+            if t_ns == round(scenario.duration * 1e9) or rng.random() < 0.5:
+                t_ns += 1_000_000
+        writer.write(topic, data, t_ns)
+    writer.close()
+    assert n_man == round(scenario.duration * 1e3) + 1
+    a, b = summarize_bag(bag, scenario), summarize_bag(tmp_path / "shifted", scenario)
+    a.pop("bag"), b.pop("bag")
+    assert a == b
