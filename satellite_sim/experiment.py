@@ -248,18 +248,18 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     the end of the scenario's ``duration``: what a bag holds after it is not read). "Before" is the last sample
     before ``start_i``; "settled" is the last sample of the window; the end-effector error and the angular
     momentum are taken there too. Base impulses integrate the recorded ``/satellite/wrench_cmd`` (zero-order
-    hold) over the window. ``settle_s``: the first this-many seconds of the
-    run are skipped for nothing; the value is recorded for the reader.
+    hold) over the window. ``settle_s``: the first this-many seconds of the run are skipped for nothing; the
+    value is recorded for the reader.
     """
     from satellite_sim.figures import Series, read_series
 
     run = read_series(bag, SUMMARY_TOPICS)
-    man, com = run["/controller/manipulability"], run["/controller/com"]
-    if len(man.t) == len(com.t):
+    man_series, com_series = run["/controller/manipulability"], run["/controller/com"]
+    if len(man_series.t) == len(com_series.t):
         # std_msgs/Float64 has no stamp: its log time is the recorder's time of receipt, which may trail its step
         # by one, differently from run to run. The controller publishes one with each /controller/com, in step
         # order, so the i-th belongs to the step of the i-th (the recorder loses nothing, DDS keeps the order).
-        run["/controller/manipulability"] = Series(com.t, man.y)
+        run["/controller/manipulability"] = Series(com_series.t, man_series.y)
     # the run's t = 0: the earliest stamp of any topic (0 in lockstep and offline; the start time in real time)
     starts = [series.t[0] for series in run.values() if len(series.t)]
     if starts:
