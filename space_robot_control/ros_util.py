@@ -888,8 +888,8 @@ def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT,
     A reliable writer keeps each sample until its readers have it; a process that exits first takes the samples
     still in flight with it. The recorder, a few ms behind on a loaded machine, would miss the last messages of
     a run (seen: the last 40 joint states of a lockstep run). Waits in slices of at most 50 ms and gives up as
-    soon as ``cancelled()`` is true (a second signal). Returns the topics whose readers did not acknowledge
-    everything (empty: all did).
+    soon as ``cancelled()`` is true (a second signal). Returns the topics not confirmed: the one whose wait
+    timed out or was cancelled and those not waited for after it (empty: every reader acknowledged everything).
     """
     from rclpy.duration import Duration
 
