@@ -520,7 +520,7 @@ class WorkspaceFixationController:
                     tbx, tby, tbz = tbx * sc, tby * sc, tbz * sc
                     base_t_sat = True
             else:  # saturation was counted when it was commanded
-                fbx, fby, fbz, tbx, tby, tbz = (float(x) for x in held_base_wrench)
+                fbx, fby, fbz, tbx, tby, tbz = np.asarray(held_base_wrench, dtype=float).tolist()
         realised = base_f_sat or base_t_sat or (held_base_wrench is not None and strategy != "free_floating")
         # the small output vectors as views of one array (one allocation instead of a dozen)
         buf = np.array((x0, x1, x2, x3, x4, x5, *w_e, ex, ey, ez, fcx, fcy, fcz, tcx, tcy, tcz,

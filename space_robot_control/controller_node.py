@@ -543,7 +543,7 @@ class ControllerNode(Node):
         if j.t_ns > self._est_joint_ns and j.arrays is not None:
             self._est_joint_ns = j.t_ns
             q, qd = j.arrays
-            self.est.add_joints(j.t_ns * 1e-9, q, qd)
+            self.est.add_joints(j.t_ns * 1e-9, q, qd, check=False)  # _parse_joints made and checked them
 
     def _step_both(self, j: _Sample, o: _Sample, need_e: bool, need_w: bool, t_in: float) -> None:
         """A base boundary: measured ``(q, v)``, one computation, both commands (a late odometry: wrench only)."""

@@ -204,14 +204,21 @@ class BaseStateEstimator:
         if len(self._wt) > self._history:
             del self._wt[0], self._ww[0], self._wz[0]
 
-    def add_joints(self, t: float, q_joints: np.ndarray, qdot_joints: np.ndarray) -> None:
-        """A joint sample (rad, rad/s) stamped ``t``; propagates the estimate to it."""
-        qj = np.array(q_joints, dtype=float)
-        vj = np.array(qdot_joints, dtype=float)
-        # the sum of squares is finite unless an entry is NaN or inf (or absurdly large: then check entrywise)
-        if qj.shape != (self.n,) or vj.shape != (self.n,) or (
-                not math.isfinite(qj @ qj + vj @ vj) and not (np.isfinite(qj).all() and np.isfinite(vj).all())):
-            raise ValueError(f"joint sample must be {self.n} finite positions and {self.n} finite velocities")
+    def add_joints(self, t: float, q_joints: np.ndarray, qdot_joints: np.ndarray, check: bool = True) -> None:
+        """A joint sample (rad, rad/s) stamped ``t``; propagates the estimate to it.
+
+        ``check=False``: the caller passes two float arrays of ``n`` finite entries that it owns and will not
+        change (the controller node's parsed message), so they are kept without a copy or a check.
+        """
+        if check:
+            qj = np.array(q_joints, dtype=float)
+            vj = np.array(qdot_joints, dtype=float)
+            # the sum of squares is finite unless an entry is NaN or inf (or absurdly large: then check entrywise)
+            if qj.shape != (self.n,) or vj.shape != (self.n,) or (
+                    not math.isfinite(qj @ qj + vj @ vj) and not (np.isfinite(qj).all() and np.isfinite(vj).all())):
+                raise ValueError(f"joint sample must be {self.n} finite positions and {self.n} finite velocities")
+        else:
+            qj, vj = q_joints, qdot_joints
         t = float(t)
         joints = self._joints
         if joints and t <= joints[-1][0]:

@@ -30,6 +30,11 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+try:  # the LAPACK gufunc behind np.linalg.inv, without ~3 us of wrapper (errstate, type checks)
+    from numpy.linalg._umath_linalg import inv as _inv
+except ImportError:  # pragma: no cover - other numpy layouts
+    _inv = np.linalg.inv
+
 ARMATURE_TAG = "space_robot_armature"
 QUAT_NORM_TOL = 1e-6
 
@@ -261,7 +266,7 @@ class SpaceRobotState:
     Computed eagerly in the constructor (one Pinocchio pass each for ``ccrba``, the end-effector frame Jacobian
     and placement, and ``computeMinverse``; a few fused numpy products), because the controller reads all of
     them every step and plain attributes are the cheapest to read: ``Ag``, ``momentum``, ``com_position``,
-    ``com_velocity``, ``I_C``, ``I_C_inv``, ``R_cb``, ``J_e``, ``ee_position``, ``ee_rotation``, ``ee_twist``,
+    ``I_C``, ``I_C_inv``, ``R_cb``, ``J_e``, ``ee_position``, ``ee_rotation``, ``ee_twist``,
     ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``.
     Everything else (``M``, ``M_b``, ``M_bm``, ``p_bc``, ``J_v_bar``, ``J_w_bar``, ``G_c``, ``G_r``, ``Gamma``, ...) is
     computed lazily on first access and cached. The object keeps its own copies: later evaluations of the same
@@ -281,8 +286,6 @@ class SpaceRobotState:
         """Total momentum ``h = [h_t; h_r]`` about the system CoM C, world axes (eq. 5/37); N s, N m s."""
         self.com_position = data.com[0].copy()
         """System CoM ``p_c`` in ``world`` (m)."""
-        self.com_velocity = self.momentum[:3] / robot.mass
-        """CoM velocity ``v_c = h_t / m`` in ``world`` (m/s), eq. (9)."""
         self.I_C = data.Ig.inertia.copy()
         """Centroidal rotational inertia ``I_C`` of the whole system about C, world axes (kg m^2), eq. (5)."""
         r_cb = data.oMi[1].rotation.copy()  # oMi[1].rotation is a view into data: copy it
@@ -298,19 +301,20 @@ class SpaceRobotState:
         """End-effector attitude ``R_we`` (maps ``ee_link`` coordinates to world)."""
         self.ee_position = placement.translation
         """End-effector origin in ``world`` (m)."""
-        self.ee_twist = j_e @ v
+        self.ee_twist = j_e.dot(v)
         """End-effector body twist ``nu_e`` in ``ee_link`` (linear first; m/s, rad/s), eq. (3)."""
         # A_gb = [[m R, -m R [p_bc]^], [0, I_C R]] (eq. 5): its inverse gives M_b^-1 M_bm and I_C^-1 at once.
-        ag_b_inv = np.linalg.inv(ag[:, :6])
-        self._Mb_inv_Mbm = ag_b_inv @ ag[:, 6:]
+        # (A_gb is never singular: m > 0 and I_C positive definite; ndarray.dot: less call overhead than @)
+        ag_b_inv = _inv(ag[:, :6])
+        self._Mb_inv_Mbm = ag_b_inv.dot(ag[:, 6:])
         """``M_b^-1 M_bm`` (6 x n): ``-M_b^-1 M_bm qdot`` is the base twist that keeps the momentum zero.
 
         Eq. (5) reads ``h = A_gb nu_b + A_gm qdot``, so that twist is also ``-A_gb^-1 A_gm qdot``. (From (5) too:
         ``[J_v_bar + [p_bc]^ J_w_bar; J_w_bar]``, which the tests check against ``M_b^-1 M_bm`` from ``crba``.)
         """
-        self.I_C_inv = r_cb @ ag_b_inv[3:, 3:]
+        self.I_C_inv = r_cb.dot(ag_b_inv[3:, 3:])
         """Inverse of the centroidal inertia ``I_C^-1`` (world axes, 1/(kg m^2))."""
-        jm = j_e[:, 6:] - j_e[:, :6] @ self._Mb_inv_Mbm
+        jm = j_e[:, 6:] - j_e[:, :6].dot(self._Mb_inv_Mbm)
         self.generalized_jacobian = jm
         """Generalized Jacobian ``J_m* = J_m - A_eb M_b^-1 M_bm`` (6 x n), eq. (6).
 
@@ -319,7 +323,7 @@ class SpaceRobotState:
         self.M_m_star_inv = pin.computeMinverse(model, data, q)[6:, 6:]
         """``M_m*^-1`` (n x n): the joint block of ``M^-1``, since ``M_m*`` (eq. 8b) is the Schur complement of
         ``M_b`` in ``M``. From Pinocchio's ``computeMinverse`` (an O(n) pass), not by inverting ``M_m*``."""
-        self.M_e_star_inv = jm @ self.M_m_star_inv @ jm.T
+        self.M_e_star_inv = jm.dot(self.M_m_star_inv).dot(jm.T)
         """``J_m* M_m*^-1 J_m*^T`` (6 x 6), the inverse of eq. (8b)'s ``M_e*``; finite even at singularities."""
 
     # ------------------------------------------------------------------ whole system
@@ -328,6 +332,11 @@ class SpaceRobotState:
         """Joint-space inertia matrix ``M(q)`` of eq. (2) (6+n square, armature included), from ``crba``."""
         robot = self.robot
         return pin.crba(robot.model, robot.data, self.q)
+
+    @cached_property
+    def com_velocity(self) -> np.ndarray:
+        """CoM velocity ``v_c = h_t / m`` in ``world`` (m/s), eq. (9). Lazy: only the telemetry reads it."""
+        return self.momentum[:3] / self.robot.mass
 
     @property
     def mass(self) -> float:
