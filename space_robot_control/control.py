@@ -401,10 +401,11 @@ class WorkspaceFixationController:
         compensates it (third row of (27)); ``f_c, tau_c`` are still the laws' values. Ignored under
         ``free_floating``.
 
-        Reads only the eagerly evaluated quantities of the state (``Ag``, ``momentum``, ``com_position``,
-        ``I_C_inv``, ``R_cb``, ``ee_position``, ``ee_rotation``, ``ee_twist``, ``generalized_jacobian``,
-        ``M_m_star_inv``, ``M_e_star_inv``); 3- and 6-vectors are handled as plain floats. The equations are those
-        of the module docstring; ``test/test_control_laws.py`` checks every output against a direct evaluation.
+        Reads only the eagerly evaluated quantities of the state (``Ag``, ``momentum``, ``com_position``, ``I_C``,
+        ``I_C_inv``, ``A_gb_inv``, ``M_b_inv_M_bm``, ``ee_position``, ``ee_rotation``, ``ee_twist``,
+        ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``); 3- and 6-vectors are handled as plain
+        floats. The equations are those of the module docstring; ``test/test_control_laws.py`` checks every output
+        against a direct evaluation.
         """
         g = self._gains
         if self._p_t is None or self._q_t is None:
@@ -501,7 +502,7 @@ class WorkspaceFixationController:
             # triangular map (27) as Gamma^T [f_c; I_C^-1 tau_c; w_e,int]: the first two block rows of Gamma are
             # A_g[:3] / m and A_g[3:], so [f_b; tau_b; tau_base] = A_g^T [f_c / m; I_C^-1 tau_c] (one product;
             # f_b = R_cb^T f_c, tau_b = [p_bc]^ R_cb^T f_c + R_cb^T tau_c, tau_base = J_v_bar^T f_b + J_w_bar^T ...)
-            (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = i_inv = state.I_C_inv.tolist()
+            (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = state.I_C_inv.tolist()
             m = self.robot.mass
             if held_base_wrench is None:  # else the base gets the held wrench, and the laws' f_b, tau_b are unused
                 y = np.array((fcx / m, fcy / m, fcz / m,
@@ -534,19 +535,13 @@ class WorkspaceFixationController:
             tau = tau_e
         elif realised:
             # realised centroidal inputs (saturated or held f_b, tau_b): invert the first two rows of (27),
-            # f_c = R_cb f_b, tau_c = R_cb (tau_b - [p_bc]^ f_b); then the third row with those
-            r = state.R_cb
-            bx, by, bz = (r.T.dot(state.com_position - state.base_position)).tolist()  # p_bc, eq. (35)
-            f_c_app = r.dot(f_b)
-            tau_c_app = r.dot(np.array((tbx - (by * fbz - bz * fby), tby - (bz * fbx - bx * fbz),
-                                        tbz - (bx * fby - by * fbx))))
-            fcx, fcy, fcz = f_c_app.tolist()
-            tcx, tcy, tcz = tau_c_app.tolist()
-            (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = i_inv
-            tau = np.array((fcx / m, fcy / m, fcz / m,
-                            n00 * tcx + n01 * tcy + n02 * tcz,
-                            n10 * tcx + n11 * tcy + n12 * tcz,
-                            n20 * tcx + n21 * tcy + n22 * tcz)).dot(state.Ag)[6:] + tau_e
+            # [f_c / m; I_C^-1 tau_c] = A_gb^-T [f_b; tau_b] (so f_c = R_cb f_b, tau_c = R_cb (tau_b - [p_bc]^ f_b));
+            # the third row with those is A_gm^T A_gb^-T [f_b; tau_b] = (M_b^-1 M_bm)^T [f_b; tau_b]
+            w_b = buf[21:27]
+            y = w_b.dot(state.A_gb_inv)
+            f_c_app = m * y[:3]
+            tau_c_app = state.I_C.dot(y[3:])
+            tau = w_b.dot(state.M_b_inv_M_bm) + tau_e
         else:
             f_c_app, tau_c_app = f_c, tau_c
             tau = y[6:] + tau_e

@@ -267,7 +267,7 @@ class SpaceRobotState:
     and placement, and ``computeMinverse``; a few fused numpy products), because the controller reads all of
     them every step and plain attributes are the cheapest to read: ``Ag``, ``momentum``, ``com_position``,
     ``I_C``, ``I_C_inv``, ``R_cb``, ``J_e``, ``ee_position``, ``ee_rotation``, ``ee_twist``,
-    ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``.
+    ``generalized_jacobian``, ``M_m_star_inv``, ``M_e_star_inv``, ``A_gb_inv``, ``M_b_inv_M_bm``.
     Everything else (``M``, ``M_b``, ``M_bm``, ``p_bc``, ``J_v_bar``, ``J_w_bar``, ``G_c``, ``G_r``, ``Gamma``, ...) is
     computed lazily on first access and cached. The object keeps its own copies: later evaluations of the same
     model do not change it.
@@ -306,7 +306,10 @@ class SpaceRobotState:
         # A_gb = [[m R, -m R [p_bc]^], [0, I_C R]] (eq. 5): its inverse gives M_b^-1 M_bm and I_C^-1 at once.
         # (A_gb is never singular: m > 0 and I_C positive definite; ndarray.dot: less call overhead than @)
         ag_b_inv = _inv(ag[:, :6])
-        self._Mb_inv_Mbm = ag_b_inv.dot(ag[:, 6:])
+        self.A_gb_inv = ag_b_inv
+        """Inverse of the base block ``A_gb`` of eq. (5) (6 x 6): ``[[R_cb^T / m, [p_bc]^ R_cb^T I_C^-1], [0, R_cb^T
+        I_C^-1]]``; ``A_gb^-T [f_b; tau_b]`` is ``[f_c / m; I_C^-1 tau_c]`` (the first two rows of eq. 27)."""
+        self.M_b_inv_M_bm = ag_b_inv.dot(ag[:, 6:])
         """``M_b^-1 M_bm`` (6 x n): ``-M_b^-1 M_bm qdot`` is the base twist that keeps the momentum zero.
 
         Eq. (5) reads ``h = A_gb nu_b + A_gm qdot``, so that twist is also ``-A_gb^-1 A_gm qdot``. (From (5) too:
@@ -314,7 +317,7 @@ class SpaceRobotState:
         """
         self.I_C_inv = r_cb.dot(ag_b_inv[3:, 3:])
         """Inverse of the centroidal inertia ``I_C^-1`` (world axes, 1/(kg m^2))."""
-        jm = j_e[:, 6:] - j_e[:, :6].dot(self._Mb_inv_Mbm)
+        jm = j_e[:, 6:] - j_e[:, :6].dot(self.M_b_inv_M_bm)
         self.generalized_jacobian = jm
         """Generalized Jacobian ``J_m* = J_m - A_eb M_b^-1 M_bm`` (6 x n), eq. (6).
 
@@ -356,7 +359,7 @@ class SpaceRobotState:
     @property
     def J_w_bar(self) -> np.ndarray:
         """``J_w_bar`` (3 x n), eq. (38): ``h_r = I_C R_cb (w_b + J_w_bar qdot)``, in ``base_link``."""
-        return self._Mb_inv_Mbm[3:]
+        return self.M_b_inv_M_bm[3:]
 
     @cached_property
     def M_b(self) -> np.ndarray:
@@ -402,7 +405,7 @@ class SpaceRobotState:
     @cached_property
     def M_m_star(self) -> np.ndarray:
         """Free-floating arm inertia ``M_m* = M_m - M_bm^T M_b^-1 M_bm`` (n x n), eq. (8b)."""
-        return self.M_m - self.M_bm.T @ self._Mb_inv_Mbm
+        return self.M_m - self.M_bm.T @ self.M_b_inv_M_bm
 
     @cached_property
     def manipulability(self) -> float:

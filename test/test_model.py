@@ -232,7 +232,7 @@ def test_base_twist_of_zero_momentum_closed_form(robot, rng):
         s = robot.state(q)
         direct = np.linalg.solve(s.M_b, s.M_bm)
         closed = np.vstack([s.J_v_bar + skew(s.p_bc) @ s.J_w_bar, s.J_w_bar])
-        assert np.allclose(s._Mb_inv_Mbm, direct, atol=TOL)
+        assert np.allclose(s.M_b_inv_M_bm, direct, atol=TOL)
         assert np.allclose(closed, direct, atol=TOL)
         assert np.allclose(s.M_m_star, s.M_m - s.M_bm.T @ direct, atol=TOL)
         assert np.allclose(s.M_m_star_inv @ s.M_m_star, np.eye(robot.n), atol=1e-9)
