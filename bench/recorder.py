@@ -51,14 +51,16 @@ def joint_state(k: int) -> JointState:
     return m
 
 
-def run_rate(node, rate: float, seconds: float, ntopics: int, depth: int, tmp: Path) -> dict:
+def run_rate(node, rate: float, seconds: float, ntopics: int, depth: int, tmp: Path,
+             batch_period: float) -> dict:
     topics = [f"/bench/js{i}" for i in range(ntopics)]
     out = tmp / f"rate_{int(rate)}"
     log = tmp / f"rate_{int(rate)}.log"
     entries = "[" + ",".join(f"'{t}:sensor_msgs/msg/JointState'" for t in topics) + "]"
     with open(log, "w") as fh:
         proc = subprocess.Popen([sys.executable, "-m", "satellite_sim.recorder_node", "--ros-args",
-                                 "-p", f"output:={out}", "-p", f"topics:={entries}"], stdout=fh, stderr=fh)
+                                 "-p", f"output:={out}", "-p", f"topics:={entries}",
+                                 "-p", f"batch_period:={batch_period}"], stdout=fh, stderr=fh)
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.VOLATILE)
     pubs = [node.create_publisher(JointState, t, qos) for t in topics]
@@ -132,6 +134,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=3.0)
     parser.add_argument("--topics", type=int, default=4)
     parser.add_argument("--depth", type=int, default=100)
+    parser.add_argument("--batch-period", type=float, default=0.005, help="the recorder's batch_period (s)")
     args = parser.parse_args()
     # a domain of our own, localhost only (the recorder process inherits it): no cross-talk with other runs
     os.environ.setdefault("ROS_DOMAIN_ID", str(102 + os.getpid() % 100))
@@ -146,7 +149,7 @@ def main() -> None:
               f"{'us/msg':>7}")
         best = 0.0
         for rate in args.rates:
-            r = run_rate(node, rate, args.seconds, args.topics, args.depth, tmp)
+            r = run_rate(node, rate, args.seconds, args.topics, args.depth, tmp, args.batch_period)
             print(f"{r['rate']:9.0f} {r['achieved']:10.0f} {r['sent']:7d} {r['recorded']:7d} {r['lost']:6d} "
                   f"{r['cpu_core']:7.0%} {r['cpu_us_per_msg']:7.1f}", flush=True)
             if r["lost"] == 0:

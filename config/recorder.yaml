@@ -27,3 +27,4 @@
     history_depth: 1000        # KEEP_LAST depth of each RELIABLE recording subscription (1 s at 1 kHz)
     drain_timeout: 0.3         # s: on SIGINT/SIGTERM keep taking messages until none came for this long
     drain_max: 5.0             # s: longest drain
+    batch_period: 0.005        # s: after taking what is queued, sleep this long before waiting again (fewer wake-ups)

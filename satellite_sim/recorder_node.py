@@ -19,8 +19,12 @@ first 8 bytes of the CDR payload (header.stamp, or Clock.clock) and the bytes go
 (about 0.5 us + 5-9 us per message in-process). The rest of the cost is the wait loop (one ``rcl`` wait per
 message taken, with :class:`~space_robot_control.ros_util.LeanExecutor`: rclpy's SingleThreadedExecutor would
 rebuild its wait set from every entity for each message): so the node has one housekeeping timer and no QoS
-event handlers. Measured with bench/recorder.py on this 2-core machine: about 10 k messages/s sustained
-without loss at about one core (100 us per message), 460 us per message at 1 k messages/s (the wait loop).
+event handlers. And the loop batches: once it has taken a message it takes everything else queued (zero-timeout
+waits), then sleeps ``batch_period`` (5 ms) before it waits again, so one wake-up serves the ~50 messages of
+5 simulated ms instead of one each (a KEEP_LAST 1000 reader holds 1 s per topic, so nothing is lost for it). In
+the lockstep suite (``bench/lockstep.py --modes suite``) that took the recorder from 0.58-0.77 to 0.41-0.42 CPU
+s per simulated s. ``bench/recorder.py --topics 12 --depth 1000``: 40 k messages/s sustained without loss at
+82 % of a core, 25 us of CPU per message at the main job's 10.5 k/s (29 us without batching).
 
 Message time (MCAP log time)
 ----------------------------
@@ -120,6 +124,9 @@ PARAMS = [
     ParamSpec("drain_timeout", 0.3, "on stop: keep taking messages until none arrived for this long", lo=0.0,
               hi=10.0, unit="s"),
     ParamSpec("drain_max", 5.0, "on stop: longest drain", lo=0.0, hi=60.0, unit="s"),
+    ParamSpec("batch_period", 0.005, "after taking what is queued, sleep this long before waiting again (fewer wake-ups"
+              " per message; messages reach the bag up to this much later); 0: take each as it comes", lo=0.0,
+              hi=0.1, read_only=True, unit="s"),
 ]
 
 
@@ -416,8 +423,12 @@ def main(args: list[str] | None = None) -> int:
             # taken; rclpy 7.1.6's EventsExecutor: spin_once raises SystemError)
             executor = LeanExecutor()
             executor.add_node(node)
+            batch = float(node.params.batch_period)
             while not signals and rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
+                if executor.spin_once(timeout_sec=0.1) and batch > 0.0:
+                    while executor.spin_once(timeout_sec=0.0) and not signals:  # take everything queued
+                        pass
+                    time.sleep(batch)
             if signals:
                 node.get_logger().info(f"signal {signal.Signals(signals[0]).name}: draining and closing the bag")
             node.drain(executor, stop_now=lambda: len(signals) > 1)

@@ -79,11 +79,12 @@ def odom(k: int) -> Odometry:
     return m
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig):
+@pytest.mark.parametrize(("sig", "batch_period"), [(signal.SIGINT, 0.005), (signal.SIGTERM, 0.0)])
+def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_period):
+    """Both stop signals; the batched wait loop (the default) and the one that waits for every message."""
     node, ex = ros
     out = tmp_path / f"bag_{sig.name}"
-    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.2")
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.2", f"batch_period:={batch_period}")
     try:
         pubs = {
             "/arm/joint_states": node.create_publisher(JointState, "/arm/joint_states", reliable(N)),
