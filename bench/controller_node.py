@@ -13,6 +13,10 @@ Two measurements:
   The state moves (joint rates, base twist) so the base-state estimator propagates with a non-zero base wrench.
   A breakdown by part (estimator inputs and propagation, model state, control laws, publishing) is measured by
   wrapping those calls.
+* ``after a sleep`` (``--sleep-us``, 500 by default): the same with the thread asleep for that long before each
+  message, as in the lockstep suite, where the node waits for its next state. On this virtual machine a thread
+  that slept comes back to cold caches (an idle core is given back to the host): ``bench/dds.py`` shows a
+  publish costing 3-8 times as much after a 1 ms sleep as on a busy thread.
 * ``round trip``: a simulator node in the same process publishes the joint state (and odometry) over Fast DDS
   and spins one SingleThreadedExecutor until the effort command comes back: publish to effort received, which
   adds serialization, DDS delivery and executor dispatch both ways to the callback time.
@@ -95,7 +99,8 @@ def wrap(obj: object, name: str, acc: dict[str, float]) -> None:
     setattr(obj, name, timed)
 
 
-def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown: bool) -> dict[str, np.ndarray]:
+def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown: bool,
+                   sleep: float = 0.0) -> dict[str, np.ndarray]:
     node = ControllerNode(robot=robot, parameter_overrides=[rclpy.parameter.Parameter("strategy", value=strategy)])
     try:
         msgs = messages(robot, steps + 200)
@@ -113,6 +118,8 @@ def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown:
         for k, (js, od) in enumerate(msgs):
             if k == 200:
                 node._timing_n = 0  # warm-up done
+            if sleep > 0.0:
+                time.sleep(sleep)
             acc.clear()
             if od is not None and (k // 4) % 2 == 0:
                 node._on_odom(od)
@@ -184,6 +191,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--round-trip-steps", type=int, default=2000)
+    parser.add_argument("--sleep-us", type=float, default=500.0, help="also time the callback with this sleep "
+                        "before each message (0: skip)")
     args = parser.parse_args()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))  # do not disturb other ROS processes
@@ -197,6 +206,13 @@ def main() -> None:
             r = bench_callback(robot, strategy, args.steps, breakdown=False)
             print(f"  {strategy:17s} in -> commands out: {stats(r['commands'])}   in -> telemetry out: "
                   f"{stats(r['total'])}")
+        if args.sleep_us > 0:
+            print(f"callback after a {args.sleep_us:g} us sleep before each message (a lockstep node waits for its "
+                  "next state between steps):")
+            for strategy in STRATEGIES:
+                r = bench_callback(robot, strategy, args.steps, breakdown=False, sleep=args.sleep_us * 1e-6)
+                print(f"  {strategy:17s} in -> commands out: {stats(r['commands'])}   in -> telemetry out: "
+                      f"{stats(r['total'])}")
         print("breakdown per 1 ms step, com_control (wrapped calls; sum over the step, incl. 0 where not called):")
         r = bench_callback(robot, "com_control", args.steps, breakdown=True)
         for key in PARTS:

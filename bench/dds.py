@@ -4,7 +4,8 @@ Run: ``/tmp/venv/bin/python bench/dds.py [--readers 0,1,2] [--transports default
 
 * ``publish``: a sensor_msgs/JointState of 7 joints (pre-serialized bytes, as the nodes publish them) from this
   process with 0, 1 or 2 reader processes matched (RELIABLE, KEEP_LAST 1000, the project's QoS), paced at
-  2 kHz; median and p90 microseconds per ``publish`` call.
+  2 kHz by busy-waiting, then at 1 kHz by sleeping (a lockstep node sleeps in its wait for the reply); median
+  and p90 microseconds per ``publish`` call and its mean CPU time (``time.thread_time``).
 * ``receive``: 8 topics at 1 kHz from a publisher process into one reader process spinning the project's
   :class:`~space_robot_control.ros_util.LeanExecutor` with a callback that does nothing (raw bytes); CPU
   microseconds per message of the reader process (its main thread and the DDS threads), over 6 s.
@@ -76,8 +77,12 @@ def reader(topics: int, seconds: float, report: bool) -> None:
     rclpy.try_shutdown()
 
 
-def publish_cost(readers: int) -> tuple[float, float]:
-    """(median, p90) microseconds per publish with ``readers`` reader processes matched."""
+def publish_cost(readers: int, sleep: bool = False) -> tuple[float, float, float]:
+    """(median, p90, mean CPU) microseconds per publish with ``readers`` reader processes matched.
+
+    Between two publishes the thread busy-waits 0.5 ms, or with ``sleep`` sleeps 1 ms (as a lockstep node that
+    waits for its reply: on this virtual machine an idle core is given away, and the thread comes back cold).
+    """
     import rclpy
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
@@ -93,10 +98,15 @@ def publish_cost(readers: int) -> tuple[float, float]:
         time.sleep(0.05)
     time.sleep(1.0)
     times = []
+    cpu = 0.0
     for _ in range(4000):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         pub.publish(data)
         times.append(time.perf_counter() - t)
+        cpu += time.thread_time() - c
+        if sleep:
+            time.sleep(0.001)
+            continue
         until = time.perf_counter() + 0.0005
         while time.perf_counter() < until:
             pass
@@ -105,7 +115,7 @@ def publish_cost(readers: int) -> tuple[float, float]:
         p.wait()
     rclpy.try_shutdown()
     times.sort()
-    return 1e6 * times[len(times) // 2], 1e6 * times[int(0.9 * len(times))]
+    return 1e6 * times[len(times) // 2], 1e6 * times[int(0.9 * len(times))], 1e6 * cpu / len(times)
 
 
 def receive_cost() -> tuple[float, int]:
@@ -148,9 +158,11 @@ def main() -> None:
         reader(a.reader, a.seconds, not a.quiet)
         return
     if a.only == "publish":
-        for n in (int(x) for x in a.readers.split(",")):
-            med, p90 = publish_cost(n)
-            print(f"  publish, {n} reader(s): median {med:5.1f} us, p90 {p90:5.1f} us", flush=True)
+        for sleep in (False, True):
+            for n in (int(x) for x in a.readers.split(",")):
+                med, p90, cpu = publish_cost(n, sleep)
+                print(f"  publish, {n} reader(s), {'after a 1 ms sleep' if sleep else 'busy thread':18s}: median "
+                      f"{med:5.1f} us, p90 {p90:5.1f} us, CPU mean {cpu:5.1f} us", flush=True)
         return
     if a.only == "receive":
         us, n = receive_cost()
