@@ -233,6 +233,11 @@ def test_base_twist_of_zero_momentum_closed_form(robot, rng):
         direct = np.linalg.solve(s.M_b, s.M_bm)
         closed = np.vstack([s.J_v_bar + skew(s.p_bc) @ s.J_w_bar, s.J_w_bar])
         assert np.allclose(s.M_b_inv_M_bm, direct, atol=TOL)
+        # A_gb^-1 in the closed form of its docstring: [[R^T / m, [p_bc]^ R^T I_C^-1], [0, R^T I_C^-1]]
+        rt, ici = s.R_cb.T, np.linalg.inv(s.I_C)
+        closed_inv = np.block([[rt / robot.mass, skew(s.p_bc) @ rt @ ici], [np.zeros((3, 3)), rt @ ici]])
+        assert np.allclose(s.A_gb_inv, closed_inv, atol=TOL)
+        assert np.allclose(s.A_gb_inv @ s.Ag[:, :6], np.eye(6), atol=TOL)
         assert np.allclose(closed, direct, atol=TOL)
         assert np.allclose(s.M_m_star, s.M_m - s.M_bm.T @ direct, atol=TOL)
         assert np.allclose(s.M_m_star_inv @ s.M_m_star, np.eye(robot.n), atol=1e-9)
