@@ -20,8 +20,9 @@ first 8 bytes of the CDR payload (header.stamp, or Clock.clock) and the bytes go
 message taken, with :class:`~space_robot_control.ros_util.LeanExecutor`: rclpy's SingleThreadedExecutor would
 rebuild its wait set from every entity for each message): so the node has one housekeeping timer and no QoS
 event handlers. And the loop batches: once it has taken a message it takes everything else queued (zero-timeout
-waits), then sleeps ``batch_period`` (5 ms) before it waits again, so one wake-up serves the ~50 messages of
-5 simulated ms instead of one each (a KEEP_LAST 1000 reader holds 1 s per topic, so nothing is lost for it). In
+waits), then sleeps ``batch_period`` (5 ms) before it waits again, so one wake-up serves the messages of 5 ms
+(about 50 of the suite's at real-time speed) instead of one. A KEEP_LAST 1000 reader holds 1 s of a 1 kHz topic,
+so nothing is lost for it: keep ``batch_period`` times the fastest topic's rate well below ``history_depth``. In
 the lockstep suite (``bench/lockstep.py --modes suite``) that took the recorder from 0.58-0.77 to 0.41-0.42 CPU
 s per simulated s. ``bench/recorder.py --topics 12 --depth 1000``: 40 k messages/s sustained without loss at
 82 % of a core, 25 us of CPU per message at the main job's 10.5 k/s (29 us without batching).
