@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -919,21 +920,27 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     SIGINT/SIGTERM: this function's own handlers (rclpy's are off), which first let the reliable readers
     acknowledge what the node published (:func:`flush_publishers`, at most :data:`FLUSH_TIMEOUT` s; a second
-    signal cuts it short within 50 ms), then shut the context down, which ends the node's loop. The handler runs
-    in the main thread between two of its Python steps, within a wait of the executor (at most its housekeeping
-    period).
+    signal cuts it short within 50 ms), then have a thread shut the context down, which ends the node's loop.
+    The handler runs in the main thread between two of its Python steps, within a wait of the executor (at most
+    its housekeeping period), so the node publishes nothing more while it waits.
     """
     from rclpy.signals import SignalHandlerOptions
 
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     node: Node | None = None
+    shutter: list[threading.Thread] = []
 
     def on_signal(count: int) -> None:
         if count == 1 and node is not None:
             left = flush_publishers(node, cancelled=lambda: len(stops.received) > 1)
             if left:
                 node.get_logger().warning(f"stopping with samples not acknowledged by every reliable reader of {left}")
-        rclpy.try_shutdown()
+        # Not rclpy.try_shutdown() here: this handler runs between two Python steps of the main thread, which may
+        # be inside Context.ok() holding the context's lock that try_shutdown takes (seen: the node hung for
+        # good). A thread takes the lock once the interrupted call has let it go, and shuts the context down.
+        if not shutter:
+            shutter.append(threading.Thread(target=rclpy.try_shutdown, name="stop_signal_shutdown", daemon=True))
+            shutter[0].start()
 
     with StopSignals(on_signal) as stops:
         code = 0
@@ -957,6 +964,8 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
                 raise
             # SIGINT/SIGTERM shut the context down under a running loop (e.g. mid-publish): a clean stop
         finally:
+            if shutter:
+                shutter[0].join(timeout=FLUSH_TIMEOUT)
             if node is not None:
                 try:
                     closer = getattr(node, "close", None)

@@ -112,3 +112,39 @@ def test_a_second_sigint_cuts_the_wait_short():
     assert code == 0
     # the flush had 4.7 s left; the exit itself (destroying the node, rclpy shutdown) takes a few 100 ms
     assert after_second < 1.2, after_second
+
+
+BUSY_NODE = r'''
+import sys
+from rclpy.node import Node
+from space_robot_control.ros_util import run_node
+
+class Busy(Node):
+    def __init__(self):
+        super().__init__("busy_ok_loop")
+
+    def run(self):
+        print("running", flush=True)
+        while self.context.ok():  # the main thread is inside Context.ok() (holding its lock) most of the time
+            pass
+
+sys.exit(run_node(Busy, sys.argv))
+'''
+
+
+def test_sigint_inside_context_ok_does_not_hang():
+    """The stop handler runs between two Python steps, often inside ``Context.ok()``, which holds the lock that
+    ``try_shutdown`` takes: calling it from the handler hung the node for good (seen in CI). Each of these nodes
+    spends its time in ``ok()``; each must exit promptly on SIGINT."""
+    for _ in range(5):
+        proc = subprocess.Popen([sys.executable, "-c", BUSY_NODE], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout is not None
+            assert proc.stdout.readline().strip() == "running"
+            time.sleep(0.2)
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=10) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
