@@ -938,9 +938,12 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
         # Not rclpy.try_shutdown() here: this handler runs between two Python steps of the main thread, which may
         # be inside Context.ok() holding the context's lock that try_shutdown takes (seen: the node hung for
         # good). A thread takes the lock once the interrupted call has let it go, and shuts the context down.
+        # Usually the lock is free and the thread is done at once: waiting for it (briefly, since it may need the
+        # lock the interrupted call holds) keeps the loop from running another step after the flush.
         if not shutter:
             shutter.append(threading.Thread(target=rclpy.try_shutdown, name="stop_signal_shutdown", daemon=True))
             shutter[0].start()
+            shutter[0].join(timeout=0.1)
 
     with StopSignals(on_signal) as stops:
         code = 0
