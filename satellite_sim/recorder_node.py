@@ -82,7 +82,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
 from satellite_sim.topics import TOPIC_TYPES
-from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters
+from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters, drain
 
 #: Topics logged at the recorder's receive time (its ROS time: simulated time in lockstep) although they carry a
 #: header: every node stamps its ``/diagnostics`` with its own clock, and the simulator's clock master runs on the
@@ -427,8 +427,7 @@ def main(args: list[str] | None = None) -> int:
             batch = float(node.params.batch_period)
             while not signals and rclpy.ok():
                 if executor.spin_once(timeout_sec=0.1) and batch > 0.0:
-                    while executor.spin_once(timeout_sec=0.0) and not signals:  # take everything queued
-                        pass
+                    drain(executor, lambda: node.total_received)  # take everything queued, without blocking
                     time.sleep(batch)
             if signals:
                 node.get_logger().info(f"signal {signal.Signals(signals[0]).name}: draining and closing the bag")
