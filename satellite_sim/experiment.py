@@ -266,7 +266,8 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
         # the scenario's duration only: the suite stops its clock master a few steps after it, a number that
         # varies from run to run, and the last contact's window must not depend on it
         t_last = min(starts) + scenario.duration + 1e-9
-        run = {name: Series(series.t[series.t <= t_last], series.y[series.t <= t_last]) for name, series in run.items()}
+        keep = {name: series.t <= t_last for name, series in run.items()}
+        run = {name: Series(series.t[keep[name]], series.y[keep[name]]) for name, series in run.items()}
     com_t, com = run["/controller/com"].t, run["/controller/com"].y
     hr_t, hr = run["/controller/angular_momentum"].t, run["/controller/angular_momentum"].y
     man_t, man = run["/controller/manipulability"].t, run["/controller/manipulability"].y[:, 0]
