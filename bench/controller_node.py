@@ -143,6 +143,14 @@ def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown:
         node.destroy_node()
 
 
+def report_callbacks(robot: SpaceRobotModel, steps: int, sleep: float = 0.0) -> None:
+    """Print the callback's medians and p99 per strategy (commands out, telemetry out)."""
+    for strategy in STRATEGIES:
+        r = bench_callback(robot, strategy, steps, breakdown=False, sleep=sleep)
+        print(f"  {strategy:17s} in -> commands out: {stats(r['commands'])}   in -> telemetry out: "
+              f"{stats(r['total'])}")
+
+
 def bench_round_trip(robot: SpaceRobotModel, strategy: str, steps: int) -> tuple[np.ndarray, np.ndarray]:
     node = ControllerNode(robot=robot, parameter_overrides=[rclpy.parameter.Parameter("strategy", value=strategy)])
     sim = rclpy.create_node("bench_sim")
@@ -202,17 +210,11 @@ def main() -> None:
     print(f"load average before: {os.getloadavg()}; ROS_PYTHON_CHECK_FIELDS={check}")
     try:
         print("callback (perf_counter inside the node, callbacks called directly, lockstep order):")
-        for strategy in STRATEGIES:
-            r = bench_callback(robot, strategy, args.steps, breakdown=False)
-            print(f"  {strategy:17s} in -> commands out: {stats(r['commands'])}   in -> telemetry out: "
-                  f"{stats(r['total'])}")
+        report_callbacks(robot, args.steps)
         if args.sleep_us > 0:
             print(f"callback after a {args.sleep_us:g} us sleep before each message (a lockstep node waits for its "
                   "next state between steps):")
-            for strategy in STRATEGIES:
-                r = bench_callback(robot, strategy, args.steps, breakdown=False, sleep=args.sleep_us * 1e-6)
-                print(f"  {strategy:17s} in -> commands out: {stats(r['commands'])}   in -> telemetry out: "
-                      f"{stats(r['total'])}")
+            report_callbacks(robot, args.steps, sleep=args.sleep_us * 1e-6)
         print("breakdown per 1 ms step, com_control (wrapped calls; sum over the step, incl. 0 where not called):")
         r = bench_callback(robot, "com_control", args.steps, breakdown=True)
         for key in PARTS:
