@@ -6,14 +6,21 @@ arm node's process, and its DDS writer with the samples in flight, went away: a 
 40 ms early. Here the reader is a process of its own, frozen with SIGSTOP, so its DDS threads cannot acknowledge
 anything; the arm node gets SIGINT while the reader is frozen, and the reader is let go 0.5 s later. Measured
 without the flush: the reader never gets the last 300 ms of joint states (the whole time it was frozen).
+
+What the arm published is known from a second reader (the watcher) that is never frozen: the frozen reader
+must end up with every joint state the watcher saw. The real-time arm publishes no joint state for a step it is
+late for, so on a loaded machine it can publish little or nothing for a while; the watcher also tells the test
+when the arm has published enough during the freeze to make the check mean something.
 """
 
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,6 +29,7 @@ from nodeproc import ROOT, start_node, stop_node
 
 CONFIG = ROOT / "config"
 
+# argv[1]: the node name; argv[2] = "watch": also print "at <stamp>" for every 20th joint state received
 READER = r'''
 import json, signal, sys, time
 import rclpy
@@ -32,10 +40,16 @@ from space_robot_control.ros_util import QOS_RECORD, LeanExecutor
 rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
 stop = []
 signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-node = rclpy.create_node("flush_reader")
+node = rclpy.create_node(sys.argv[1])
+watch = sys.argv[2] == "watch"
 stamps = []
-node.create_subscription(JointState, "/arm/joint_states",
-                         lambda m: stamps.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), QOS_RECORD)
+
+def on_state(m):
+    stamps.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)
+    if watch and len(stamps) > 500 and len(stamps) % 20 == 0:
+        print("at", stamps[-1], flush=True)
+
+node.create_subscription(JointState, "/arm/joint_states", on_state, QOS_RECORD)
 ex = LeanExecutor()
 ex.add_node(node)
 while not stop and len(stamps) < 500:
@@ -50,10 +64,57 @@ print(json.dumps(stamps), flush=True)
 '''
 
 
+class Watcher:
+    """The never-frozen reader: its "at <stamp>" lines are read by a thread, its stamps come at the end."""
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", READER, "flush_watcher", "watch"], cwd=ROOT,
+                                     stdout=subprocess.PIPE, text=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line.strip())
+
+    def next_line(self, timeout: float) -> str:
+        return self.lines.get(timeout=timeout)
+
+    def wait_for_stamp(self, stamp_ns: int, timeout: float) -> int:
+        """Wait until a joint state stamped ``stamp_ns`` or later came; its stamp (``AssertionError`` on timeout)."""
+        end = time.monotonic() + timeout
+        while (left := end - time.monotonic()) > 0:
+            try:
+                line = self.lines.get(timeout=left)
+            except queue.Empty:
+                break
+            if line.startswith("at ") and int(line[3:]) >= stamp_ns:
+                return int(line[3:])
+        raise AssertionError(f"the arm published no joint state stamped after {stamp_ns} within {timeout} s")
+
+    def stamps(self) -> list[int]:
+        """SIGTERM; every stamp it received."""
+        self.proc.send_signal(signal.SIGTERM)
+        self.thread.join(timeout=10)
+        while True:
+            line = self.lines.get(timeout=1)
+            if line.startswith("["):
+                return json.loads(line)
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
 @contextmanager
-def frozen_reader_setup() -> Iterator[tuple[subprocess.Popen, subprocess.Popen]]:
-    """The reader process (receiving) and the satellite + arm nodes in real time; ``(reader, arm)``. Cleans up."""
-    reader = subprocess.Popen([sys.executable, "-c", READER], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+def frozen_reader_setup() -> Iterator[tuple[subprocess.Popen, subprocess.Popen, Watcher]]:
+    """The reader and watcher processes (receiving) and the satellite + arm nodes in real time; ``(reader, arm,
+    watcher)``. Cleans up."""
+    reader = subprocess.Popen([sys.executable, "-c", READER, "flush_reader", "plain"], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    watcher = Watcher()
     procs = [start_node("satellite_sim.satellite_node", CONFIG / "satellite.yaml", "-p", "mode:=realtime",
                         sim_time=False),
              start_node("satellite_sim.arm_node", CONFIG / "arm.yaml", "-p", "mode:=realtime",
@@ -61,45 +122,49 @@ def frozen_reader_setup() -> Iterator[tuple[subprocess.Popen, subprocess.Popen]]
     try:
         assert reader.stdout is not None
         assert reader.stdout.readline().strip() == "receiving"  # 500 joint states arrived: matched and running
-        yield reader, procs[1]
+        assert watcher.next_line(timeout=30) == "receiving"
+        yield reader, procs[1], watcher
     finally:
         reader.send_signal(signal.SIGCONT)
         reader.kill()
         reader.wait()
+        watcher.close()
         for p in procs:
             stop_node(p)
 
 
 def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
-    with frozen_reader_setup() as (reader, arm):
+    with frozen_reader_setup() as (reader, arm, watcher):
         reader.send_signal(signal.SIGSTOP)
         t_freeze = time.time_ns()
         time.sleep(0.3)  # the arm publishes ~300 joint states the frozen reader does not acknowledge
-        t_signal = time.time_ns()
+        # ... at least 100 ms of them by their stamps, however late a loaded machine makes the arm
+        watcher.wait_for_stamp(t_freeze + 100_000_000, timeout=30)
         arm.send_signal(signal.SIGINT)
         time.sleep(0.5)
         assert arm.poll() is None, "the arm node exited with samples unacknowledged"
         reader.send_signal(signal.SIGCONT)
         code = arm.wait(timeout=10)
-        t_exit = time.time_ns()
         err = arm.stderr.read() if arm.stderr else ""
         reader.send_signal(signal.SIGTERM)
         stamps = json.loads(reader.stdout.readline())
+        seen = watcher.stamps()
     assert code == 0, err[-2000:]
     assert "not acknowledged" not in err, err[-2000:]
     # real time: stamps are the system clock on the 1 ms grid, each step once
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
-    # what the arm published while the reader was frozen reached it: without the flush none of it does (measured:
-    # the last stamp received is the one at the freeze). The arm publishes no joint state for a step it is late
-    # for, and a loaded machine makes it late often, so the check is on the last stamp, not on a count: it must
-    # lie in the second half of the frozen window or later (and not after the arm's exit)
-    assert stamps[-1] >= t_freeze + (t_signal - t_freeze) // 2, ((stamps[-1] - t_signal) / 1e6, err[-2000:])
-    assert stamps[-1] <= t_exit
+    # everything the arm published while the reader was frozen (the watcher got it, never frozen) reached the
+    # reader too: without the flush none of it does (measured: the last stamp received is the one at the freeze)
+    published = [s for s in seen if s > t_freeze]
+    assert published and published[-1] >= t_freeze + 100_000_000
+    missing = sorted(set(published) - set(stamps))
+    assert not missing, (len(missing), len(published), (missing[0] - t_freeze) / 1e6, err[-2000:])
+    assert stamps[-1] == seen[-1]
 
 
 def test_a_second_sigint_cuts_the_wait_short():
     """With the reader frozen for good, a second SIGINT ends the wait at once (else it lasts FLUSH_TIMEOUT, 5 s)."""
-    with frozen_reader_setup() as (reader, arm):
+    with frozen_reader_setup() as (reader, arm, _):
         reader.send_signal(signal.SIGSTOP)
         time.sleep(0.2)
         arm.send_signal(signal.SIGINT)
