@@ -9,7 +9,11 @@ every 5 s):
   be) and once counting only the time inside ``plant.step``;
 * median / p99 microseconds of each part's calls (``ArmPart.step`` without / with contact, ``ArmPart.receive``,
   ``SatellitePart.receive``, ``SatellitePart.command + advance``), stepped by hand as :class:`SplitPlant` does;
-* a cProfile summary of the split plant run (top functions by own time).
+* a cProfile summary of the split plant run (top functions by own time);
+* the floor: the Pinocchio calls one simulated ms of the split plant cannot do without (the arm's RK4: 4 ``aba``
+  and 5 ``integrate``; the satellite's trapezoid: 1 ``crba`` per joint sample and 2 ``exp6``; the arm's re-anchoring:
+  1 ``crba`` per 4 ms), called back to back from Python with nothing else in between: the rate no Python plant
+  that makes these calls can exceed (also that of the 4 ``aba`` alone).
 
 ``--compare`` loads another version of ``satellite_sim/plant.py`` (e.g. the one before the optimisation:
 ``git show d439fcf:satellite_sim/plant.py > /tmp/plant_before.py``) and measures it the same way, interleaved
@@ -147,6 +151,45 @@ def part_timings(plant: ModuleType, robot: SpaceRobotModel, seconds: float) -> d
     return {k: np.array(v) * 1e6 for k, v in out.items()}
 
 
+def floor(robot: SpaceRobotModel, seconds: float) -> dict[str, float]:
+    """Microseconds per simulated ms of the plant's indispensable Pinocchio calls alone (see the docstring)."""
+    model = robot.model
+    data = model.createData()
+    q = start(robot)
+    v = np.linspace(-0.3, 0.3, robot.nv)
+    tau = np.linspace(-5.0, 5.0, robot.nv)
+    dv = 1e-3 * v
+    twist = 1e-3 * v[:6]
+    aba, integrate, crba, exp6 = pin.aba, pin.integrate, pin.crba, pin.exp6
+    steps = round(seconds * 1000)
+    clock = time.perf_counter
+    t0 = clock()
+    for _ in range(steps):
+        aba(model, data, q, v, tau)
+        aba(model, data, q, v, tau)
+        aba(model, data, q, v, tau)
+        aba(model, data, q, v, tau)
+    t_aba = clock() - t0
+    t0 = clock()
+    for k in range(steps):
+        aba(model, data, q, v, tau)
+        integrate(model, q, dv)
+        aba(model, data, q, v, tau)
+        integrate(model, q, dv)
+        aba(model, data, q, v, tau)
+        integrate(model, q, dv)
+        aba(model, data, q, v, tau)
+        integrate(model, q, dv)
+        integrate(model, q, dv)
+        crba(model, data, q)
+        exp6(twist)
+        exp6(twist)
+        if k % 4 == 0:
+            crba(model, data, q)
+    t_all = clock() - t0
+    return {"4 aba": t_aba / seconds * 1e3, "all indispensable calls": t_all / seconds * 1e3}
+
+
 def profile(plant: ModuleType, robot: SpaceRobotModel, seconds: float, top: int = 16) -> str:
     """A cProfile summary of a split plant run (controller included): top functions by own time."""
     prof = cProfile.Profile()
@@ -202,6 +245,13 @@ def main() -> None:
             per_ms += share
             print(f"  {name:38s} {np.median(us):7.1f} {np.percentile(us, 99):8.1f} {us.size:6d}   {share:6.1f}")
         print(f"  {'sum of the parts':38s} {'':7s} {'':8s} {'':6s}   {per_ms:6.1f} us per simulated ms")
+    best_floor: dict[str, float] = {}
+    for _ in range(args.repeat):
+        for name, us in floor(robot, s).items():
+            best_floor[name] = min(us, best_floor.get(name, us))
+    print(f"\nfloor: Pinocchio calls alone, back to back (best of {args.repeat})")
+    for name, us in best_floor.items():
+        print(f"  {name:38s} {us:6.1f} us per simulated ms = at most {1e3 / us:5.1f} x real time")
     if not args.no_profile:
         for label, p in plants.items():
             print(f"\n[{label}] cProfile of the split plant run (ideal, {min(s, 2.0):g} s), top functions by own time:")
