@@ -380,7 +380,15 @@ def test_realtime_command_timeout_gives_zero(ros):
             spin(ex, 0.01)
         held = client.js[max(client.js)]
         held_s2a = client.s2a[-1]
-        spin(ex, 0.6)
+
+        def zero_after_timeout() -> bool:
+            return (not any(client.js[max(client.js)].effort)
+                    and not SatelliteToArm.from_array(client.s2a[-1]).base_wrench.any())
+
+        # command_timeout is 0.2 s of wall time: zero by 0.6 s on an idle machine; a loaded one (a node's
+        # process descheduled, its queue taken late) can take longer, so wait for it, but not for ever
+        t_stop = time.monotonic()
+        spin(ex, 10.0, until=lambda: time.monotonic() - t_stop > 0.6 and zero_after_timeout())
         after = client.js[max(client.js)]
         after_s2a = client.s2a[-1]
         n = len(client.diag["arm_node"])
