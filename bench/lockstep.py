@@ -9,7 +9,10 @@ Modes (each repeated ``--repeats`` times; the median and the spread are printed)
   (joint PD, zero base wrench, message objects), each in its own process; the client spins either rclpy's
   SingleThreadedExecutor (``rclpy``, what a user's script does) or :class:`ros_util.LeanExecutor` (``lean``).
   The client times itself (wall clock from its answer to t = 0.1 s to its answer to the last step) and exits;
-  no observer process takes part, so nothing but the protocol's own traffic is measured.
+  no observer process takes part, so nothing but the protocol's own traffic is measured. The client also reports
+  the median wall time of one step (answer to answer) for the steps that end at a satellite tick (the
+  satellite's advance and its odometry/wrench round trip are in them) and for the others, and the tick steps'
+  share of the wall time.
 * ``suite``: the whole suite as the main job runs it (:func:`satellite_sim.suite.run_suite`: recorder_node,
   controller_node, contact_node, satellite_node, arm_node and the runner), on ``config/scenarios/quick.yaml``
   cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
@@ -72,7 +75,7 @@ def answer(t):
         w = WrenchStamped(); w.header.stamp = m.header.stamp; w.header.frame_id = "base_link"; wp.publish(w)
         od.discard(t)
     ep.publish(c)
-    if t in (T0, END):
+    if T0 <= t <= END:
         wall[t] = time.monotonic()
     if len(done) > 100:
         done.clear()
@@ -95,7 +98,16 @@ try:
 except BaseException:
     pass
 if END in wall and T0 in wall:
-    print("RESULT " + json.dumps({"sim": (END - T0) * 1e-9, "wall": wall[END] - wall[T0]}), flush=True)
+    # wall time from the answer to t - 1 ms to the answer to t: steps that end at a satellite tick (the
+    # satellite's round trip is in them) and the others
+    gaps = {True: [], False: []}
+    for t in range(T0 + 1000000, END + 1, 1000000):
+        if t in wall and t - 1000000 in wall:
+            gaps[t % 4000000 == 0].append(wall[t] - wall[t - 1000000])
+    print("RESULT " + json.dumps({"sim": (END - T0) * 1e-9, "wall": wall[END] - wall[T0],
+                                  "tick_step_us": float(np.median(gaps[True])) * 1e6,
+                                  "other_step_us": float(np.median(gaps[False])) * 1e6,
+                                  "tick_share": sum(gaps[True]) / (wall[END] - wall[T0])}), flush=True)
 '''
 
 CONTACT_ARGS = ("-p", "contact_start:=[0.5]", "-p", "contact_duration:=[0.2]", "-p", "contact_force_x:=[20.0]",
@@ -197,7 +209,9 @@ def run_sim(sim_seconds: float, profile: Path | None, client_kind: str = "rclpy"
     if not line:
         raise RuntimeError(f"the client did not finish: {out[-2000:]}")
     r = json.loads(line[0][7:])
-    return {"rate": r["sim"] / r["wall"], "sim": r["sim"], "wall": r["wall"], **{f"rss_{k}": v for k, v in rss.items()}}
+    return {"rate": r["sim"] / r["wall"], "sim": r["sim"], "wall": r["wall"], "tick_step_us": r["tick_step_us"],
+            "other_step_us": r["other_step_us"], "tick_share": r["tick_share"],
+            **{f"rss_{k}": v for k, v in rss.items()}}
 
 
 def run_suite_once(suite_seconds: float, profile: Path | None) -> dict[str, float]:
