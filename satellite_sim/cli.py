@@ -161,7 +161,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         return 2
     if len(strategies) > 1:
         print(f"{len(strategies)} runs, {min(jobs, len(strategies))} at a time", flush=True)
-    results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True)
+    results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True, analyse=True)
     bags = results.bags
     interrupted = results.interrupted
     if interrupted:
@@ -170,10 +170,13 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         print(f"error: {strategy}: {error}", file=sys.stderr)
     if not bags:
         return 130 if interrupted else 1
-    summaries = {s: summarize_bag(b, scenario) for s, b in bags.items()}
+    # side by side, each worker read its own bag; the rest (one after the other, an interrupted run) is read here
+    summaries = {s: results.summaries[s] if s in results.summaries else summarize_bag(b, scenario)
+                 for s, b in bags.items()}
     (out / "summary.json").write_text(json.dumps({"scenario": scenario.to_dict(), "mode": args.mode, "jobs": jobs,
                                                   "strategies": summaries}, indent=2))
-    figures = draw_figures([load_run(b, name=s) for s, b in bags.items()], out)
+    figures = draw_figures([results.runs[s] if s in results.runs else load_run(b, name=s) for s, b in bags.items()],
+                           out)
     print(format_summary(summaries))
     print(f"bags:     {', '.join(str(b) for b in bags.values())}")
     print(f"figures:  {', '.join(str(f) for f in figures)}")

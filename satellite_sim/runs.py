@@ -11,6 +11,11 @@ cores idle (every simulated millisecond is a chain of process hops), so two suit
 after the other (``bench/experiment.py``). Real-time runs are timed by the wall clock and are never run side by
 side: they would share the cores and each would miss its deadlines.
 
+With ``analyse`` each worker also reads its finished bag into the run's summary
+(:func:`satellite_sim.experiment.summarize_bag`) and figure series (:func:`satellite_sim.figures.load_run`) and
+sends them back: the reading, about 7 s per 250 s bag, then runs side by side and overlaps the other runs
+instead of following them all.
+
 Ctrl-C reaches the workers too (the terminal signals the whole foreground process group): each finalises its
 bag as in a sequential run, and this process waits for them before it returns. A worker that fails reports its
 error; the others go on.
@@ -40,6 +45,10 @@ class RunResults:
     bags: dict[str, Path] = field(default_factory=dict)
     errors: dict[str, str] = field(default_factory=dict)
     interrupted: bool = False
+    summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """``analyse``: the summary of each bag a worker finished (``summarize_bag``), by strategy."""
+    runs: dict[str, Any] = field(default_factory=dict)
+    """``analyse``: the figure series of each bag a worker finished (``load_run``: a ``RunData``), by strategy."""
 
 
 def default_jobs(mode: str, n_runs: int) -> int:
@@ -71,13 +80,24 @@ def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progre
     return run_suite(scenario, strategy, bag_dir, mode=mode, progress=progress, domain_id=domain_id)
 
 
+def _analyse(scenario: Scenario, strategy: str, path: Path) -> tuple[dict[str, Any], Any] | None:
+    """``(summarize_bag, load_run)`` of a finished bag, or ``None`` if that fails (the caller then reads it)."""
+    from satellite_sim.experiment import summarize_bag
+    from satellite_sim.figures import load_run
+
+    try:
+        return summarize_bag(path, scenario), load_run(path, name=strategy)
+    except Exception:  # noqa: BLE001 - the parent reads the bag again and reports the error itself
+        return None
+
+
 def _worker(scenario: Scenario, strategy: str, bag_dir: str, mode: str, domain_id: int | None,
-            reports: Any) -> None:
+            reports: Any, analyse: bool = False) -> None:
     """A worker process: run one strategy, report progress and the outcome on ``reports``."""
     try:
         path = _run_one(scenario, strategy, Path(bag_dir), mode, lambda t: reports.put(("t", strategy, t)),
                         domain_id)
-        reports.put(("done", strategy, str(path)))
+        reports.put(("done", strategy, (str(path), _analyse(scenario, strategy, path) if analyse else None)))
     except KeyboardInterrupt:
         reports.put(("interrupted", strategy, bag_dir))
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which shows it
@@ -121,11 +141,14 @@ class _Board:
 
 
 def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: str = "lockstep",
-                   jobs: int | None = None, progress: bool = True, finalise_timeout: float = 300.0) -> RunResults:
+                   jobs: int | None = None, progress: bool = True, finalise_timeout: float = 300.0,
+                   analyse: bool = False) -> RunResults:
     """Run ``scenario`` once per strategy into ``out/<strategy>/``; see the module docstring.
 
     ``jobs``: runs at the same time (``None``: :func:`default_jobs`). ``finalise_timeout``: wall seconds a worker
-    is given after Ctrl-C to finalise its bag before it is terminated.
+    is given after Ctrl-C to finalise its bag before it is terminated. ``analyse``: workers also return each
+    finished bag's summary and figure series (:attr:`RunResults.summaries`, :attr:`RunResults.runs`); one after
+    the other (``jobs`` 1) nothing is gained by it, and the caller reads the bags itself.
     """
     jobs = default_jobs(mode, len(strategies)) if jobs is None else jobs
     check_jobs(mode, jobs)
@@ -156,7 +179,7 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
         while pending and len(running) < jobs and interrupt_at is None:
             i, strategy = pending.pop(0)
             proc = ctx.Process(target=_worker, name=f"run-{strategy}",
-                               args=(scenario, strategy, str(out / strategy), mode, base + i, reports))
+                               args=(scenario, strategy, str(out / strategy), mode, base + i, reports, analyse))
             proc.start()
             running[strategy] = proc
 
@@ -167,7 +190,10 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
             return
         results.errors.pop(strategy, None)  # a report after its process was seen gone (the queue was slower)
         if kind == "done":
-            results.bags[strategy] = Path(value)
+            path, analysis = value
+            results.bags[strategy] = Path(path)
+            if analysis is not None:
+                results.summaries[strategy], results.runs[strategy] = analysis
         elif kind == "interrupted":
             results.interrupted = True
             if Path(value).exists():

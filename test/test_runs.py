@@ -7,9 +7,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from satellite_sim.bag import bag_info, read_messages
+from satellite_sim.experiment import summarize_bag
+from satellite_sim.figures import load_run
 from satellite_sim.runs import check_jobs, default_jobs, run_strategies
 from satellite_sim.scenario import load_scenario
 
@@ -44,7 +47,8 @@ def test_side_by_side_offline_runs_write_the_same_bags(tmp_path):
     scenario_file.write_text("duration: 1.2\ncontacts:\n  - {start: 0.3, duration: 0.2, force: [-40.0, 0.0, 0.0]}\n")
     scenario = load_scenario(scenario_file)
     one = run_strategies(scenario, STRATEGIES, tmp_path / "one", mode="offline", jobs=1, progress=False)
-    two = run_strategies(scenario, STRATEGIES, tmp_path / "two", mode="offline", jobs=2, progress=False)
+    two = run_strategies(scenario, STRATEGIES, tmp_path / "two", mode="offline", jobs=2, progress=False,
+                         analyse=True)
     assert not one.errors and not two.errors and not one.interrupted and not two.interrupted
     assert list(one.bags) == list(two.bags) == STRATEGIES  # in the order asked for
     for strategy in STRATEGIES:
@@ -52,6 +56,17 @@ def test_side_by_side_offline_runs_write_the_same_bags(tmp_path):
         b = list(read_messages(two.bags[strategy], raw=True))
         assert len(a) > 1200 * 9  # 9 to 10 topics per simulated ms
         assert a == b, strategy  # every topic, log time and byte
+    # analyse: each worker read its own finished bag, as this process reads it
+    assert list(two.summaries) == list(two.runs) == STRATEGIES and not one.summaries and not one.runs
+    for strategy in STRATEGIES:
+        assert two.summaries[strategy] == summarize_bag(two.bags[strategy], scenario)
+        mine = load_run(two.bags[strategy], name=strategy)
+        theirs = two.runs[strategy]
+        assert theirs.name == strategy and list(theirs.series) == list(mine.series)
+        for key, series in mine.series.items():
+            np.testing.assert_array_equal(theirs.series[key].t, series.t)
+            np.testing.assert_array_equal(theirs.series[key].y, series.y)
+        assert len(mine.series["com"].t) > 100
     # the two strategies differ (the runs did not write into each other's bags)
     assert list(read_messages(two.bags["com_control"], topics=["/satellite/wrench_cmd"], raw=True)) != list(
         read_messages(two.bags["momentum_dumping"], topics=["/satellite/wrench_cmd"], raw=True))
