@@ -93,6 +93,50 @@ DECODERS: dict[str, tuple[Callable[[bytes], tuple[float, ...]], int]] = {
 }
 """Fixed-layout decoders of the recorded topics: raw CDR -> values (pose = position + quaternion x y z w)."""
 
+#: The same layouts for reading a topic's messages at once (:func:`_decode_block`): ``(doubles, strings skipped
+#: after the header's frame_id)``, or ``(1, None)`` for std_msgs/Float64 (its double right after the encapsulation).
+LAYOUTS: dict[str, tuple[int, int | None]] = {
+    "/contact/wrench": (6, 0),
+    "/controller/com": (3, 0),
+    "/controller/manipulability": (1, None),
+    "/controller/ee_pose": (7, 0),
+    "/controller/target_pose": (7, 0),
+    "/controller/target": (7, 0),
+    "/controller/linear_momentum": (3, 0),
+    "/controller/angular_momentum": (3, 0),
+    "/controller/com_velocity": (3, 0),
+    "/satellite/wrench_cmd": (6, 0),
+    "/satellite/odom": (7, 1),
+}
+
+
+def _decode_block(topic: str, payloads: list[bytes]) -> np.ndarray | None:
+    """The values of all ``payloads`` of ``topic`` (n x k) in one numpy pass, or None if they differ in layout.
+
+    Exactly what :data:`DECODERS` gives message by message, when every message has the same length and the same
+    string lengths (:func:`~space_robot_control.cdr.stamped_doubles_layout`): then the doubles sit at the same
+    offset in each. Anything else (a frame id whose length changes, a short message) returns None and the caller
+    decodes message by message.
+    """
+    layout = LAYOUTS.get(topic)
+    if layout is None or not payloads:
+        return None
+    k, skip = layout
+    size = len(payloads[0])
+    if any(len(b) != size for b in payloads):
+        return None
+    try:
+        offset, fields = (4, ()) if skip is None else cdr.stamped_doubles_layout(payloads[0], skip)
+    except ValueError:
+        return None
+    if offset + 8 * k > size:
+        return None
+    rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), size)
+    for f in fields:
+        if not (rows[:, f:f + 4] == rows[0, f:f + 4]).all():
+            return None
+    return np.ascontiguousarray(rows[:, offset:offset + 8 * k]).view("<f8").astype(float)
+
 
 def read_series(bag: str | os.PathLike[str], topics: list[str], decimate_s: float = 0.0,
                 keep_changes: tuple[str, ...] = ()) -> dict[str, Series]:
@@ -100,13 +144,15 @@ def read_series(bag: str | os.PathLike[str], topics: list[str], decimate_s: floa
 
     Times are log times (header stamps) in seconds, absolute. ``decimate_s`` keeps at most one sample per that
     many seconds per topic (0 keeps all), except that every change of value of the topics in ``keep_changes``
-    is kept (a contact's edges).
+    is kept (a contact's edges). The values of each topic are decoded at once (:func:`_decode_block`) where its
+    messages share one layout, else message by message; the result is the same.
     """
     unknown = [t for t in topics if t not in DECODERS]
     if unknown:
         raise ValueError(f"no decoder for {unknown}")
     ts: dict[str, list[float]] = {t: [] for t in topics}
-    ys: dict[str, list[tuple[float, ...]]] = {t: [] for t in topics}
+    raw: dict[str, list[bytes]] = {t: [] for t in topics}  # topics not in keep_changes: decoded at the end
+    ys: dict[str, list[tuple[float, ...]]] = {t: [] for t in keep_changes if t in ts}
     last_t: dict[str, float] = {}
     last_value: dict[str, tuple[float, ...]] = {}
     for topic, _type, log_ns, data in read_messages(bag, topics=topics, raw=True):
@@ -117,15 +163,30 @@ def read_series(bag: str | os.PathLike[str], topics: list[str], decimate_s: floa
             value = DECODERS[topic][0](data)
             if value == last_value.get(topic):
                 continue
-        else:
+        elif topic in keep_changes:
             value = DECODERS[topic][0](data)
+        else:
+            last_t[topic] = t
+            ts[topic].append(t)
+            raw[topic].append(data)
+            continue
         last_t[topic] = t
         last_value[topic] = value
         ts[topic].append(t)
         ys[topic].append(value)
-    return {t: Series(np.array(ts[t], dtype=float), np.array(ys[t], dtype=float).reshape(len(ts[t]),
-                                                                                         DECODERS[t][1]))
-            for t in topics}
+    out: dict[str, Series] = {}
+    for topic in topics:
+        k = DECODERS[topic][1]
+        if topic in ys:
+            y = np.array(ys[topic], dtype=float).reshape(len(ts[topic]), k)
+        else:
+            block = _decode_block(topic, raw[topic])
+            if block is None:
+                decode = DECODERS[topic][0]
+                block = np.array([decode(b) for b in raw[topic]], dtype=float).reshape(len(raw[topic]), k)
+            y = block
+        out[topic] = Series(np.array(ts[topic], dtype=float), y)
+    return out
 
 
 def load_run(bag: str | os.PathLike[str], name: str | None = None, decimate_s: float = 0.01) -> RunData:

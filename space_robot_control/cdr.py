@@ -278,6 +278,29 @@ def stamped_doubles_decoder(n: int, skip_strings: int = 0) -> Any:
     return decode
 
 
+def stamped_doubles_layout(data: bytes, skip_strings: int = 0) -> tuple[int, tuple[int, ...]]:
+    """Where :func:`stamped_doubles_decoder` finds the doubles in ``data``: ``(offset, length_fields)``.
+
+    ``offset``: the byte offset of the first double; ``length_fields``: the byte offsets of the u32 string
+    lengths it depends on (frame_id's, then those of the strings skipped). Messages whose length fields hold
+    the same values have their doubles at the same offset (string contents and padding do not matter), so many
+    can be read at once. Raises ``ValueError`` on bytes too short for the header.
+    """
+    try:
+        fields = [12]
+        (length,) = struct.unpack_from("<I", data, 12)
+        offset = 12 + length  # relative to the end of the encapsulation header, as in the decoder
+        for _ in range(skip_strings):
+            offset += (-offset) % 4
+            fields.append(4 + offset)
+            (length,) = struct.unpack_from("<I", data, 4 + offset)
+            offset += 4 + length
+        offset += (-offset) % 8
+    except struct.error as exc:
+        raise ValueError(f"CDR bytes too short for a header: {exc}") from exc
+    return 4 + offset, tuple(fields)
+
+
 def float64_decoder(data: bytes) -> float:
     """``std_msgs/msg/Float64`` CDR bytes -> value."""
     try:
