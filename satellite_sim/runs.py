@@ -235,5 +235,8 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
     if board is not None:
         board.done()
     reports.close()
-    results.bags = {s: results.bags[s] for s in strategies if s in results.bags}  # the order asked for
+    # in the order asked for (the reports come in the order the runs end)
+    results.bags = {s: results.bags[s] for s in strategies if s in results.bags}
+    results.summaries = {s: results.summaries[s] for s in strategies if s in results.summaries}
+    results.runs = {s: results.runs[s] for s in strategies if s in results.runs}
     return results
