@@ -74,27 +74,6 @@ class RunData:
         return self.series.get(key, Series.empty(k))
 
 
-_POSE = cdr.stamped_doubles_decoder(7)
-_VEC3 = cdr.stamped_doubles_decoder(3)
-_WRENCH = cdr.stamped_doubles_decoder(6)
-_ODOM_POSE = cdr.stamped_doubles_decoder(7, skip_strings=1)
-DECODERS: dict[str, tuple[Callable[[bytes], tuple[float, ...]], int]] = {
-    "/contact/wrench": (lambda b: _WRENCH(b)[1], 6),
-    "/controller/com": (lambda b: _VEC3(b)[1], 3),
-    "/controller/manipulability": (lambda b: (cdr.float64_decoder(b),), 1),
-    "/controller/ee_pose": (lambda b: _POSE(b)[1], 7),
-    "/controller/target_pose": (lambda b: _POSE(b)[1], 7),
-    "/controller/target": (lambda b: _POSE(b)[1], 7),
-    "/controller/linear_momentum": (lambda b: _VEC3(b)[1], 3),
-    "/controller/angular_momentum": (lambda b: _VEC3(b)[1], 3),
-    "/controller/com_velocity": (lambda b: _VEC3(b)[1], 3),
-    "/satellite/wrench_cmd": (lambda b: _WRENCH(b)[1], 6),
-    "/satellite/odom": (lambda b: _ODOM_POSE(b)[1], 7),
-}
-"""Fixed-layout decoders of the recorded topics: raw CDR -> values (pose = position + quaternion x y z w)."""
-
-#: The same layouts for reading a topic's messages at once (:func:`_decode_block`): ``(doubles, strings skipped
-#: after the header's frame_id)``, or ``(1, None)`` for std_msgs/Float64 (its double right after the encapsulation).
 LAYOUTS: dict[str, tuple[int, int | None]] = {
     "/contact/wrench": (6, 0),
     "/controller/com": (3, 0),
@@ -108,6 +87,22 @@ LAYOUTS: dict[str, tuple[int, int | None]] = {
     "/satellite/wrench_cmd": (6, 0),
     "/satellite/odom": (7, 1),
 }
+"""CDR layouts of the recorded topics: ``(doubles read, strings skipped after the header's frame_id)`` of a
+stamped message (its leading doubles: point, vector, wrench, pose = position + quaternion x y z w; of an Odometry
+the pose), or ``(1, None)`` for std_msgs/Float64 (its double right after the encapsulation)."""
+
+
+def _message_decoder(k: int, skip: int | None) -> Callable[[bytes], tuple[float, ...]]:
+    """Raw CDR of one message of layout ``(k, skip)`` (:data:`LAYOUTS`) -> its ``k`` values."""
+    if skip is None:
+        return lambda b: (cdr.float64_decoder(b),)
+    decode = cdr.stamped_doubles_decoder(k, skip_strings=skip)
+    return lambda b: decode(b)[1]
+
+
+DECODERS: dict[str, tuple[Callable[[bytes], tuple[float, ...]], int]] = {
+    topic: (_message_decoder(k, skip), k) for topic, (k, skip) in LAYOUTS.items()}
+"""Per-message decoders of the :data:`LAYOUTS`: topic -> (raw CDR -> values, number of values)."""
 
 
 def _decode_block(topic: str, payloads: list[bytes]) -> np.ndarray | None:
@@ -151,29 +146,28 @@ def read_series(bag: str | os.PathLike[str], topics: list[str], decimate_s: floa
     if unknown:
         raise ValueError(f"no decoder for {unknown}")
     ts: dict[str, list[float]] = {t: [] for t in topics}
-    raw: dict[str, list[bytes]] = {t: [] for t in topics}  # topics not in keep_changes: decoded at the end
-    ys: dict[str, list[tuple[float, ...]]] = {t: [] for t in keep_changes if t in ts}
+    ys: dict[str, list[tuple[float, ...]]] = {t: [] for t in keep_changes if t in ts}  # decoded as they come
+    raw: dict[str, list[bytes]] = {t: [] for t in topics if t not in ys}  # the others: decoded at the end
     last_t: dict[str, float] = {}
     last_value: dict[str, tuple[float, ...]] = {}
     for topic, _type, log_ns, data in read_messages(bag, topics=topics, raw=True):
         t = log_ns * 1e-9
+        changes = topic in ys
         if decimate_s > 0.0 and t - last_t.get(topic, -math.inf) < decimate_s * (1 - 1e-9):
-            if topic not in keep_changes:
+            if not changes:
                 continue
             value = DECODERS[topic][0](data)
             if value == last_value.get(topic):
                 continue
-        elif topic in keep_changes:
+        elif changes:
             value = DECODERS[topic][0](data)
-        else:
-            last_t[topic] = t
-            ts[topic].append(t)
-            raw[topic].append(data)
-            continue
         last_t[topic] = t
-        last_value[topic] = value
         ts[topic].append(t)
-        ys[topic].append(value)
+        if changes:
+            last_value[topic] = value
+            ys[topic].append(value)
+        else:
+            raw[topic].append(data)
     out: dict[str, Series] = {}
     for topic in topics:
         k = DECODERS[topic][1]
