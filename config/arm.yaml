@@ -2,6 +2,7 @@
 # mode, rate, initial_*, effects, wait_for and contact_source are read-only (start-up).
 /**:
   ros__parameters:
+    use_sim_time: false         # the clock master: it publishes /clock in lockstep and runs on the wall clock
     mode: lockstep              # lockstep (this node publishes /clock) | realtime
     lockstep_timeout: 0.5       # wall s to wait for /arm/effort_cmd stamped t before a miss (zero torque)
     command_timeout: 0.1        # real time: wall s without a valid command (or contact) -> zero

@@ -6,6 +6,7 @@
 #   contact_force_z: [0.0]
 /**:
   ros__parameters:
+    use_sim_time: true          # lockstep: the schedule in simulated seconds (/clock); false: from the node's start-up
     contact_start: []
     contact_duration: []
     contact_force_x: []

@@ -5,6 +5,7 @@
 # k_c = 700 N/m, d_c = 1080 N s/m; d_hr = 16 1/s. k_null, min_mode_frequency and the base limits are ours.
 /**:
   ros__parameters:
+    use_sim_time: true           # lockstep (the default mode) runs on the simulator's /clock; false with mode realtime
     strategy: com_control        # com_control | momentum_dumping | free_floating
     k_e_trans: 1000.0            # N/m, eq. (18)
     k_e_rot: 70.0                # N m/rad, eq. (18)

@@ -1,6 +1,7 @@
 # recorder_node parameters (satellite_sim/recorder_node.py documents each one; `ros2 param describe` too).
 /**:
   ros__parameters:
+    use_sim_time: true         # lockstep: log times in simulated time (/clock); false to record a real-time run
     output: ""                 # bag folder to create; empty: bags/recording_<UTC date-time>
     topics:                    # DESIGN.md topics; an entry ending in "/" is a prefix discovered at run time
       - /clock

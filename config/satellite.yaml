@@ -3,7 +3,7 @@
 # refused by a double parameter). mode, rate, mass, inertia, initial_* and effects are read-only (start-up).
 /**:
   ros__parameters:
-    use_sim_time: true          # lockstep: the arm node publishes /clock (stamps are the plant time anyway)
+    use_sim_time: true          # lockstep: the arm node publishes /clock (stamps are the plant time); false with mode realtime
     mode: lockstep              # lockstep | realtime
     lockstep_timeout: 0.5       # wall s to wait for /satellite/wrench_cmd stamped t before a miss (zero wrench)
     command_timeout: 0.1        # real time: wall s without a valid command -> zero wrench

@@ -84,6 +84,7 @@ from space_robot_control.ros_util import (
     run_node,
     spin_until,
     stamp_to_ns,
+    warn_time_source,
 )
 
 JOINT_STATES_TOPIC = "/arm/joint_states"
@@ -167,6 +168,7 @@ class ArmNode(Node):
         self.stamp_base_ns = 0
         self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, effects {p['effects']}, contact from "
                                f"{'schedule' if self.contact_from_schedule else 'topic'}")
+        warn_time_source(self, self.lockstep, clock_master=True)
 
     # ------------------------------------------------------------------ callbacks (never raise)
     def _drop(self, key: str, reason: str) -> None:

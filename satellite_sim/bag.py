@@ -112,6 +112,8 @@ METADATA_FILE = "metadata.yaml"
 ROS_DISTRO = "jazzy"
 DELIMITER = "=" * 80
 NS = 1_000_000_000
+WALL_CLOCK_NS = 10 * 365 * 86400 * NS
+"""Log times from this on (1980) are wall-clock times (since 1970); before it, simulated time (a run of 10 years)."""
 DEFAULT_CHUNK_SIZE = 256 * 1024
 """Bytes per chunk: about 0.1 s of the experiment's full topic set (about 2 MB/s), far less at low rates."""
 DEFAULT_FLUSH_PERIOD = 0.5
@@ -1010,7 +1012,7 @@ def format_info(info: Mapping[str, Any]) -> str:
     import datetime as _dt
 
     start = info["start_ns"]
-    when = _dt.datetime.fromtimestamp(start / NS, tz=_dt.UTC).isoformat() if start > 10 * 365 * 86400 * NS \
+    when = _dt.datetime.fromtimestamp(start / NS, tz=_dt.UTC).isoformat() if start >= WALL_CLOCK_NS \
         else "(simulated time)"
     lines = [
         f"Files:             {', '.join(Path(f).name for f in info['files'])}",
@@ -1027,7 +1029,11 @@ def format_info(info: Mapping[str, Any]) -> str:
     for name, t in info["topics"].items():
         lines.append(f"  Topic: {name:<{width}} | Type: {t['type']} | Count: {t['count']} | "
                      f"Rate: {t['rate_hz']:.2f} Hz | Serialization Format: {t['serialization_format']}")
-    for w in info.get("warnings", []):
+    warnings = list(info.get("warnings", []))
+    if start < WALL_CLOCK_NS <= info["end_ns"]:
+        warnings.append("the log times mix simulated time and wall-clock time, so the duration and the rates mean "
+                        "nothing: a recorder or a node ran without use_sim_time in lockstep (--check names the topics)")
+    for w in warnings:
         lines.append(f"Warning: {w}")
     return "\n".join(lines)
 
@@ -1317,7 +1323,7 @@ def reindex(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class Finding:
-    """One problem found by :func:`check_bag`: ``kind`` is ``missing``, ``gap`` or ``rate_drop``.
+    """One problem found by :func:`check_bag`: ``kind`` is ``missing``, ``gap``, ``rate_drop`` or ``time_base``.
 
     ``start_ns``/``end_ns`` delimit it in message time; ``detail`` says what was expected and seen.
     """
@@ -1333,6 +1339,26 @@ class Finding:
         return f"{self.topic}: {self.kind} {self.start_ns / NS:.3f}..{self.end_ns / NS:.3f} s: {self.detail}"
 
 
+def _time_base_findings(times: Mapping[str, list[int]]) -> list[Finding]:
+    """``time_base`` findings: the topics whose log times are on the other clock than most of the bag's messages."""
+    wall = {name: sum(t >= WALL_CLOCK_NS for t in ts) for name, ts in times.items()}
+    n_wall = sum(wall.values())
+    n_sim = sum(len(ts) for ts in times.values()) - n_wall
+    if not n_wall or not n_sim:
+        return []
+    sim_majority = n_sim >= n_wall
+    found = []
+    for name, ts in sorted(times.items()):
+        odd = wall[name] if sim_majority else len(ts) - wall[name]
+        if odd:
+            odd_ts = [t for t in ts if (t >= WALL_CLOCK_NS) == sim_majority]
+            clock, other = ("wall-clock", "simulated") if sim_majority else ("simulated", "wall-clock")
+            found.append(Finding(name, "time_base", min(odd_ts), max(odd_ts),
+                                 f"{odd} of {len(ts)} log times are {clock} times in a bag of {other} time: a "
+                                 "recorder or a node ran without use_sim_time in lockstep"))
+    return found
+
+
 def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float | None] | None = None,
               gap_factor: float = 3.0, rate_tolerance: float = 0.8, window_s: float = 1.0) -> list[Finding]:
     """Gaps and rate drops per topic, in message time (header stamps: simulated time in lockstep).
@@ -1343,6 +1369,11 @@ def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float |
     topic's first message to its last) holding fewer than ``rate_tolerance`` x nominal rate x window messages;
     a topic named in ``expected_rates`` with a rate but absent or empty is ``missing``. Findings are sorted by
     topic and time.
+
+    A ``time_base`` finding names a topic logged in wall-clock time (:data:`WALL_CLOCK_NS` or later) in a bag
+    whose other topics are in simulated time, or the reverse for the fewer messages: a lockstep run recorded by
+    a recorder, or stamped by a node, without ``use_sim_time``. A topic whose own log times are on both clocks
+    is not checked for gaps and rates (they would measure the distance between the clocks).
     """
     if gap_factor <= 1.0:
         raise ValueError(f"gap_factor must be > 1, got {gap_factor}")
@@ -1361,10 +1392,13 @@ def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float |
     for name, rate in expected.items():
         if rate is not None and not times.get(name):
             findings.append(Finding(name, "missing", 0, 0, f"no messages (expected {rate:g} Hz)"))
+    findings += _time_base_findings(times)
     for name, ts in sorted(times.items()):
         if name in expected and expected[name] is None:
             continue
         ts.sort()
+        if ts[0] < WALL_CLOCK_NS <= ts[-1]:  # this topic's own times on both clocks: no period to check
+            continue
         if len(ts) < 2:
             continue
         dts = [b - a for a, b in itertools.pairwise(ts)]

@@ -255,6 +255,7 @@ class ContactNode(Node):
             self.create_subscription(Clock, "/clock", self._on_clock, TOPIC_QOS["/clock"][1])
         else:
             self._timer = self.create_timer(1.0 / self.params["rate"], self._tick)
+            self._clock_check = self.create_timer(1.0, self._check_time_source)
         self.get_logger().info(f"{len(self.schedule)} contacts, impulse {self.schedule.impulse()[:3].tolist()} N s, "
                                f"{'sim time' if self._sim_time else 'wall time from start-up'}")
 
@@ -263,6 +264,17 @@ class ContactNode(Node):
         self.schedule = _schedule_from({**self.params.values, **changes})
         self._schedule_pub.publish(self.schedule.to_msg())
         self.diag.count("schedule_updates")
+
+    def _check_time_source(self) -> None:
+        """Wall clock: warn once if somebody publishes ``/clock`` (a lockstep simulation; DESIGN.md "Time")."""
+        if self.count_publishers("/clock") == 0:
+            return
+        self._clock_check.cancel()
+        self.get_logger().warning(
+            "/clock is published (a lockstep simulation) but this node runs on the wall clock (use_sim_time false): "
+            "the schedule counts wall seconds from this node's start-up and /contact/wrench is stamped in wall time, "
+            "so the record does not match the contacts the simulator applies; set use_sim_time: true (as "
+            "config/contact.yaml does)")
 
     def _on_clock(self, msg: Clock) -> None:
         self._clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec

@@ -167,6 +167,7 @@ class RecorderNode(Node):
         self._sub_qos: dict[str, QoSProfile] = {}
         self._types: dict[str, str] = {}
         self.received: dict[str, int] = {}
+        self._warned_clock = False
         self.written: dict[str, int] = {}
         self.lost: dict[str, int] = {}
         self.sequence_gaps: dict[str, int] = {}
@@ -203,6 +204,22 @@ class RecorderNode(Node):
         if now >= self._next_diag:
             self._next_diag = now + 1.0
             self.publish_diagnostics()
+            self._check_time_source()
+
+    def _check_time_source(self) -> None:
+        """Warn once if ``/clock`` is being recorded while this node runs on the wall clock (DESIGN.md "Time").
+
+        Then the topics without a header stamp and ``/diagnostics`` are logged at wall-clock receipt times
+        (seconds since 1970) and the stamped ones at their simulated stamps: one bag, two clocks.
+        """
+        if self._warned_clock or not self.received.get("/clock"):
+            return
+        if not self.get_parameter("use_sim_time").value:
+            self._warned_clock = False
+            self.get_logger().warning(
+                "recording /clock with use_sim_time false: the topics without a header stamp are logged at "
+                "wall-clock receipt times, the stamped ones at simulated time; set use_sim_time: true for a lockstep "
+                "run (as config/recorder.yaml does)")
 
     def _base_qos(self) -> QoSProfile:
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(self.params.history_depth),

@@ -76,6 +76,7 @@ from space_robot_control.ros_util import (
     run_node,
     spin_until,
     stamp_to_ns,
+    warn_time_source,
 )
 
 ODOM_TOPIC = "/satellite/odom"
@@ -267,6 +268,7 @@ class SatelliteNode(Node):
         self.config_pub.publish(array_msg(cfg))
         self._was_timed_out = False
         self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, mass {p['mass']} kg, effects {p['effects']}")
+        warn_time_source(self, self.lockstep)
 
     # ------------------------------------------------------------------ callbacks (never raise)
     def _set_covariance(self) -> None:

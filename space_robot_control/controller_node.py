@@ -99,6 +99,7 @@ from space_robot_control.ros_util import (
     declare_parameters,
     run_node,
     sec_to_ns,
+    warn_time_source,
 )
 
 NODE_NAME = "controller_node"
@@ -283,6 +284,7 @@ class ControllerNode(Node):
         self.get_logger().info(
             f"mode {self.mode}, strategy {self.ctl.strategy}, base period {p['base_period']} s, "
             f"state timeout {p['state_timeout']} s, {self.n} joints {self._names}")
+        warn_time_source(self, self.mode == "lockstep")
 
     # ================================================================== bookkeeping
     def _advance_clock(self, t: int, stamp: Any) -> None:

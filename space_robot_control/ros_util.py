@@ -987,6 +987,35 @@ def ignore_sigpipe() -> None:
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
 
 
+def time_source_mismatch(lockstep: bool, use_sim_time: bool, clock_master: bool = False) -> str | None:
+    """Why ``use_sim_time`` does not fit the node's mode (DESIGN.md "Time"), or None when it does.
+
+    In lockstep the clock master (the arm node) publishes ``/clock`` and runs on the wall clock; every other node
+    runs on ``/clock``. In real time nobody publishes ``/clock`` and every node runs on the system clock.
+    """
+    if clock_master and use_sim_time:
+        return ("use_sim_time is true, but this node is the clock master (it publishes /clock in lockstep) and runs "
+                "on the wall clock: set use_sim_time: false")
+    if clock_master:
+        return None
+    if lockstep and not use_sim_time:
+        return ("mode lockstep with use_sim_time false: this node's ROS time is the wall clock while the simulation "
+                "stamps simulated time, so its /diagnostics (and a recorder's log times) mix the two clocks: set "
+                "use_sim_time: true (as the params files in config/ do)")
+    if not lockstep and use_sim_time:
+        return ("mode realtime with use_sim_time true: nobody publishes /clock in real time, so this node's ROS time "
+                "stands still: set use_sim_time: false")
+    return None
+
+
+def warn_time_source(node: Node, lockstep: bool, clock_master: bool = False) -> str | None:
+    """Log :func:`time_source_mismatch` for ``node`` as a warning at start-up; return it."""
+    reason = time_source_mismatch(lockstep, bool(node.get_parameter("use_sim_time").value), clock_master)
+    if reason is not None:
+        node.get_logger().warning(reason)
+    return reason
+
+
 class ClockFeed:
     """The ROS time of a ``use_sim_time`` node fed from the time it already knows, instead of ``/clock``.
 

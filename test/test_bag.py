@@ -344,6 +344,35 @@ def test_check_bag_finds_gaps_rate_drops_and_missing(tmp_path):
     assert check_bag(path, expected_rates={"/a": None, "/clean": 100.0}) == []
 
 
+def test_check_bag_names_topics_logged_on_the_other_clock(tmp_path):
+    """A lockstep bag with a topic logged in wall-clock time (a recorder without use_sim_time): ``time_base``."""
+    path = tmp_path / "mixed"
+    wall0 = 1_797_000_000 * NS  # December 2026
+    with BagWriter(path) as bag:
+        for name in ("/sim_a", "/sim_b", "/wall"):
+            bag.add_topic(name, "std_msgs/msg/Float64")
+        data = serialize_message(Float64(data=1.0))
+        for k in range(500):  # 100 Hz for 5 s of simulated time
+            t = k * 10_000_000
+            bag.write("/sim_a", data, t)
+            bag.write("/sim_b", data, t)
+            bag.write("/wall", data, wall0 + 2 * t)  # the same messages, received at half the rate in wall time
+    findings = check_bag(path)
+    assert [(f.topic, f.kind, f.start_ns, f.end_ns) for f in findings] == [
+        ("/wall", "time_base", wall0, wall0 + 2 * 4_990_000_000)]
+    assert "500 of 500 log times are wall-clock times" in findings[0].detail
+    assert "use_sim_time" in format_info(bag_info(path))
+    # one clock throughout, either one: nothing to report, and no warning
+    for name, offset in (("sim", 0), ("wall", wall0)):
+        one = tmp_path / name
+        with BagWriter(one) as bag:
+            bag.add_topic("/x", "std_msgs/msg/Float64")
+            for k in range(200):
+                bag.write("/x", data, offset + k * 10_000_000)
+        assert check_bag(one) == []
+        assert "Warning" not in format_info(bag_info(one))
+
+
 def test_chunks_reach_disk_within_flush_period_while_writer_open(tmp_path):
     """The SIGKILL guarantee's mechanism: a writer left open has its messages on disk after flush_period."""
     path = tmp_path / "open"
