@@ -293,20 +293,27 @@ class ArmNode(Node):
         part = self.part
         assert part is not None
         stamp_ns = self.stamp_base_ns + self._t_ns()
-        if joint_state:  # first: the controller's answer to it is the next wait of this loop
-            m = part.measure()
-            # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
-            self.js_pub.publish(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
         # Coupling: in lockstep the satellite integrates [t - 4 ms, t] only once the sample stamped t (its tick) is
         # in, so the samples of a satellite period travel together in one message at the tick (one message per
         # 4 ms instead of 4; the same values, so the same trajectory). Real time, or no satellite: every step.
         self._a2s_batch.append(coupling.to_array())
-        if not (self.lockstep and self.satellite_present) or part.steps % self.ratio == 0:
-            batch = self._a2s_batch
-            self.a2s_pub.publish(serialize_float64_multiarray(batch[0] if len(batch) == 1 else np.concatenate(batch)))
-            self._a2s_batch = []
+        tick = self.lockstep and self.satellite_present and part.steps % self.ratio == 0
+        if tick:  # first at a tick: the controller's answer waits for the odometry the satellite makes of it
+            self._publish_coupling()
+        if joint_state:  # else first: the controller's answer to it is the next wait of this loop
+            m = part.measure()
+            # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
+            self.js_pub.publish(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
+        if not (self.lockstep and self.satellite_present):
+            self._publish_coupling()
         if self.clock_pub is not None:  # last: nobody in the lockstep loop waits for it
             self.clock_pub.publish(serialize_clock(stamp_ns))
+
+    def _publish_coupling(self) -> None:
+        """Publish the coupling samples since the last message, in one ``/sim/arm_to_satellite`` message."""
+        batch = self._a2s_batch
+        self.a2s_pub.publish(serialize_float64_multiarray(batch[0] if len(batch) == 1 else np.concatenate(batch)))
+        self._a2s_batch = []
 
     def _contact(self, t_ns: int) -> np.ndarray | None:
         if self.contact_from_schedule:

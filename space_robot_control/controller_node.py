@@ -564,11 +564,11 @@ class ControllerNode(Node):
             self._answer_zero(j if need_e else None, o if need_w else None, "compute_error")
             return
         state, out = result
-        if need_e:
-            self._publish_effort(j.stamp, out.tau)
-        if need_w:
+        if need_w:  # first: the arm gets it through the satellite (one hop more than the effort command)
             self._publish_wrench(o.stamp, out.f_b, out.tau_b)
             self._record_wrench(ts, out.f_b, out.tau_b)
+        if need_e:
+            self._publish_effort(j.stamp, out.tau)
         self._finish_step(j.stamp, state, t_in)
 
     def _step_joints(self, j: _Sample, t_in: float) -> None:
