@@ -26,13 +26,17 @@ best-effort, depth-1 reader; rclpy's is dropped, :class:`~space_robot_control.ro
 every grid step from the last one it published up to that time. Measured with ``bench/lockstep.py --modes
 suite``: see the README.
 
-In real-time mode (``use_sim_time: false``) the schedule times count from this node's start-up, and the
-simulator nodes apply the newest ``/contact/wrench`` (zero-order hold), as on the facility.
+In real-time mode (``use_sim_time: false``) the schedule times count from the run's start: the header stamp of
+the first ``/arm/joint_states`` this node receives (``origin: run_start``; start this node before the arm, as
+the experiment runner does, and that is the arm's t = 0), or from this node's start-up (``origin: startup``).
+Until the origin is known nothing is published. The simulator nodes apply the newest ``/contact/wrench``
+(zero-order hold), as on the facility.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -42,12 +46,14 @@ import numpy as np
 from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from space_robot_control.cdr import StampedCdr
 from space_robot_control.ros_util import (
     QOS_LATCHED,
     QOS_PUB,
+    QOS_SUB,
     TOPIC_QOS,
     ClockFeed,
     Diagnostics,
@@ -65,6 +71,8 @@ SCHEDULE_TOPIC = "/sim/contact_schedule"
 CATCH_UP_STEPS = 10_000
 """Sim time: grid steps published at most in one tick after a jump of the clock (10 s at 1 kHz)."""
 CONTACT_TOPIC = "/contact/wrench"
+JOINT_STATES_TOPIC = "/arm/joint_states"
+ORIGINS = ("run_start", "startup")
 SIM_POLL_PERIOD = 0.01
 """Sim time: wall seconds between two looks at ``/clock`` (each publishes the steps since the last one)."""
 
@@ -202,8 +210,8 @@ def _param_specs() -> list[ParamSpec]:
     """Parameters of the contact node."""
     arr = "one value per contact"
     return [
-        ParamSpec("contact_start", [], f"start time of each contact, {arr} (sim time in lockstep; since node "
-                  "start-up in real time)", unit="s"),
+        ParamSpec("contact_start", [], f"start time of each contact, {arr} (sim time in lockstep; in real time "
+                  "since the origin)", unit="s"),
         ParamSpec("contact_duration", [], f"duration of each contact, {arr}", unit="s"),
         ParamSpec("contact_force_x", [], f"contact force along world x, {arr}", unit="N"),
         ParamSpec("contact_force_y", [], f"contact force along world y, {arr}", unit="N"),
@@ -214,6 +222,9 @@ def _param_specs() -> list[ParamSpec]:
         ParamSpec("rate", 1000.0, "publishing rate while a contact lasts", lo=1.0, hi=10000.0, read_only=True,
                   unit="Hz"),
         ParamSpec("frame_id", "world", "frame of the published wrench (the contract: world)", read_only=True),
+        ParamSpec("origin", "run_start", "real time: what the schedule times count from: run_start (the stamp of "
+                  "the first /arm/joint_states this node receives, the arm's t = 0 when this node is up before "
+                  "the arm) or startup (this node's start-up)", choices=ORIGINS, read_only=True),
     ]
 
 
@@ -242,6 +253,10 @@ class ContactNode(Node):
         self._schedule_pub = self.create_publisher(Float64MultiArray, SCHEDULE_TOPIC, QOS_LATCHED)
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self._t0_ns: int | None = 0 if self._sim_time else None  # schedule origin (ROS time, ns)
+        self._origin_sub = None
+        if not self._sim_time and self.params["origin"] == "run_start":  # the arm's first joint state sets it
+            self._origin_sub = self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state,
+                                                        QOS_SUB, raw=True)
         self._was_active = False
         self._next_ns: int | None = None  # sim time: the next grid step to publish (since the origin, ns)
         self._period_ns = round(1e9 / self.params["rate"])
@@ -256,14 +271,36 @@ class ContactNode(Node):
         else:
             self._timer = self.create_timer(1.0 / self.params["rate"], self._tick)
             self._clock_check = self.create_timer(1.0, self._check_time_source)
+        origin = ("sim time" if self._sim_time else "wall time from the arm's first joint state"
+                  if self._origin_sub is not None else "wall time from start-up")
         self.get_logger().info(f"{len(self.schedule)} contacts, impulse {self.schedule.impulse()[:3].tolist()} N s, "
-                               f"{'sim time' if self._sim_time else 'wall time from start-up'}")
+                               f"{origin}")
 
     def _on_change(self, changes: dict[str, Any]) -> None:
         """Apply a run-time schedule change (validated already) and republish the latched schedule."""
         self.schedule = _schedule_from({**self.params.values, **changes})
         self._schedule_pub.publish(self.schedule.to_msg())
         self.diag.count("schedule_updates")
+
+    def _on_joint_state(self, data: bytes) -> None:
+        """Real time, origin ``run_start``: the first joint state's header stamp is the schedule's origin.
+
+        Raw CDR: a 4-byte encapsulation header, then ``header.stamp`` (int32 sec, uint32 nanosec, little endian
+        as every rmw here writes it; the byte order is read from the header). A malformed message is ignored.
+        """
+        if self._t0_ns is not None or len(data) < 12:
+            return
+        order = "<" if data[1] & 1 else ">"
+        sec, nsec = struct.unpack_from(order + "iI", data, 4)
+        if sec < 0 or nsec >= 1_000_000_000:
+            self.diag.count("dropped_joint_states")
+            return
+        self._t0_ns = sec * 1_000_000_000 + nsec
+        self.diag.set("origin_ns", self._t0_ns)
+        self.get_logger().info(f"schedule origin: the arm's joint state stamped {self._t0_ns * 1e-9:.6f} s")
+        sub, self._origin_sub = self._origin_sub, None
+        if sub is not None:
+            self.destroy_subscription(sub)
 
     def _check_time_source(self) -> None:
         """Wall clock: warn once if somebody publishes ``/clock`` (a lockstep simulation; DESIGN.md "Time")."""
@@ -300,6 +337,8 @@ class ContactNode(Node):
     def _tick(self) -> None:
         now_ns = self.get_clock().now().nanoseconds
         if self._t0_ns is None:
+            if self._origin_sub is not None:
+                return  # real time, origin run_start: no joint state yet, no schedule time
             self._t0_ns = now_ns
         t_ns = now_ns - self._t0_ns
         if not self._sim_time:  # real time: the wrench of now (a late tick is a late sample, as on the facility)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from satellite_sim.bag import BagWriter
+from satellite_sim.bag import BagWriter, read_messages
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.plant import SplitPlant
 from satellite_sim.scenario import Scenario
@@ -260,8 +260,12 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
         # by one, differently from run to run. The controller publishes one with each /controller/com, in step
         # order, so the i-th belongs to the step of the i-th (the recorder loses nothing, DDS keeps the order).
         run["/controller/manipulability"] = Series(com_series.t, man_series.y)
-    # the run's t = 0: the earliest stamp of any topic (0 in lockstep and offline; the start time in real time)
+    # the run's t = 0: the arm's first joint state (0 in lockstep and offline; in real time the arm's start,
+    # after the controller's first messages), else the earliest stamp of any topic
+    loops = _loop_stamps(bag)
     starts = [series.t[0] for series in run.values() if len(series.t)]
+    if loops["/arm/joint_states"]:
+        starts = [min(loops["/arm/joint_states"]) * 1e-9]
     if starts:
         # the scenario's duration only: the suite stops its clock master a few steps after it, a number that
         # varies from run to run, and the last contact's window must not depend on it
@@ -322,6 +326,7 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     first = scenario.contacts[0].start if scenario.contacts else com_t[-1] - t0
     fb0, tb0 = base_impulse(0.0, first)
     return {
+        "loop_coverage": loop_coverage(loops, t0, t0 + scenario.duration),
         "bag": str(bag),
         "duration_s": float(com_t[-1] - t0),
         "manipulability_start": float(man[0]) if len(man) else float("nan"),
@@ -337,10 +342,53 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     }
 
 
+#: The facility's loops whose every step the recorded run should hold: topic -> period (ns).
+LOOP_PERIODS_NS = {"/arm/joint_states": round(ARM_DT * 1e9), "/satellite/odom": round(SATELLITE_DT * 1e9)}
+COVERAGE_WARNING = 0.99
+"""A run whose loops hold fewer of their steps than this (a real-time run that missed its deadlines) is flagged."""
+
+
+def _loop_stamps(bag: str | os.PathLike[str]) -> dict[str, list[int]]:
+    """The message times (ns) of the topics of :data:`LOOP_PERIODS_NS` in ``bag`` (header stamps)."""
+    stamps: dict[str, list[int]] = {name: [] for name in LOOP_PERIODS_NS}
+    for topic, _, t_ns, _ in read_messages(bag, topics=list(LOOP_PERIODS_NS), raw=True, log_time_order=False):
+        stamps[topic].append(t_ns)
+    return stamps
+
+
+def loop_coverage(stamps: dict[str, list[int]], t_start: float, t_end: float) -> dict[str, dict[str, float]]:
+    """How many steps of the arm's and the satellite's loops the bag holds while they ran.
+
+    ``stamps``: the message times (ns) of each topic of :data:`LOOP_PERIODS_NS`. Per topic: ``count`` (distinct
+    stamps), ``expected`` (the most steps of its
+    period that fit between the first and the last stamp of either loop, within ``[t_start, t_end]``, s, message
+    time) and ``fraction``. Lockstep and offline runs hold every step (1.0); a real-time run misses the steps its
+    node was late for (the node counts them and publishes nothing for them), so a fraction below 1 means the
+    figures of merit come from a degraded run. A run stopped early is not short: the window ends with it.
+    """
+    lo, hi = round(t_start * 1e9), round(t_end * 1e9)
+    stamps = {name: [t for t in stamps.get(name, []) if lo <= t <= hi] for name in LOOP_PERIODS_NS}
+    seen = [t for ts in stamps.values() for t in (min(ts), max(ts)) if ts]
+    out = {}
+    for name, period in LOOP_PERIODS_NS.items():
+        n = len(set(stamps[name]))
+        expected = (max(seen) - min(seen)) // period + 1 if seen else 0  # grid points of the period that fit
+        out[name] = {"count": n, "expected": expected, "fraction": n / expected if expected else 0.0}
+    return out
+
+
 def format_summary(summaries: dict[str, dict[str, Any]]) -> str:
-    """A table per strategy: one line per contact."""
+    """A table per strategy: one line per contact; a warning first if the run missed steps of its loops."""
     lines = []
     for strategy, s in summaries.items():
+        cov = s.get("loop_coverage", {})
+        short = {name: c for name, c in cov.items() if c["fraction"] < COVERAGE_WARNING}
+        if short:
+            held = ", ".join(f"{name} {100 * c['fraction']:.1f} % ({c['count']} of {c['expected']})"
+                             for name, c in short.items())
+            lines.append(f"WARNING: {strategy}: the bag holds only {held} of the loops' steps: the nodes missed "
+                         "their deadlines (a real-time run on a machine too slow for the suite?), so the figures "
+                         "below are of a degraded run")
         lines.append(f"== {strategy}: manipulability start {s['manipulability_start']:.4f}, min "
                      f"{s['manipulability_min']:.4f} ({100 * s['manipulability_min'] / s['manipulability_start']:.0f}"
                      f" %), CoM final offset {1000 * s['com_final_offset_m']:.1f} mm, base impulse "

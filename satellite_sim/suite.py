@@ -86,8 +86,10 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
         # recorder matched the odometry writer after 33 samples had gone out)
         "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep,
                            "min_state_subscribers": 2 if lockstep else 0},
+        # the joint states' readers: the controller and the recorder, and in real time the contact node too (its
+        # schedule counts from the first joint state, the arm's t = 0)
         "arm_node": {"mode": mode, "effects": scenario.effects_name, "initial_joint_positions": col(joints),
-                     "use_sim_time": False, "start_delay": 1.0, "min_state_subscribers": 2},
+                     "use_sim_time": False, "start_delay": 1.0, "min_state_subscribers": 2 if lockstep else 3},
         "contact_node": {"use_sim_time": lockstep},
     }
     if contacts:

@@ -157,7 +157,7 @@ def test_realtime_contact_rate_and_end(ros):
     # and 6 s, not a single sample arrived (the reader matched late, VOLATILE; or the publisher counted was a
     # previous node's, still in the graph, and this one's start-up took longer than the wait)
     proc = _start("-p", "contact_start:=[3.0]", "-p", "contact_duration:=[1.0]", "-p", "contact_force_x:=[7.0]",
-                  "-p", "contact_force_y:=[0.0]", "-p", "contact_force_z:=[0.0]")
+                  "-p", "contact_force_y:=[0.0]", "-p", "contact_force_z:=[0.0]", "-p", "origin:=startup")
     try:
         _spin_for(ex, 8.0, until=lambda: node.count_publishers("/contact/wrench") > 0)
         _spin_for(ex, 15.0, until=lambda: bool(got) and got[-1][1] == 0.0)
@@ -173,6 +173,47 @@ def test_realtime_contact_rate_and_end(ros):
     assert 500 <= len(got) - 1 <= 1001
     span = (got[-2][0] - got[0][0]) * 1e-9
     assert 0.9 < span < 1.1
+
+
+def test_realtime_schedule_counts_from_the_arms_first_joint_state(ros):
+    """Real time, ``origin: run_start`` (the default): nothing before the arm's first joint state, then the
+    schedule from its stamp. The experiment runner starts this node first and the arm waits several seconds for
+    its participants; counted from this node's start-up a contact at 1 s was over before the arm's t = 0 (seen in
+    ``space-robot experiment --mode realtime``: neither contact of quick.yaml reached the robot)."""
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+
+    from space_robot_control.ros_util import QOS_PUB, QOS_SUB, ns_to_stamp, stamp_to_ns
+
+    node, ex = ros
+    got: list[tuple[int, float]] = []  # (stamp, force x)
+    sub = node.create_subscription(WrenchStamped, "/contact/wrench", lambda m: got.append(
+        (stamp_to_ns(m.header.stamp), m.wrench.force.x)), QOS_SUB)
+    pub = node.create_publisher(JointState, "/arm/joint_states", QOS_PUB)
+    proc = _start("-p", "contact_start:=[0.5]", "-p", "contact_duration:=[0.5]", "-p", "contact_force_x:=[7.0]",
+                  "-p", "contact_force_y:=[0.0]", "-p", "contact_force_z:=[0.0]")
+    try:
+        _spin_for(ex, 30.0, until=lambda: pub.get_subscription_count() > 0
+                  and node.count_publishers("/contact/wrench") > 0)
+        _spin_for(ex, 1.5)  # longer than the contact's start and duration from this node's start-up
+        assert got == [], "published before the run started"
+        js = JointState()
+        origin = time.time_ns() - 200_000_000  # the arm's t = 0, 0.2 s ago: its first sample reaches us late
+        js.header.stamp = ns_to_stamp(origin)
+        pub.publish(js)
+        _spin_for(ex, 15.0, until=lambda: bool(got) and got[-1][1] == 0.0)
+    finally:
+        code, err = _stop(proc)
+        node.destroy_subscription(sub)
+        node.destroy_publisher(pub)
+    assert code in (0, -15), err
+    assert "schedule origin" in err
+    on = [s for s, f in got if f == 7.0]
+    assert on and got[-1][1] == 0.0
+    # the contact lies on [origin + 0.5 s, origin + 1.0 s) of the arm's clock (real time: the stamp is the node's
+    # time of each tick, so within a few ms of the ends on a loaded machine)
+    assert origin + 500_000_000 <= min(on) < origin + 600_000_000
+    assert origin + 900_000_000 < max(on) < origin + 1_000_000_000 <= got[-1][0]
 
 
 @pytest.mark.parametrize(

@@ -192,3 +192,41 @@ def test_summary_does_not_depend_on_when_the_recorder_got_the_manipulability(tmp
     a, b = summarize_bag(bag, scenario), summarize_bag(tmp_path / "shifted", scenario)
     a.pop("bag"), b.pop("bag")
     assert a == b
+
+
+def test_summary_flags_a_run_that_missed_steps_of_its_loops(tmp_path):
+    """A lockstep or offline bag holds every step of the arm's (1 kHz) and the satellite's (250 Hz) loops; a
+    real-time run on a machine too slow for the suite does not (seen here: 310 joint states and 4 odometry
+    messages per second), and its table then says so before the numbers."""
+    from satellite_sim.bag import BagWriter
+    from satellite_sim.experiment import format_summary, run_offline
+    from satellite_sim.scenario import Scenario
+    from satellite_sim.topics import TOPIC_TYPES
+
+    scenario = Scenario.from_dict({"duration": 0.8, "contacts": [
+        {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
+    bag = run_offline(scenario, "com_control", tmp_path / "bag")
+    full = summarize_bag(bag, scenario)
+    assert full["loop_coverage"] == {"/arm/joint_states": {"count": 801, "expected": 801, "fraction": 1.0},
+                                     "/satellite/odom": {"count": 201, "expected": 201, "fraction": 1.0}}
+    assert "WARNING" not in format_summary({"com_control": full})
+    # the same run with the steps a late node would not have published taken out: every 3rd joint state, and
+    # the odometry after the first 0.1 s but for one message at the end
+    writer = BagWriter(tmp_path / "late")
+    for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)}):
+        writer.add_topic(name, TOPIC_TYPES[name])
+    for topic, _, t_ns, data in read_messages(bag, raw=True):
+        k = t_ns // 1_000_000
+        if topic == "/arm/joint_states" and k % 3 == 1:
+            continue
+        if topic == "/satellite/odom" and 100 < k < 800:
+            continue
+        writer.write(topic, data, t_ns)
+    writer.close()
+    late = summarize_bag(tmp_path / "late", scenario)
+    cov = late["loop_coverage"]
+    assert cov["/arm/joint_states"] == {"count": 534, "expected": 801, "fraction": 534 / 801}
+    assert cov["/satellite/odom"] == {"count": 27, "expected": 201, "fraction": 27 / 201}
+    text = format_summary({"com_control": late})
+    assert text.startswith("WARNING: com_control: the bag holds only /arm/joint_states 66.7 % (534 of 801), "
+                           "/satellite/odom 13.4 % (27 of 201)")
