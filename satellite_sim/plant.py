@@ -615,6 +615,11 @@ class SatellitePart:
         return self._t0 + self._jf * self.arm_dt
 
     @property
+    def newest_sample_t(self) -> float:
+        """Time of the newest arm sample received (s); the arm's own time as far as the satellite knows it."""
+        return self._t0 + self._newest * self.arm_dt
+
+    @property
     def base_pose(self) -> np.ndarray:
         """Base pose ``[p (world, m), quat x y z w]`` at ``t`` (true; predicted beyond the frontier); a copy."""
         return self._pose.copy()

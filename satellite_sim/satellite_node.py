@@ -38,7 +38,10 @@ a lockstep run over ROS reproduces the offline split plant bit for bit.
 Real time: a 4 ms wall-clock schedule anchored at the start signal; at each tick the newest valid command is
 held (zero after ``command_timeout``), joint samples that have not arrived within one arm step of the tick are
 extrapolated by the plant (counted), and a tick that starts more than one period late is a deadline miss (its
-odometry is not published, so the misses equal the gaps in the ``/satellite/odom`` stamps).
+odometry is not published, so the misses equal the gaps in the ``/satellite/odom`` stamps). A node more than
+``MAX_CATCH_UP`` ticks behind catches up, without waiting, the ticks whose joint samples are in (the arm's
+message goes out for the last of them only), and moves its schedule on only past the ticks the arm has not
+reached either: the satellite's time stays the arm's, whatever the machine's load.
 """
 
 from __future__ import annotations
@@ -399,12 +402,13 @@ class SatelliteNode(Node):
             t_ns // 1_000_000_000, t_ns % 1_000_000_000,
             np.concatenate((o.position, o.quaternion, self._pose_cov, o.twist, self._twist_cov))))
 
-    def _command_and_send(self, wrench: np.ndarray | None) -> None:
+    def _command_and_send(self, wrench: np.ndarray | None, send: bool = True) -> None:
         assert self.part is not None
         if self._run_id != self._started_run:
             return  # a new run started while this step waited: leave its part untouched
         m = self.part.command(wrench)
-        self.s2a_pub.publish(serialize_float64_multiarray(m.to_array()))
+        if send:
+            self.s2a_pub.publish(serialize_float64_multiarray(m.to_array()))
         self.diag.tick()
 
     def _lockstep_command(self) -> np.ndarray | None:
@@ -510,10 +514,20 @@ class SatelliteNode(Node):
                        max(deadline + grace - time.monotonic(), SAMPLE_WAIT))
             drain(ex, lambda: self.received)  # take what arrived even when behind the schedule
             late = int((time.monotonic() - wall0) / dt) - j  # whole periods behind the schedule
-            if late > MAX_CATCH_UP:  # too far behind to catch up: re-anchor the schedule, honestly counted
-                wall0 += late * dt
-                self.diag.count("overruns")
-                self.diag.count("overrun_steps", late)
+            if late > MAX_CATCH_UP:
+                # Far behind the schedule. The ticks whose joint samples are in are caught up, one per pass of
+                # this loop without waiting (each a miss: no odometry). Only the rest, ticks the arm has not
+                # reached either, is skipped by moving the schedule on (counted). Skipping them all would leave
+                # this part's time behind the arm's for good: its messages would reach the arm older than the
+                # arm's history, and the arm would anchor to a past base state (seen: an overloaded real-time
+                # suite, the satellite 16 s behind after 12 s, the controller diverged).
+                arm_ticks = round(part.newest_sample_t * 1e9) // self.dt_ns  # ticks the arm's samples reach
+                skip = late - max(0, arm_ticks - j)
+                if skip > 0:
+                    wall0 += skip * dt
+                    late -= skip
+                    self.diag.count("overruns")
+                    self.diag.count("overrun_steps", skip)
             self._fill_gap()
             part.advance()
             self._sample_stamps = {s for s in self._sample_stamps if s > need}
@@ -521,7 +535,10 @@ class SatelliteNode(Node):
                 self.diag.count("misses")  # this tick's odometry is not published: a gap in the stamps
             else:
                 self._publish_odom()
-            self._command_and_send(self._realtime_command())
+            # catching up (the arm's samples reach the next tick already): the arm gets only the last of these
+            # messages, the newest state; the older ones would reach it older than its history
+            catching_up = round(part.newest_sample_t * 1e9) >= (part.steps + 1) * self.dt_ns
+            self._command_and_send(self._realtime_command(), send=not catching_up)
             if part.steps % 64 == 0:
                 self._update_diag()
 

@@ -361,6 +361,37 @@ def test_realtime_rates_and_misses_match_stamp_gaps(ros):
         absent = sorted(window - set(idx))
         assert len(absent) == misses, (name, last_a, last_b, misses, absent[:20])
 
+def test_realtime_satellite_catches_up_with_the_arm_after_a_stall(ros):
+    """Real time: a satellite node that stalls (here: SIGSTOP for 0.4 s, 100 ticks) catches its plant up with the
+    arm's samples instead of skipping those ticks, so its time stays the arm's: the arm never has to anchor to a
+    message older than its history (``stale_satellite_messages``). Skipping them left the satellite 0.4 s behind
+    the arm for good (and an overloaded real-time suite 16 s behind after 12 s, its controller diverging)."""
+    import signal
+
+    node, ex = ros
+    client = Client(node, answer=False)
+    sat = start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false")
+    arm = start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite, controller]")
+    try:
+        assert spin(ex, 30.0, until=lambda: len(client.odom) > 0 and len(client.js) > 0), "not running"
+        spin(ex, 1.5)
+        sat.send_signal(signal.SIGSTOP)
+        time.sleep(0.4)
+        sat.send_signal(signal.SIGCONT)
+        n_diag = len(client.diag["arm_node"])
+        # two arm diagnostics after the stall (1 Hz), and a satellite one
+        spin(ex, 10.0, until=lambda: len(client.diag["arm_node"]) >= n_diag + 3)
+        arm_d, sat_d = client.last_diag("arm_node"), client.last_diag("satellite_node")
+    finally:
+        stop(sat, arm)
+        client.close()
+    assert arm_d.get("stale_satellite_messages") == "0", arm_d
+    # the satellite's time is the arm's again: newest odometry against newest joint state, each from its base
+    t_sat = max(client.odom) - int(sat_d["stamp_base_ns"])
+    t_arm = max(client.js) - int(arm_d["stamp_base_ns"])
+    assert abs(t_arm - t_sat) < 100 * MS, (t_arm * 1e-9, t_sat * 1e-9, sat_d)
+
+
 def test_realtime_command_timeout_gives_zero(ros):
     from satellite_sim.plant import SatelliteToArm
 
