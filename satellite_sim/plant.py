@@ -239,7 +239,10 @@ class ArmPart:
     construction.
     """
 
-    HISTORY = 64  # arm steps of own state kept for re-anchoring late satellite messages (64 ms)
+    HISTORY = 1000
+    """Arm steps of own state kept for re-anchoring late satellite messages (1 s): a real-time satellite node that
+    stalled (a loaded machine, a debugger) sends the state of a past tick when it resumes. Anchored with the arm's
+    state of that time it is exact; older ones are anchored as if current and counted (``stale_messages``)."""
 
     def __init__(
         self,

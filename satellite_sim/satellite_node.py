@@ -59,7 +59,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from satellite_sim.effects import FacilityEffects
-from satellite_sim.plant import ArmToSatellite, SatellitePart
+from satellite_sim.plant import ArmPart, ArmToSatellite, SatellitePart
 from space_robot_control.cdr import odometry_cdr, serialize_float64_multiarray
 from space_robot_control.model import SpaceRobotModel
 from space_robot_control.ros_util import (
@@ -514,20 +514,18 @@ class SatelliteNode(Node):
                        max(deadline + grace - time.monotonic(), SAMPLE_WAIT))
             drain(ex, lambda: self.received)  # take what arrived even when behind the schedule
             late = int((time.monotonic() - wall0) / dt) - j  # whole periods behind the schedule
-            if late > MAX_CATCH_UP:
-                # Far behind the schedule. The ticks whose joint samples are in are caught up, one per pass of
-                # this loop without waiting (each a miss: no odometry). Only the rest, ticks the arm has not
-                # reached either, is skipped by moving the schedule on (counted). Skipping them all would leave
-                # this part's time behind the arm's for good: its messages would reach the arm older than the
-                # arm's history, and the arm would anchor to a past base state (seen: an overloaded real-time
-                # suite, the satellite 16 s behind after 12 s, the controller diverged).
-                arm_ticks = round(part.newest_sample_t * 1e9) // self.dt_ns  # ticks the arm's samples reach
-                skip = late - max(0, arm_ticks - j)
-                if skip > 0:
-                    wall0 += skip * dt
-                    late -= skip
-                    self.diag.count("overruns")
-                    self.diag.count("overrun_steps", skip)
+            if late > MAX_CATCH_UP and round(part.newest_sample_t * 1e9) < need:
+                # Far behind the schedule, and the arm has not reached this tick either (its sample did not come
+                # within the wait): move the schedule on, counted. The plant is never moved on without the arm's
+                # samples: a tick whose samples are in is caught up instead, one per pass of this loop without
+                # waiting (each a miss: no odometry). Skipping such ticks would leave this part's time behind the
+                # arm's for good: its messages would reach the arm older than the arm's history, and the arm would
+                # anchor to a past base state (seen: an overloaded real-time suite, the satellite 16 s behind after
+                # 12 s, the controller diverged).
+                wall0 += late * dt
+                self.diag.count("overruns")
+                self.diag.count("overrun_steps", late)
+                late = 0
             self._fill_gap()
             part.advance()
             self._sample_stamps = {s for s in self._sample_stamps if s > need}
@@ -535,10 +533,13 @@ class SatelliteNode(Node):
                 self.diag.count("misses")  # this tick's odometry is not published: a gap in the stamps
             else:
                 self._publish_odom()
-            # catching up (the arm's samples reach the next tick already): the arm gets only the last of these
-            # messages, the newest state; the older ones would reach it older than its history
-            catching_up = round(part.newest_sample_t * 1e9) >= (part.steps + 1) * self.dt_ns
-            self._command_and_send(self._realtime_command(), send=not catching_up)
+            # catching up: the arm gets only the last of these messages, the newest state; the older ones would
+            # reach it older than its history. Caught up means: the arm's samples do not reach the next tick yet
+            # (as far as they are in), and this tick is less than half the arm's history behind the schedule (an
+            # arm on time may be that far ahead, its newest samples still on their way)
+            caught_up = (round(part.newest_sample_t * 1e9) < (part.steps + 1) * self.dt_ns
+                         and late * self.dt_ns <= ArmPart.HISTORY * self.arm_dt_ns // 2)
+            self._command_and_send(self._realtime_command(), send=caught_up)
             if part.steps % 64 == 0:
                 self._update_diag()
 
