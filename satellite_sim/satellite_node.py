@@ -38,10 +38,12 @@ a lockstep run over ROS reproduces the offline split plant bit for bit.
 Real time: a 4 ms wall-clock schedule anchored at the start signal; at each tick the newest valid command is
 held (zero after ``command_timeout``), joint samples that have not arrived within one arm step of the tick are
 extrapolated by the plant (counted), and a tick that starts more than one period late is a deadline miss (its
-odometry is not published, so the misses equal the gaps in the ``/satellite/odom`` stamps). A node more than
-``MAX_CATCH_UP`` ticks behind catches up, without waiting, the ticks whose joint samples are in (the arm's
-message goes out for the last of them only), and moves its schedule on only past the ticks the arm has not
-reached either: the satellite's time stays the arm's, whatever the machine's load.
+odometry is not published, so the misses equal the gaps in the ``/satellite/odom`` stamps). The arm is the
+wall-clock master: when it is behind a tick (its sample not in within the wait, or published more than a period
+after the deadline, per its DDS source timestamp), the schedule moves on by that much (``overruns``,
+``overrun_steps``). The plant never skips a tick: ticks whose samples are in but that this node is late for
+(a stall, a loaded machine) are caught up without waiting (misses), and the arm gets the message of the last
+of them only. So the satellite's time stays the arm's, whatever the machine's load.
 """
 
 from __future__ import annotations
@@ -92,7 +94,6 @@ SAT_CONFIG_TOPIC = "/sim/satellite_config"
 CONFIG_FIELDS = ("period", "mass", "ixx", "iyy", "izz", "ixy", "ixz", "iyz", "px", "py", "pz", "qx", "qy", "qz", "qw",
                  "vx", "vy", "vz", "wx", "wy", "wz")
 MODES = ("lockstep", "realtime")
-MAX_CATCH_UP = 5  # real time: ticks behind the wall clock beyond which the schedule is re-anchored (counted)
 SAMPLE_WAIT = 0.02  # s, real time: longest wait for the arm's sample of a tick before predicting it
 EFFECTS = ("ideal", "facility")
 
@@ -246,6 +247,7 @@ class SatelliteNode(Node):
         self._start_stamp_ns = 0
         self._started_run = 0
         self._sample_stamps: set[int] = set()
+        self._sample_source: dict[int, int] = {}
 
         self.odom_pub = self.create_publisher(Odometry, ODOM_TOPIC, QOS_PUB)
         self.s2a_pub = self.create_publisher(Float64MultiArray, SAT_TO_ARM_TOPIC, QOS_COUPLING)
@@ -315,7 +317,8 @@ class SatelliteNode(Node):
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_wrench_cmd", f"malformed wrench_cmd ({exc})")
 
-    def _on_arm(self, msg: Float64MultiArray) -> None:
+    def _on_arm(self, msg: Float64MultiArray, info: dict[str, Any]) -> None:
+        """One /sim/arm_to_satellite message; ``info``: its MessageInfo (two arguments: rclpy passes it)."""
         self.received += 1
         try:
             data = np.asarray(msg.data, dtype=float)
@@ -326,8 +329,13 @@ class SatelliteNode(Node):
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_coupling", f"bad {ARM_TO_SAT_TOPIC} message ({exc})")
             return
+        src = (info or {}).get("source_timestamp")  # the arm's publication (system clock, ns): real time
         for m in samples:  # one sample, or (lockstep) the samples of a satellite period, oldest first
             self._on_arm_sample(m)
+            if src and not self.lockstep and self.part is not None:
+                t_ns = round(m.t * 1e9)
+                if t_ns % self.dt_ns == 0:
+                    self._sample_source[t_ns] = src
 
     def _on_arm_sample(self, m: ArmToSatellite) -> None:
         t_ns = round(m.t * 1e9)
@@ -384,6 +392,7 @@ class SatelliteNode(Node):
         self.part = SatellitePart(self.robot, q0, v0, dt=self.dt_ns * 1e-9, arm_dt=m.dt, effects=self.effects)
         self.arm_dt_ns = round(m.dt * 1e9)
         self._sample_stamps = set()
+        self._sample_source: dict[int, int] = {}  # real time: tick sample stamp -> its DDS source timestamp (ns)
         self._recent: dict[int, ArmToSatellite] = {0: m}
         self.cmd_inbox.clear()
         self._run_id += 1
@@ -513,22 +522,30 @@ class SatelliteNode(Node):
             spin_until(ex, lambda need=need: need in self._sample_stamps,
                        max(deadline + grace - time.monotonic(), SAMPLE_WAIT))
             drain(ex, lambda: self.received)  # take what arrived even when behind the schedule
+            # The arm is the wall-clock master and this node follows it. When the arm is behind this tick (its
+            # sample of the tick not in after the wait, or published more than a period after the deadline: the
+            # arm's own misses and overruns), the schedule moves on by that much, counted as overrun steps; what
+            # is left is this node's own lateness: a miss. The plant itself never skips a tick: one whose samples
+            # are in but late because this node was (a stall, a loaded machine) is caught up, one per pass of
+            # this loop without waiting. Skipping it would leave this part's time behind the arm's for good, its
+            # messages older than the arm's history (seen: an overloaded real-time suite, the satellite 16 s
+            # behind after 12 s, the controller diverged); following the arm's schedule by the original one
+            # instead made every tick a miss once the arm had overrun (no odometry at all).
+            reached = round(part.newest_sample_t * 1e9) >= need
+            src = self._sample_source.pop(need, None)
+            if not reached or src is not None:
+                ref = time.monotonic() if not reached else src * 1e-9 + (time.monotonic() - time.time())
+                arm_late = int((ref - deadline - grace) / dt)  # whole periods the arm is behind this tick
+                if arm_late > 0:
+                    wall0 += arm_late * dt
+                    self.diag.count("overruns")
+                    self.diag.count("overrun_steps", arm_late)
             late = int((time.monotonic() - wall0) / dt) - j  # whole periods behind the schedule
-            if late > MAX_CATCH_UP and round(part.newest_sample_t * 1e9) < need:
-                # Far behind the schedule, and the arm has not reached this tick either (its sample did not come
-                # within the wait): move the schedule on, counted. The plant is never moved on without the arm's
-                # samples: a tick whose samples are in is caught up instead, one per pass of this loop without
-                # waiting (each a miss: no odometry). Skipping such ticks would leave this part's time behind the
-                # arm's for good: its messages would reach the arm older than the arm's history, and the arm would
-                # anchor to a past base state (seen: an overloaded real-time suite, the satellite 16 s behind after
-                # 12 s, the controller diverged).
-                wall0 += late * dt
-                self.diag.count("overruns")
-                self.diag.count("overrun_steps", late)
-                late = 0
             self._fill_gap()
             part.advance()
             self._sample_stamps = {s for s in self._sample_stamps if s > need}
+            for k in [k for k in self._sample_source if k <= need]:
+                del self._sample_source[k]
             if late >= 1:
                 self.diag.count("misses")  # this tick's odometry is not published: a gap in the stamps
             else:

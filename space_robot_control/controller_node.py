@@ -51,7 +51,8 @@ count equals the gaps in the command stamps. Ticks without a new joint state cou
 Watchdog
 --------
 When the newest good ``/arm/joint_states`` or ``/satellite/odom`` is older than ``state_timeout`` (lockstep:
-by message stamps, against the stamp being answered; real time: the node's clock), or the message being
+by message stamps, against the stamp being answered; real time: received longer ago than that, by the node's
+clock: the simulator's stamps lag the wall clock after it overran and paused), or the message being
 answered is malformed (NaN/inf, wrong joint count, unknown joint names, non-unit quaternion, wrong frame), the
 node commands zero joint torque and zero base wrench (free floating, the safe state in orbit), reports the
 reason in diagnostics (``watchdog``) and resumes by itself with the next good inputs. Malformed messages are
@@ -127,7 +128,7 @@ longer than the control period; ``stale_input_ticks``: real-time ticks that reus
 class _Sample:
     """One received state: stamp (ns and the message's Time object), parsed arrays, bookkeeping flags."""
 
-    __slots__ = ("answered", "arrays", "bad", "stamp", "t_ns")
+    __slots__ = ("answered", "arrays", "bad", "rx_ns", "stamp", "t_ns")
 
     def __init__(self, t_ns: int, stamp: Any, arrays: tuple[np.ndarray, ...] | None, bad: bool = False) -> None:
         self.t_ns = t_ns
@@ -135,6 +136,7 @@ class _Sample:
         self.arrays = arrays
         self.bad = bad
         self.answered = False
+        self.rx_ns = 0  # real time: the node's clock when it was received (the watchdog's reference)
 
 
 def _check_unit_quaternion(values: list[float]) -> str | None:
@@ -416,6 +418,7 @@ class ControllerNode(Node):
         self._last_joint_ns = t
         self._good_joints.append(t)
         if self.mode == "realtime":
+            sample.rx_ns = self.get_clock().now().nanoseconds
             self._rt_joint = sample
             self._rt_bad_joint = False
             return
@@ -455,6 +458,7 @@ class ControllerNode(Node):
         self._last_odom_ns = t
         self._good_odoms.append(t)
         if self.mode == "realtime":
+            sample.rx_ns = self.get_clock().now().nanoseconds
             self._rt_odom = sample
             self._rt_bad_odom = False
             return
@@ -625,9 +629,11 @@ class ControllerNode(Node):
             reason = "malformed_joint_states"
         elif self._rt_bad_odom:
             reason = "malformed_odom"
-        elif now_ns - j.t_ns > self._timeout_ns:
+        # by the time of receipt: the simulator's stamps lag the wall clock by whatever it had to skip when it
+        # overran (its time pauses), and a run of real-time inputs must not look stale for that
+        elif now_ns - j.rx_ns > self._timeout_ns:
             reason = "stale_joint_states"
-        elif now_ns - o.t_ns > self._timeout_ns:
+        elif now_ns - o.rx_ns > self._timeout_ns:
             reason = "stale_odom"
         if j is not None and j.answered:
             self.diag.count("stale_input_ticks")

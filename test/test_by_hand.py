@@ -125,7 +125,8 @@ def test_wall_clock_recorder_and_contact_node_warn_when_clock_is_published(ros, 
     pub = node.create_publisher(Clock, "/clock", QOS_CLOCK)
     try:
         msg = Clock()
-        # until both have matched the publisher and run their 1 Hz check twice (at most 60 s, however slow)
+        # until both are up (the recorder matched to this /clock writer, the contact node's schedule seen) and
+        # have run their 1 Hz checks three times (at most 60 s, however slow the machine)
         t_end = time.monotonic() + 60.0
         seen = time.monotonic()
         k = 0
@@ -134,9 +135,9 @@ def test_wall_clock_recorder_and_contact_node_warn_when_clock_is_published(ros, 
             msg.clock.sec, msg.clock.nanosec = divmod(k * 10_000_000, NS)
             pub.publish(msg)
             executor.spin_once(timeout_sec=0.01)
-            if pub.get_subscription_count() < 1 or node.count_subscribers("/clock") < 1:
+            if pub.get_subscription_count() < 1 or node.count_publishers("/sim/contact_schedule") < 1:
                 seen = time.monotonic()
-            elif time.monotonic() - seen > 2.5:
+            elif time.monotonic() - seen > 3.5:
                 break
     finally:
         node.destroy_publisher(pub)
