@@ -392,7 +392,7 @@ class SatelliteNode(Node):
         self.part = SatellitePart(self.robot, q0, v0, dt=self.dt_ns * 1e-9, arm_dt=m.dt, effects=self.effects)
         self.arm_dt_ns = round(m.dt * 1e9)
         self._sample_stamps = set()
-        self._sample_source: dict[int, int] = {}  # real time: tick sample stamp -> its DDS source timestamp (ns)
+        self._sample_source = {}  # real time: tick sample stamp -> its DDS source timestamp (ns)
         self._recent: dict[int, ArmToSatellite] = {0: m}
         self.cmd_inbox.clear()
         self._run_id += 1
