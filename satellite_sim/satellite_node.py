@@ -95,6 +95,8 @@ CONFIG_FIELDS = ("period", "mass", "ixx", "iyy", "izz", "ixy", "ixz", "iyz", "px
                  "vx", "vy", "vz", "wx", "wy", "wz")
 MODES = ("lockstep", "realtime")
 SAMPLE_WAIT = 0.02  # s, real time: longest wait for the arm's sample of a tick before predicting it
+PREDICTION_LIMIT_NS = 100_000_000
+"""Real time: the farthest (ns) a tick is computed ahead of the arm's newest sample; beyond it the node waits."""
 EFFECTS = ("ideal", "facility")
 
 
@@ -540,6 +542,11 @@ class SatelliteNode(Node):
                     wall0 += arm_late * dt
                     self.diag.count("overruns")
                     self.diag.count("overrun_steps", arm_late)
+            if not reached and need - round(part.newest_sample_t * 1e9) > PREDICTION_LIMIT_NS:
+                # the arm is silent (stopped, or stalled): wait for it instead of predicting ever farther ahead of
+                # its last sample (each tick would cost more than the one before: seen after the arm stopped)
+                self.diag.count("arm_silent_waits")
+                continue
             late = int((time.monotonic() - wall0) / dt) - j  # whole periods behind the schedule
             self._fill_gap()
             part.advance()

@@ -392,6 +392,42 @@ def test_realtime_satellite_catches_up_with_the_arm_after_a_stall(ros):
     assert abs(t_arm - t_sat) < 100 * MS, (t_arm * 1e-9, t_sat * 1e-9, sat_d)
 
 
+def test_realtime_satellite_waits_for_a_silent_arm(ros):
+    """Real time: while the arm is stopped (SIGSTOP, 3 s) the satellite predicts at most PREDICTION_LIMIT_NS
+    ahead of the arm's last sample and then waits; when the arm resumes, so does the coupling. Before, each tick
+    predicted 4 ms farther than the one before (seen: 87 362 predicted samples 3 s after a run's arm stopped)."""
+    import signal
+
+    from satellite_sim.satellite_node import PREDICTION_LIMIT_NS
+
+    node, ex = ros
+    client = Client(node, answer=False)
+    sat = start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false")
+    arm = start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite, controller]")
+    try:
+        assert spin(ex, 30.0, until=lambda: len(client.odom) > 0 and len(client.js) > 0), "not running"
+        spin(ex, 1.0)
+        arm.send_signal(signal.SIGSTOP)
+        spin(ex, 3.0)
+        n_odom = len(client.odom)
+        arm.send_signal(signal.SIGCONT)
+        n_diag = len(client.diag["satellite_node"])
+        spin(ex, 10.0, until=lambda: len(client.diag["satellite_node"]) >= n_diag + 3)
+        sat_d = client.last_diag("satellite_node")
+    finally:
+        stop(sat, arm)
+        client.close()
+    predicted = int(sat_d.get("predicted_samples", "0"))
+    limit = PREDICTION_LIMIT_NS // MS  # samples ahead of the arm's last one at most
+    # ticks predicted while the arm was silent: 4, 8, ... up to the limit, once each (and a few 4 ms ones under
+    # load before and after): far below what 3 s of ever farther predictions made
+    assert predicted <= limit * (limit // 4 + 1) // 2 + 2000, sat_d
+    assert int(sat_d.get("arm_silent_waits", "0")) > 0, sat_d
+    assert len(client.odom) > n_odom, "the odometry resumes with the arm"
+    # (the arm itself, stopped for 3 s, then counts a few stale satellite messages: 5 in two runs, with and without
+    # the limit; not asserted here)
+
+
 def test_realtime_command_timeout_gives_zero(ros):
     from satellite_sim.plant import SatelliteToArm
 
