@@ -43,7 +43,8 @@ wall-clock master: when it is behind a tick (its sample not in within the wait, 
 after the deadline, per its DDS source timestamp), the schedule moves on by that much (``overruns``,
 ``overrun_steps``). The plant never skips a tick: ticks whose samples are in but that this node is late for
 (a stall, a loaded machine) are caught up without waiting (misses), and the arm gets the message of the last
-of them only. So the satellite's time stays the arm's, whatever the machine's load.
+of them only. So the satellite's time stays the arm's, whatever the machine's load. A tick is computed at most
+``PREDICTION_LIMIT_NS`` ahead of the arm's newest sample: past that (the arm stopped or stalled) the node waits.
 """
 
 from __future__ import annotations
