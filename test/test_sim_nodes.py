@@ -361,6 +361,19 @@ def test_realtime_rates_and_misses_match_stamp_gaps(ros):
         absent = sorted(window - set(idx))
         assert len(absent) == misses, (name, last_a, last_b, misses, absent[:20])
 
+def start_realtime_pair(node, ex) -> tuple[Client, subprocess.Popen, subprocess.Popen]:
+    """A listening client, and the real-time satellite and arm nodes, once both publish (the client is the
+    controller the arm waits for)."""
+    client = Client(node, answer=False)
+    sat = start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false")
+    arm = start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite, controller]")
+    if not spin(ex, 30.0, until=lambda: len(client.odom) > 0 and len(client.js) > 0):
+        stop(sat, arm)
+        client.close()
+        raise AssertionError("the real-time satellite and arm did not start publishing within 30 s")
+    return client, sat, arm
+
+
 def test_realtime_satellite_catches_up_with_the_arm_after_a_stall(ros):
     """Real time: a satellite node that stalls (here: SIGSTOP for 0.4 s, 100 ticks) catches its plant up with the
     arm's samples instead of skipping those ticks, so its time stays the arm's: the arm never has to anchor to a
@@ -369,11 +382,8 @@ def test_realtime_satellite_catches_up_with_the_arm_after_a_stall(ros):
     import signal
 
     node, ex = ros
-    client = Client(node, answer=False)
-    sat = start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false")
-    arm = start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite, controller]")
+    client, sat, arm = start_realtime_pair(node, ex)
     try:
-        assert spin(ex, 30.0, until=lambda: len(client.odom) > 0 and len(client.js) > 0), "not running"
         spin(ex, 1.5)
         sat.send_signal(signal.SIGSTOP)
         time.sleep(0.4)
@@ -401,11 +411,8 @@ def test_realtime_satellite_waits_for_a_silent_arm(ros):
     from satellite_sim.satellite_node import PREDICTION_LIMIT_NS
 
     node, ex = ros
-    client = Client(node, answer=False)
-    sat = start("satellite_node", "satellite.yaml", "-p", "mode:=realtime", "-p", "use_sim_time:=false")
-    arm = start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite, controller]")
+    client, sat, arm = start_realtime_pair(node, ex)
     try:
-        assert spin(ex, 30.0, until=lambda: len(client.odom) > 0 and len(client.js) > 0), "not running"
         spin(ex, 1.0)
         arm.send_signal(signal.SIGSTOP)
         spin(ex, 3.0)
