@@ -360,11 +360,11 @@ def loop_coverage(stamps: dict[str, list[int]], t_start: float, t_end: float) ->
     """How many steps of the arm's and the satellite's loops the bag holds while they ran.
 
     ``stamps``: the message times (ns) of each topic of :data:`LOOP_PERIODS_NS`. Per topic: ``count`` (distinct
-    stamps), ``expected`` (the most steps of its
-    period that fit between the first and the last stamp of either loop, within ``[t_start, t_end]``, s, message
-    time) and ``fraction``. Lockstep and offline runs hold every step (1.0); a real-time run misses the steps its
-    node was late for (the node counts them and publishes nothing for them), so a fraction below 1 means the
-    figures of merit come from a degraded run. A run stopped early is not short: the window ends with it.
+    stamps), ``expected`` (the most steps of its period that fit between the first and the last stamp of either
+    loop, within ``[t_start, t_end]``, s, message time) and ``fraction``. Lockstep and offline runs hold every
+    step (1.0); a real-time run misses the steps its node was late for (the node counts them and publishes
+    nothing for them), so a fraction below 1 means the figures of merit come from a degraded run. A run stopped
+    early is not short: the window ends with it.
     """
     lo, hi = round(t_start * 1e9), round(t_end * 1e9)
     stamps = {name: [t for t in stamps.get(name, []) if lo <= t <= hi] for name in LOOP_PERIODS_NS}

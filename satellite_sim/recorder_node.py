@@ -167,7 +167,7 @@ class RecorderNode(Node):
         self._sub_qos: dict[str, QoSProfile] = {}
         self._types: dict[str, str] = {}
         self.received: dict[str, int] = {}
-        self._warned_clock = False
+        self._clock_checked = False  # the time source is checked once, at the first /clock recorded
         self.written: dict[str, int] = {}
         self.lost: dict[str, int] = {}
         self.sequence_gaps: dict[str, int] = {}
@@ -212,10 +212,10 @@ class RecorderNode(Node):
         Then the topics without a header stamp and ``/diagnostics`` are logged at wall-clock receipt times
         (seconds since 1970) and the stamped ones at their simulated stamps: one bag, two clocks.
         """
-        if self._warned_clock or not self.received.get("/clock"):
+        if self._clock_checked or not self.received.get("/clock"):
             return
+        self._clock_checked = True
         if not self.get_parameter("use_sim_time").value:
-            self._warned_clock = False
             self.get_logger().warning(
                 "recording /clock with use_sim_time false: the topics without a header stamp are logged at "
                 "wall-clock receipt times, the stamped ones at simulated time; set use_sim_time: true for a lockstep "

@@ -332,7 +332,7 @@ class SatelliteNode(Node):
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_coupling", f"bad {ARM_TO_SAT_TOPIC} message ({exc})")
             return
-        src = (info or {}).get("source_timestamp")  # the arm's publication (system clock, ns): real time
+        src = info.get("source_timestamp")  # the arm's publication (system clock, ns): real time
         for m in samples:  # one sample, or (lockstep) the samples of a satellite period, oldest first
             self._on_arm_sample(m)
             if src and not self.lockstep and self.part is not None:

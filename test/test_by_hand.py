@@ -142,5 +142,5 @@ def test_wall_clock_recorder_and_contact_node_warn_when_clock_is_published(ros, 
     finally:
         node.destroy_publisher(pub)
         logs = {name: stop_node(p) for name, p in procs.items()}
-    assert "recording /clock with use_sim_time false" in logs["recorder"][1]
+    assert logs["recorder"][1].count("recording /clock with use_sim_time false") == 1
     assert logs["contact"][1].count("/clock is published (a lockstep simulation)") == 1
