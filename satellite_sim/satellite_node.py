@@ -549,6 +549,7 @@ class SatelliteNode(Node):
                 self.diag.count("arm_silent_waits")
                 continue
             late = int((time.monotonic() - wall0) / dt) - j  # whole periods behind the schedule
+            self.diag.set("behind_ticks", late)  # the backlog still to catch up (ticks computed late, not skipped)
             self._fill_gap()
             part.advance()
             self._sample_stamps = {s for s in self._sample_stamps if s > need}

@@ -341,9 +341,12 @@ def test_realtime_rates_and_misses_match_stamp_gaps(ros):
         assert span >= 5.0 - 1e-3, (name, span)
         steps = int(last["steps"]) - int(first["steps"])
         overrun = int(last.get("overrun_steps", "0")) - int(first.get("overrun_steps", "0"))
+        # a satellite behind its schedule catches the ticks up later (behind_ticks: its backlog at the report)
+        backlog = int(last.get("behind_ticks", "0")) - int(first.get("behind_ticks", "0"))
         # the schedule holds the nominal rate to 2 %, except for steps an overloaded machine could not compute,
-        # which the node must report (overrun_steps): what it did plus what it reported fills the wall clock
-        assert abs((steps + overrun) / span / nominal - 1.0) < 0.02, (name, steps, overrun, span)
+        # which the node must report (overrun_steps, behind_ticks): what it did plus what it reported fills the
+        # wall clock
+        assert abs((steps + overrun + backlog) / span / nominal - 1.0) < 0.02, (name, steps, overrun, backlog, span)
         assert steps / span > 0.5 * nominal, (name, steps / span)  # generous: the mode runs (machine-dependent)
     # misses honestly counted: between two diagnostics A and B (the snapshot) every step either was published or
     # counted a miss. A is the first diagnostics sent >= 1 s after this client got its first message of that node
