@@ -56,8 +56,16 @@ def test_shipped_params_files_give_one_time_base(ros, tmp_path):
     sub = node.create_subscription(Clock, "/clock", lambda m: newest.__setitem__(
         0, m.clock.sec * NS + m.clock.nanosec), QOS_CLOCK)
     bag = tmp_path / "bag"
-    procs = {name: _start(name, module, extra, bag) for name, module, extra in NODES}
+    # as the README says: the recorder and the contact node first (the arm waits only for the satellite and the
+    # controller), the others once the contact's writer and the recorder's reader are in the graph
+    procs = {name: _start(name, module, extra, bag) for name, module, extra in NODES[:2]}
     try:
+        up = time.monotonic() + 60.0
+        while (node.count_publishers("/contact/wrench") < 1 or node.count_subscribers("/contact/wrench") < 1
+               or node.count_publishers("/sim/contact_schedule") < 1) and time.monotonic() < up:
+            executor.spin_once(timeout_sec=0.1)
+        time.sleep(1.0)  # discovery settles: the recorder matched to the contact's writer
+        procs.update({name: _start(name, module, extra, bag) for name, module, extra in NODES[2:]})
         deadline = time.monotonic() + 120.0
         while newest[0] < 1.0 * NS and time.monotonic() < deadline:  # 1 s simulated, however slow the machine
             executor.spin_once(timeout_sec=0.1)
