@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import select
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,3 +31,21 @@ def stop_node(proc: subprocess.Popen) -> tuple[int, str]:
             proc.kill()
             proc.wait()
     return proc.returncode, proc.stderr.read() if proc.stderr else ""
+
+
+def wait_for_stderr(proc: subprocess.Popen, text: str, timeout: float) -> str:
+    """Read ``proc``'s stderr until a line containing ``text`` (``AssertionError`` after ``timeout`` s or at EOF);
+    returns what was read. Reads the pipe's file descriptor directly, so nothing is left in a Python buffer: a
+    later ``proc.stderr.read()`` gets the rest."""
+    assert proc.stderr is not None
+    fd = proc.stderr.fileno()
+    got = b""
+    deadline = time.monotonic() + timeout
+    while text.encode() not in got:
+        left = deadline - time.monotonic()
+        assert left > 0, f"no {text!r} on stderr within {timeout} s; got: {got.decode(errors='replace')[-2000:]}"
+        if select.select([fd], [], [], left)[0]:
+            chunk = os.read(fd, 65536)
+            assert chunk, f"stderr closed before {text!r}; got: {got.decode(errors='replace')[-2000:]}"
+            got += chunk
+    return got.decode(errors="replace")

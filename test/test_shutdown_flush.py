@@ -25,7 +25,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from nodeproc import ROOT, start_node, stop_node
+from nodeproc import ROOT, start_node, stop_node, wait_for_stderr
 
 CONFIG = ROOT / "config"
 
@@ -163,19 +163,22 @@ def test_sigint_waits_for_a_frozen_reader_to_acknowledge():
 
 
 def test_a_second_sigint_cuts_the_wait_short():
-    """With the reader frozen for good, a second SIGINT ends the wait at once (else it lasts FLUSH_TIMEOUT, 5 s)."""
+    """With the reader frozen for good, the node says it waits and how to cut the wait short, and a second SIGINT
+    ends the wait at once (else it lasts FLUSH_TIMEOUT, 5 s)."""
     with frozen_reader_setup() as (reader, arm, _):
         reader.send_signal(signal.SIGSTOP)
         time.sleep(0.2)
         arm.send_signal(signal.SIGINT)
-        time.sleep(0.3)
+        # the second signal only once the first one's wait has begun: two signals that both arrive before the
+        # node's Python handler runs are one call of it (CPython keeps one pending flag per signal)
+        wait_for_stderr(arm, "a second Ctrl-C", timeout=10)
         assert arm.poll() is None, "the arm node did not wait for the frozen reader"
         t_second = time.monotonic()
         arm.send_signal(signal.SIGINT)
         code = arm.wait(timeout=10)
         after_second = time.monotonic() - t_second
     assert code == 0
-    # the flush had 4.7 s left; the exit itself (destroying the node, rclpy shutdown) takes a few 100 ms
+    # the flush had most of its 5 s left; the exit itself (destroying the node, rclpy shutdown) takes a few 100 ms
     assert after_second < 1.2, after_second
 
 
