@@ -938,7 +938,9 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     def on_signal(count: int) -> None:
         if count == 1 and node is not None:
-            def waiting(topic: str, seconds: float, log: Any = node.get_logger()) -> None:
+            log = node.get_logger()
+
+            def waiting(topic: str, seconds: float) -> None:
                 log.info(f"stopping: waiting up to {seconds:.1f} s for the reliable readers of {topic} (and of the "
                          "node's other topics) to acknowledge; a second Ctrl-C (SIGINT/SIGTERM) stops at once")
 
