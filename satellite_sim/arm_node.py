@@ -329,7 +329,7 @@ class ArmNode(Node):
             return None
         spin_until(self.executor_, lambda: self.cmd_inbox.has(t_ns), self.params["lockstep_timeout"])
         tau = self.cmd_inbox.take(t_ns)
-        if tau is None:
+        if tau is None and self.context.ok():  # (a stop signal ends the wait: that is no miss)
             self.diag.count("misses")
             self.get_logger().warning(f"no effort_cmd stamped {t_ns * 1e-9:.3f} s within lockstep_timeout: zero "
                                       "torque", throttle_duration_sec=1.0)
@@ -379,6 +379,8 @@ class ArmNode(Node):
                 timeout = max(params["coupling_timeout"], params["startup_timeout"] if part.steps == 0 else 0.0)
                 spin_until(ex, lambda t=t: self.sat_inbox.has(t), timeout)
                 m = self.sat_inbox.take(t)
+                if m is None and not self.context.ok():
+                    break  # a stop signal ended the wait: no step after it, and no miss
                 if m is None:
                     self.diag.count("coupling_misses")
                     self.get_logger().error(f"no satellite message for t = {t * 1e-9:.3f} s within coupling_timeout; "
@@ -387,6 +389,8 @@ class ArmNode(Node):
                 else:
                     part.receive(m)
             tau = self._lockstep_command(t)
+            if not self.context.ok():
+                break
             coupling = part.step(tau, self._contact(t))
             self._publish(coupling)
             self.diag.tick()

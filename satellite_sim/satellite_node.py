@@ -431,7 +431,7 @@ class SatelliteNode(Node):
             return None
         spin_until(self.executor_, lambda: self.cmd_inbox.has(t), self.params["lockstep_timeout"])
         w = self.cmd_inbox.take(t)
-        if w is None:
+        if w is None and self.context.ok():  # (a stop signal ends the wait: that is no miss)
             self.diag.count("misses")
             self.get_logger().warning(f"no wrench_cmd stamped {t * 1e-9:.3f} s within lockstep_timeout: zero wrench",
                                       throttle_duration_sec=1.0)

@@ -116,6 +116,11 @@ def test_experiment_lockstep_end_to_end(tmp_path):
         assert info.returncode == 0, info.stdout[-3000:]
         assert bag_info(out / strategy)["duration_s"] < 20.0
         assert (out / "logs" / strategy / "recorder_node.log").is_file()
+        # the lockstep protocol held to the end: no wait for a command or a coupling message timed out, not even
+        # the last one, which the runner's stop ends (that was logged as a miss and an error)
+        for node in ("arm_node", "satellite_node"):
+            log = (out / "logs" / strategy / f"{node}.log").read_text()
+            assert "_timeout" not in log, log[-2000:]
         assert (out / "params" / strategy / "controller_node.yaml").is_file()
 
 
