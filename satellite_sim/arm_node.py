@@ -159,7 +159,8 @@ class ArmNode(Node):
         self.received = 0  # messages taken by the callbacks (for drain())
         self.diag = Diagnostics(self, expected_rate=p["rate"],
                                 warn_keys=("misses", "dropped_effort_cmd", "dropped_contact", "dropped_coupling",
-                                           "coupling_misses", "command_timeouts"))
+                                           "coupling_misses", "command_timeouts"),
+                                refresh=self._update_diag)
         self.executor_ = LeanExecutor()
         self.executor_.add_node(self)
         self._js_cdr = JointStateCdr("", self.joint_names)
@@ -347,7 +348,8 @@ class ArmNode(Node):
         return inbox.latest_value
 
     def _update_diag(self) -> None:
-        assert self.part is not None
+        if self.part is None:
+            return
         self.diag.set("sim_time_s", f"{self._t_ns() * 1e-9:.3f}")
         self.diag.set("stale_satellite_messages", self.part.stale_messages)
         self.diag.set("satellite_present", self.satellite_present)
@@ -394,8 +396,6 @@ class ArmNode(Node):
             coupling = part.step(tau, self._contact(t))
             self._publish(coupling)
             self.diag.tick()
-            if part.steps % 256 == 0:
-                self._update_diag()
 
     def _run_realtime(self) -> None:
         part = self.part
@@ -422,8 +422,6 @@ class ArmNode(Node):
             else:
                 self._publish(coupling)
             self.diag.tick()
-            if part.steps % 256 == 0:
-                self._update_diag()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -327,6 +327,7 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     fb0, tb0 = base_impulse(0.0, first)
     return {
         "loop_coverage": loop_coverage(loops, t0, t0 + scenario.duration),
+        "node_health": node_health(bag),
         "bag": str(bag),
         "duration_s": float(com_t[-1] - t0),
         "manipulability_start": float(man[0]) if len(man) else float("nan"),
@@ -377,6 +378,47 @@ def loop_coverage(stamps: dict[str, list[int]], t_start: float, t_end: float) ->
     return out
 
 
+#: Counters of each node that a run following its protocol leaves at zero (besides every ``dropped_*``: malformed
+#: input dropped): a lockstep wait that timed out, a step answered with zero commands, a message out of order.
+#: In real time the deadline counters (``misses``, ``overruns``) grow on a machine too slow for the suite.
+FAULT_COUNTERS: dict[str, tuple[str, ...]] = {
+    "arm_node": ("misses", "coupling_misses", "command_timeouts", "overruns", "stale_satellite_messages"),
+    "satellite_node": ("misses", "interpolated_samples", "command_timeouts", "overruns", "restarts"),
+    "controller_node": ("watchdog_zero_commands", "watchdog_zero_wrenches", "abandoned_steps", "unmatched_odom",
+                        "compute_errors", "late_wrench_records", "time_resets", "deadline_misses"),
+    "contact_node": (),
+}
+
+
+def node_health(bag: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
+    """The fault counters of each node of a run over ROS, from the last ``/diagnostics`` status it recorded.
+
+    Per node of :data:`FAULT_COUNTERS` that published: ``final`` (the status is the one the node publishes when
+    told to stop, with its totals; otherwise its last 1 Hz report, which misses up to its last second) and
+    ``faults`` (the counters of :data:`FAULT_COUNTERS` and ``dropped_*`` that are not zero). Empty for a bag
+    without ``/diagnostics`` (an offline run: no nodes).
+    """
+    last: dict[str, dict[str, str]] = {}
+    for _, _, _, msg in read_messages(bag, topics=["/diagnostics"]):
+        for st in msg.status:
+            name = st.name.rsplit("/", 1)[-1]
+            if name in FAULT_COUNTERS:
+                last[name] = {kv.key: kv.value for kv in st.values}
+    out: dict[str, dict[str, Any]] = {}
+    for name, values in last.items():
+        faults = {}
+        for key, value in values.items():
+            if key in FAULT_COUNTERS[name] or key.startswith("dropped_"):
+                try:
+                    n = int(value)
+                except ValueError:
+                    continue
+                if n:
+                    faults[key] = n
+        out[name] = {"final": values.get("final") == "true", "faults": faults}
+    return out
+
+
 def format_summary(summaries: dict[str, dict[str, Any]]) -> str:
     """A table per strategy: one line per contact; a warning first if the run missed steps of its loops."""
     lines = []
@@ -389,6 +431,16 @@ def format_summary(summaries: dict[str, dict[str, Any]]) -> str:
             lines.append(f"WARNING: {strategy}: the bag holds only {held} of the loops' steps: the nodes missed "
                          "their deadlines (a real-time run on a machine too slow for the suite?), so the figures "
                          "below are of a degraded run")
+        health = s.get("node_health", {})
+        faults = "; ".join(f"{name} " + ", ".join(f"{k}={v}" for k, v in sorted(h["faults"].items()))
+                           for name, h in sorted(health.items()) if h["faults"])
+        if faults:
+            lines.append(f"WARNING: {strategy}: the nodes counted faults ({faults}; their logs say when): the "
+                         "figures below are of a run that did not follow its protocol throughout")
+        partial = [name for name, h in sorted(health.items()) if not h["final"]]
+        if partial:
+            lines.append(f"note: {strategy}: no final /diagnostics of {', '.join(partial)} in the bag (stopped "
+                         "abruptly?): their counts above end at their last 1 Hz report")
         lines.append(f"== {strategy}: manipulability start {s['manipulability_start']:.4f}, min "
                      f"{s['manipulability_min']:.4f} ({100 * s['manipulability_min'] / s['manipulability_start']:.0f}"
                      f" %), CoM final offset {1000 * s['com_final_offset_m']:.1f} mm, base impulse "

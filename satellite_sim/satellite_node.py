@@ -262,7 +262,8 @@ class SatelliteNode(Node):
         self.received = 0  # messages taken by the callbacks (for drain())
         self.diag = Diagnostics(self, expected_rate=p["rate"],
                                 warn_keys=("misses", "dropped_wrench_cmd", "dropped_coupling", "command_timeouts",
-                                           "interpolated_samples"))
+                                           "interpolated_samples"),
+                                refresh=self._update_diag)
         self.executor_ = LeanExecutor()
         self.executor_.add_node(self)
         self._set_covariance()
@@ -500,8 +501,6 @@ class SatelliteNode(Node):
             self._sample_stamps = {s for s in self._sample_stamps if s > need}
             self._publish_odom()
             self._command_and_send(self._lockstep_command())
-            if part.steps % 64 == 0:
-                self._update_diag()
 
     def _run_realtime(self) -> None:
         ex = self.executor_
@@ -566,8 +565,6 @@ class SatelliteNode(Node):
             caught_up = (round(part.newest_sample_t * 1e9) < (part.steps + 1) * self.dt_ns
                          and late * self.dt_ns <= ArmPart.HISTORY * self.arm_dt_ns // 2)
             self._command_and_send(self._realtime_command(), send=caught_up)
-            if part.steps % 64 == 0:
-                self._update_diag()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -10,8 +10,9 @@ each as its own console script (``python -m`` when the scripts are not on the in
 ``config/<node>.yaml`` and a per-run override file ``<bag>/../params/<strategy>/<node>.yaml``, so a run can be
 repeated by hand. Child output goes to ``<out>/logs/<strategy>/<node>.log``. It follows the simulated time on
 ``/clock`` (lockstep) or the wall clock (real time), stops the clock master once the scenario's duration is
-reached, lets the recorder drain and finalise the bag (SIGINT), then ends the other nodes. Ctrl-C does the
-same, so the bag is always finalised, and no child process is left behind.
+reached, then the other nodes (each records its final ``/diagnostics``), and last lets the recorder drain and
+finalise the bag (SIGINT). Ctrl-C does the same, so the bag is always finalised, and no child process is left
+behind.
 """
 
 from __future__ import annotations
@@ -291,16 +292,16 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     except Exception as exc:  # noqa: BLE001 - re-raised below after the bag is finalised
         error = exc
     finally:
-        # stop the clock master first (the simulation stops advancing), then let the recorder drain and finalise
-        if "arm_node" in children:
-            children["arm_node"].stop()
+        # stop the clock master first (the simulation stops advancing), then the other nodes, each of which
+        # publishes its final /diagnostics (its totals) and waits for the recorder to have everything; last, let
+        # the recorder drain and finalise the bag
+        for name in ("arm_node", "satellite_node", "controller_node", "contact_node"):
+            if name in children:
+                children[name].stop()
         if "recorder_node" in children:
             code = children["recorder_node"].stop(timeout=120.0)
             if code not in (0, None) and error is None:
                 error = failed(f"the recorder exited with code {code} (1: messages lost, see its log)")
-        for name in ("satellite_node", "contact_node", "controller_node"):
-            if name in children:
-                children[name].stop()
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)

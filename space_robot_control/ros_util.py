@@ -446,11 +446,17 @@ class Diagnostics:
     the node's main loop, from which the rate achieved over the last period is computed; ``set(key, value)``
     publishes a free value. Counters are totals since start; the status level is WARN when a counter named in
     ``warn_keys`` grew during the last period, else OK. ``expected_rate`` (Hz) is reported alongside.
+    ``refresh()``, if given, is called before each status is built (to :meth:`set` current values).
+
+    :func:`run_node` publishes one more status when the node is told to stop, with ``final: true`` among its
+    values: the node's totals, which a recording of the run keeps (the 1 Hz statuses miss the last second).
     """
 
     def __init__(self, node: Node, expected_rate: float | None = None, period: float = 1.0,
-                 warn_keys: Sequence[str] | None = None, hardware_id: str = "space_robot_control") -> None:
+                 warn_keys: Sequence[str] | None = None, hardware_id: str = "space_robot_control",
+                 refresh: Callable[[], None] | None = None) -> None:
         self._node = node
+        self._refresh = refresh
         self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", QOS_DIAGNOSTICS)
         self._expected = expected_rate
         self._counters: dict[str, int] = {}
@@ -487,6 +493,8 @@ class Diagnostics:
 
     def status(self) -> DiagnosticStatus:
         """Build the current DiagnosticStatus (also updates the achieved-rate window)."""
+        if self._refresh is not None:
+            self._refresh()
         now = time.monotonic()
         dt = max(now - self._last_wall, 1e-9)
         self.last_rate = (self._ticks - self._last_ticks) / dt
@@ -509,11 +517,14 @@ class Diagnostics:
         st.values = kv
         return st
 
-    def publish(self) -> None:
-        """Publish one DiagnosticArray now (called by the 1 Hz timer)."""
+    def publish(self, final: bool = False) -> None:
+        """Publish one DiagnosticArray now (called by the 1 Hz timer; ``final``: the last one, at the stop)."""
         msg = DiagnosticArray()
         msg.header.stamp = self._node.get_clock().now().to_msg()
-        msg.status = [self.status()]
+        st = self.status()
+        if final:
+            st.values.append(KeyValue(key="final", value="true"))
+        msg.status = [st]
         self._pub.publish(msg)
 
 
@@ -938,6 +949,12 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     def on_signal(count: int) -> None:
         if count == 1 and node is not None:
+            diag = getattr(node, "diag", None)
+            if isinstance(diag, Diagnostics):
+                try:  # the node's totals, before the flush (so the readers get them too)
+                    diag.publish(final=True)
+                except Exception as exc:  # noqa: BLE001 - stopping must not fail on a report
+                    node.get_logger().warning(f"final diagnostics not published: {exc!r}")
             log = node.get_logger()
 
             def waiting(topic: str, seconds: float) -> None:

@@ -116,6 +116,10 @@ def test_experiment_lockstep_end_to_end(tmp_path):
         assert info.returncode == 0, info.stdout[-3000:]
         assert bag_info(out / strategy)["duration_s"] < 20.0
         assert (out / "logs" / strategy / "recorder_node.log").is_file()
+        # every node recorded its totals when it was stopped, and counted no fault (the protocol held)
+        health = json.loads((out / "summary.json").read_text())["strategies"][strategy]["node_health"]
+        assert set(health) == {"arm_node", "satellite_node", "controller_node", "contact_node"}, health
+        assert all(h == {"final": True, "faults": {}} for h in health.values()), health
         # the lockstep protocol held to the end: no wait for a command or a coupling message timed out, not even
         # the last one, which the runner's stop ends (that was logged as a miss and an error)
         for node in ("arm_node", "satellite_node"):
@@ -235,3 +239,56 @@ def test_summary_flags_a_run_that_missed_steps_of_its_loops(tmp_path):
     text = format_summary({"com_control": late})
     assert text.startswith("WARNING: com_control: the bag holds only /arm/joint_states 66.7 % (534 of 801), "
                            "/satellite/odom 13.4 % (27 of 201)")
+
+
+def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
+    """A run over ROS records each node's /diagnostics, the last one with its totals (``final``): the summary
+    lists the fault counters that are not zero, and the table warns before the numbers; a node whose final
+    status is not in the bag is named. An offline bag (no nodes) has no health to report."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.serialization import serialize_message
+
+    from satellite_sim.bag import BagWriter
+    from satellite_sim.experiment import format_summary, node_health, run_offline
+    from satellite_sim.scenario import Scenario
+    from satellite_sim.topics import TOPIC_TYPES
+
+    scenario = Scenario.from_dict({"duration": 0.8, "contacts": [
+        {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
+    bag = run_offline(scenario, "com_control", tmp_path / "bag")
+    assert node_health(bag) == {}
+
+    def status(node: str, **values: str) -> bytes:
+        msg = DiagnosticArray()
+        msg.status = [DiagnosticStatus(name=node, values=[KeyValue(key=k, value=v) for k, v in values.items()])]
+        return serialize_message(msg)
+
+    writer = BagWriter(tmp_path / "faulty")
+    for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)} | {"/diagnostics"}):
+        writer.add_topic(name, TOPIC_TYPES[name])
+    for topic, _, t_ns, data in read_messages(bag, raw=True):
+        writer.write(topic, data, t_ns)
+    diag = [  # (log time ns, message): the last status of a node counts, the earlier ones not
+        (100_000_000, status("arm_node", misses="5", steps="100")),
+        (600_000_000, status("arm_node", misses="2", coupling_misses="0", sim_time_s="0.600", final="true")),
+        (300_000_000, status("controller_node", abandoned_steps="1", dropped_joint_states="3", overruns="7")),
+        (500_000_000, status("satellite_node", misses="0", final="true")),
+        (500_000_000, status("some_other_node", misses="9", final="true")),
+    ]
+    for t_ns, data in diag:
+        writer.write("/diagnostics", data, t_ns)
+    writer.close()
+    health = node_health(tmp_path / "faulty")
+    assert health == {
+        "arm_node": {"final": True, "faults": {"misses": 2}},
+        # overruns is not a fault of the controller (a real-time control step longer than its period)
+        "controller_node": {"final": False, "faults": {"abandoned_steps": 1, "dropped_joint_states": 3}},
+        "satellite_node": {"final": True, "faults": {}},
+    }
+    summary = summarize_bag(tmp_path / "faulty", scenario)
+    assert summary["node_health"] == health
+    text = format_summary({"com_control": summary})
+    assert text.startswith("WARNING: com_control: the nodes counted faults (arm_node misses=2; controller_node "
+                           "abandoned_steps=1, dropped_joint_states=3; their logs say when)")
+    assert "note: com_control: no final /diagnostics of controller_node in the bag" in text
+    assert "WARNING" not in format_summary({"com_control": summarize_bag(bag, scenario)})
