@@ -242,7 +242,12 @@ class ArmPart:
     HISTORY = 1000
     """Arm steps of own state kept for re-anchoring late satellite messages (1 s): a real-time satellite node that
     stalled (a loaded machine, a debugger) sends the state of a past tick when it resumes. Anchored with the arm's
-    state of that time it is exact; older ones are anchored as if current and counted (``stale_messages``)."""
+    state of that time it is exact. An older one (seen: an arm process stopped for 3 s got four satellite
+    messages 1 s after it resumed, the ones sent to it while it was stopped: DDS's reliable repair, as far as
+    measured) is counted (``stale_messages``) and
+    its base pose and momentum are not used: anchored as if current they would set the base back by that much
+    of its motion; the next message on time re-anchors exactly. Its base wrench is taken (it is the satellite's
+    newest command: DDS delivers in order)."""
 
     def __init__(
         self,
@@ -344,17 +349,21 @@ class ArmPart:
         twist is rebuilt from the corrected momentum and the present joint state: ``nu_b = M_b^-1 (h_b - M_bm
         qdot)``. With no latency (``t_s = t``) that is simply: base pose := satellite's, twist from ``H_s``.
         ``M_b^-1`` is the closed-form inverse of the composite spatial inertia ``Ycrb[1]`` (= ``M[:6, :6]``);
-        ``Ad*(g)^-1 H = Ad(g)^T H``.
+        ``Ad*(g)^-1 H = Ad(g)^T H``. A message older than :attr:`HISTORY` (or than the arm's start) gives its
+        base wrench only (counted in ``stale_messages``).
         """
         wb = np.array(msg.base_wrench, dtype=np.float64)
         model, data = self.model, self.data
         lag = round((self.t - msg.state_t) / self.dt)
+        if lag > 0 and (lag >= self.HISTORY or lag > self.steps):  # older than the history: the wrench only
+            self.stale_messages += 1
+            self._wb = wb
+            self._gen[:6] = wb
+            return
         g_s = pin.XYZQUATToSE3(np.concatenate((msg.base_position, msg.base_quaternion)))
         M = pin.crba(model, data, self._q)
         mb_inv = self._ycrb[1].inverse()
-        if lag <= 0 or lag >= self.HISTORY or lag > self.steps:
-            if lag > 0:
-                self.stale_messages += 1
+        if lag <= 0:
             g_new = g_s
             h_new = np.asarray(msg.momentum, dtype=np.float64)
         else:

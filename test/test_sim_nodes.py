@@ -434,8 +434,9 @@ def test_realtime_satellite_waits_for_a_silent_arm(ros):
     assert predicted <= limit * (limit // 4 + 1) // 2 + 2000, sat_d
     assert int(sat_d.get("arm_silent_waits", "0")) > 0, sat_d
     assert len(client.odom) > n_odom, "the odometry resumes with the arm"
-    # (the arm itself, stopped for 3 s, then counts a few stale satellite messages: 5 in two runs, with and without
-    # the limit; not asserted here)
+    # (the arm itself, stopped for 3 s, then counts a few stale satellite messages, 4-5 in each run: the ones the
+    # satellite sent while the arm was stopped, delivered 1 s after it resumed (DDS's reliable repair, as far as
+    # measured), older than the arm's history; the arm takes only their wrench, test_split_plant.py)
 
 
 def test_realtime_command_timeout_gives_zero(ros):

@@ -241,6 +241,42 @@ def test_messages_round_trip_through_flat_arrays(robot, home):
         ArmToSatellite.from_array(np.full(ArmToSatellite.SIZE, np.nan))
 
 
+def test_a_message_older_than_the_arms_history_gives_its_wrench_only(robot, home):
+    """A satellite message older than ArmPart.HISTORY (seen over ROS: delivered 1 s after a stopped arm process
+    resumed) cannot be anchored with the arm's own state of its time. Anchored as if
+    current it set the base pose and momentum back by a second of motion; now it is counted, its wrench (the
+    satellite's newest command) is taken, and the arm's state is left alone. One within the history still
+    re-anchors (exactly: its correction is zero here, as the plant's own satellite part sent it)."""
+    import dataclasses
+
+    sp = SplitPlant(robot, _start(robot, home))
+    arm = sp.arm
+    tau = np.array([3.0, -2.0, 1.5, 2.0, -1.0, 1.0, 0.5])  # joint motion that turns and shifts the base
+    for _ in range(100):
+        sp.step(tau)
+    early = sp.satellite.message()  # state at t = 0.1 s
+    for _ in range(arm.HISTORY + 100):
+        sp.step(tau)
+    q, v = arm.q, arm.v
+    assert np.linalg.norm(q[:3] - early.base_position) > 1e-4  # the base moved in that second
+    wrench = np.array([1.0, -2.0, 0.5, 0.1, 0.2, -0.3])
+    arm.receive(dataclasses.replace(early, base_wrench=wrench))
+    assert arm.stale_messages == 1
+    np.testing.assert_array_equal(arm.q, q)
+    np.testing.assert_array_equal(arm.v, v)
+    np.testing.assert_array_equal(arm._wb, wrench)
+    # one step late, within the history: re-anchored with the arm's own state of its time, so only the split's
+    # own difference between the parts is corrected (~1e-10); as if current, it would set the base back by one
+    # step of its motion (> 1e-6 m here)
+    recent = sp.satellite.message()
+    arm.step(tau)
+    q = arm.q
+    arm.receive(recent)
+    assert arm.stale_messages == 1
+    assert np.abs(arm.q - q).max() < 1e-8
+    assert np.linalg.norm(q[:3] - recent.base_position) > 1e-6
+
+
 def test_bad_input_raises_and_changes_nothing(robot, home):
     sp = SplitPlant(robot, robot.configuration(home))
     sp.step(np.ones(7))
