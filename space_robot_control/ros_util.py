@@ -935,9 +935,11 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
     false); otherwise it is spun with a :class:`LeanExecutor`. A ``ValueError`` from the constructor (refused
     parameters) is printed as ``<node>: refused: <reason>`` on stderr and gives exit code 2.
 
-    SIGINT/SIGTERM: this function's own handlers (rclpy's are off), which first let the reliable readers
-    acknowledge what the node published (:func:`flush_publishers`, at most :data:`FLUSH_TIMEOUT` s; a second
-    signal cuts it short within 50 ms), then have a thread shut the context down, which ends the node's loop.
+    SIGINT/SIGTERM: this function's own handlers (rclpy's are off), which first publish the node's final
+    ``/diagnostics`` status (its totals, ``final: true``; for a node with a :class:`Diagnostics` as ``diag``),
+    then let the reliable readers acknowledge what the node published (:func:`flush_publishers`, at most
+    :data:`FLUSH_TIMEOUT` s, logged once the wait is noticeable; a second signal cuts it short within 50 ms),
+    then have a thread shut the context down, which ends the node's loop.
     The handler runs in the main thread between two of its Python steps, within a wait of the executor (at most
     its housekeeping period), so the node publishes nothing more while it waits.
     """
