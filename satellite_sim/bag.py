@@ -1325,7 +1325,8 @@ def reindex(path: str | os.PathLike[str]) -> dict[str, Any]:
 class Finding:
     """One problem found by :func:`check_bag`: ``kind`` is ``missing``, ``gap``, ``rate_drop`` or ``time_base``.
 
-    ``start_ns``/``end_ns`` delimit it in message time; ``detail`` says what was expected and seen.
+    Also ``fault``: a node's fault counters (:func:`satellite_sim.experiment.fault_findings`). ``start_ns`` and
+    ``end_ns`` delimit it in message time; ``detail`` says what was expected and seen.
     """
 
     topic: str

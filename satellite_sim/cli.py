@@ -8,7 +8,8 @@ Subcommands:
   [--out DIR] [--mode lockstep|realtime|offline]``: the paper's experiments (satellite_sim.experiment): one bag
   per strategy under ``DIR/<strategy>/``, the figures ``DIR/*.png``, ``DIR/summary.json`` and a table.
 * ``space-robot info BAG [--check] [--json]``: what ``ros2 bag info`` shows (from ``metadata.yaml`` or, without
-  one, from the MCAP summary or a scan); ``--check`` also reports gaps and rate drops per topic.
+  one, from the MCAP summary or a scan); ``--check`` also reports gaps and rate drops per topic, topics logged on
+  another clock, and the fault counters the nodes recorded in ``/diagnostics``.
 * ``space-robot plot BAG [BAG ...] [--out DIR]``: the paper's figures from bags alone (satellite_sim.figures).
 """
 
@@ -92,6 +93,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
             elif name in NOMINAL_RATES:
                 expected[name] = NOMINAL_RATES[name]
         findings = check_bag(args.bag, expected_rates=expected)
+        if "/diagnostics" in info["topics"]:
+            from satellite_sim.experiment import fault_findings
+
+            findings += fault_findings(args.bag)
     if args.json:
         info = dict(info)
         if args.check:
@@ -207,7 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_experiment)
     p = sub.add_parser("info", help="summarise a bag like `ros2 bag info`")
     p.add_argument("bag", help="bag folder (with metadata.yaml) or .mcap file")
-    p.add_argument("--check", action="store_true", help="also report gaps and rate drops (exit 1 if any)")
+    p.add_argument("--check", action="store_true",
+                   help="also report gaps, rate drops, topics on another clock and the nodes' recorded faults "
+                        "(exit 1 if any)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_info)
     p = sub.add_parser("plot", help="draw the paper's figures from bags")

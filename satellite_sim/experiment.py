@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from satellite_sim.bag import BagWriter, read_messages
+from satellite_sim.bag import BagWriter, Finding, read_messages
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.plant import SplitPlant
 from satellite_sim.scenario import Scenario
@@ -398,14 +398,19 @@ def node_health(bag: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     ``faults`` (the counters of :data:`FAULT_COUNTERS` and ``dropped_*`` that are not zero). Empty for a bag
     without ``/diagnostics`` (an offline run: no nodes).
     """
-    last: dict[str, dict[str, str]] = {}
-    for _, _, _, msg in read_messages(bag, topics=["/diagnostics"]):
+    return {name: health for name, (_, health) in _node_health_at(bag).items()}
+
+
+def _node_health_at(bag: str | os.PathLike[str]) -> dict[str, tuple[int, dict[str, Any]]]:
+    """:func:`node_health` with the log time (ns) of the status each node's entry comes from."""
+    last: dict[str, tuple[int, dict[str, str]]] = {}
+    for _, _, t_ns, msg in read_messages(bag, topics=["/diagnostics"]):
         for st in msg.status:
             name = st.name.rsplit("/", 1)[-1]
             if name in FAULT_COUNTERS:
-                last[name] = {kv.key: kv.value for kv in st.values}
-    out: dict[str, dict[str, Any]] = {}
-    for name, values in last.items():
+                last[name] = (t_ns, {kv.key: kv.value for kv in st.values})
+    out: dict[str, tuple[int, dict[str, Any]]] = {}
+    for name, (t_ns, values) in last.items():
         faults = {}
         for key, value in values.items():
             if key in FAULT_COUNTERS[name] or key.startswith("dropped_"):
@@ -415,8 +420,16 @@ def node_health(bag: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
                     continue
                 if n:
                     faults[key] = n
-        out[name] = {"final": values.get("final") == "true", "faults": faults}
+        out[name] = (t_ns, {"final": values.get("final") == "true", "faults": faults})
     return out
+
+
+def fault_findings(bag: str | os.PathLike[str]) -> list[Finding]:
+    """``fault`` findings for ``space-robot info --check``: one per node whose last status counts faults."""
+    return [Finding("/diagnostics", "fault", t_ns, t_ns,
+                    f"{name} counted " + ", ".join(f"{k}={v}" for k, v in sorted(h["faults"].items()))
+                    + ("" if h["final"] else " (not its final status: the counts may be short)"))
+            for name, (t_ns, h) in sorted(_node_health_at(bag).items()) if h["faults"]]
 
 
 def format_summary(summaries: dict[str, dict[str, Any]]) -> str:

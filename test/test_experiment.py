@@ -292,3 +292,11 @@ def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
                            "abandoned_steps=1, dropped_joint_states=3; their logs say when)")
     assert "note: com_control: no final /diagnostics of controller_node in the bag" in text
     assert "WARNING" not in format_summary({"com_control": summarize_bag(bag, scenario)})
+    # and `space-robot info --check` reports them, with the time of the status they come from
+    info = subprocess.run([sys.executable, "-m", "satellite_sim.cli", "info", str(tmp_path / "faulty"), "--check"],
+                          capture_output=True, text=True, timeout=120)
+    assert info.returncode == 1, info.stdout + info.stderr
+    assert "/diagnostics: fault 0.600..0.600 s: arm_node counted misses=2\n" in info.stdout
+    assert ("/diagnostics: fault 0.300..0.300 s: controller_node counted abandoned_steps=1, dropped_joint_states=3 "
+            "(not its final status: the counts may be short)") in info.stdout
+    assert "satellite_node" not in info.stdout
