@@ -55,9 +55,12 @@ by message stamps, against the stamp being answered; real time: received longer 
 clock: the simulator's stamps lag the wall clock after it overran and paused), or the message being
 answered is malformed (NaN/inf, wrong joint count, unknown joint names, non-unit quaternion, wrong frame), the
 node commands zero joint torque and zero base wrench (free floating, the safe state in orbit), reports the
-reason in diagnostics (``watchdog``) and resumes by itself with the next good inputs. Malformed messages are
-dropped and counted (``dropped_*``), logged at most once a second. A stamp that goes backwards is a new run: the
-estimator, the stamp bookkeeping and the captured targets are reset (``time_resets``).
+reason in diagnostics (``watchdog``) and resumes by itself with the next good inputs. The zero commands are
+counted (``watchdog_zero_commands``); in real time those of a stale-input episode only once it has ended (until
+then: ``zero_commands_ongoing``), since every real-time run ends in one: the controller ticks on after the
+simulator was stopped. Malformed messages are dropped and counted (``dropped_*``), logged at most once a
+second. A stamp that goes backwards is a new run: the estimator, the stamp bookkeeping and the captured targets
+are reset (``time_resets``).
 
 Parameters (``config/controller.yaml``; ranges in the descriptors; ``ros2 param describe`` lists them)
 -------------------------------------------------------------------------------------------------------
@@ -325,6 +328,7 @@ class ControllerNode(Node):
         self._rt_bad_joint = False
         self._rt_bad_odom = False
         self._rt_odom_used_ns = -1
+        self._rt_zero_streak = 0  # zero commands of the watchdog episode going on (counted when it ends)
 
     def _new_run(self, topic: str, t_ns: int, last_ns: int) -> None:
         self.diag.count("time_resets")
@@ -647,10 +651,14 @@ class ControllerNode(Node):
             j.answered = True
             if not self.est.ready:
                 reason = "waiting_for_inputs"
+        if reason != "stale_joint_states" and reason != "stale_odom":
+            self._end_zero_streak()
         if reason is not None:
             self._publish_zero_effort(stamp)
             self._steps += 1
-            if reason != "waiting_for_inputs":
+            if reason in ("stale_joint_states", "stale_odom"):
+                self._rt_zero_streak += 1  # counted once the inputs come back (see _end_zero_streak)
+            elif reason != "waiting_for_inputs":
                 self.diag.count("watchdog_zero_commands")
             if new_odom or self._steps % max(1, self._base_ns // self._period_ns) == 0:
                 zero = np.zeros(3)
@@ -679,6 +687,16 @@ class ControllerNode(Node):
         self._finish_step(stamp, state, t_in)
         if self.last_command_latency > self._period_ns * 1e-9:
             self.diag.count("overruns")
+
+    def _end_zero_streak(self) -> None:
+        """Real time: count the zero commands of a stale-input episode that ended (``watchdog_zero_commands``).
+
+        An episode still going on is not a fault yet: it is what every real-time run ends with, the controller
+        ticking on after the simulator was stopped; diagnostics show it as ``zero_commands_ongoing``.
+        """
+        if self._rt_zero_streak:
+            self.diag.count("watchdog_zero_commands", self._rt_zero_streak)
+            self._rt_zero_streak = 0
 
     # ================================================================== the core, commands, telemetry
     def _compute(self, q: np.ndarray, v: np.ndarray, stamp: Any,
@@ -843,6 +861,8 @@ class ControllerNode(Node):
         d.set("strategy", self.ctl.strategy)
         d.set("watchdog", self.watchdog)
         d.set("control_steps", self._steps)
+        if self.mode == "realtime":
+            d.set("zero_commands_ongoing", self._rt_zero_streak)
         for k, v in self.ctl.saturation_counts.items():
             d.set(f"saturation_{k}", v)
         d.set("nonfinite_commands", self.ctl.nonfinite_count)

@@ -613,6 +613,15 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
         t_stop = clock.now().nanoseconds
         sim.spin(2.5)  # inputs stopped: the watchdog must zero the commands (and this test keeps up better)
         kv_stale = sim.diag_after(until=lambda kv: kv.get("watchdog", "").startswith("stale"))
+        # inputs again: control resumes, and the episode's zero commands are counted now that it has ended
+        t_back = time.monotonic()
+        while time.monotonic() - t_back < 0.5 or sim.diags[-1][1].get("watchdog") != "ok":
+            assert time.monotonic() - t_back < 20.0, "control did not resume"
+            t = clock.now().nanoseconds
+            sim.joint_pub.publish(sim.joint_msg(t, q0, v0))
+            sim.odom_pub.publish(sim.odom_msg(t, q0, v0))
+            sim.spin(0.002)
+        kv_back = sim.diags[-1][1]
     finally:
         code, err = _stop(proc)
         sim.close()
@@ -663,4 +672,9 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
     # after the stop: zero commands, reported
     late = [t for t in stamps if t > t_stop + 200 * MS]
     assert late and all(np.all(sim.effort[t][0][1] == 0.0) for t in late)
-    assert int(kv_stale["watchdog_zero_commands"]) > 0
+    # a stale-input episode still going on is not counted yet (every real-time run ends in one: the simulator is
+    # stopped first); once it has ended, its zero commands are
+    ongoing = int(kv_stale["zero_commands_ongoing"])
+    assert ongoing > 200, kv_stale  # > 2.3 s of 1 kHz ticks, on a loaded machine at least 100 Hz
+    assert int(kv_back["zero_commands_ongoing"]) == 0
+    assert int(kv_back["watchdog_zero_commands"]) >= int(kv_stale["watchdog_zero_commands"]) + ongoing
