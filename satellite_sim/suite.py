@@ -152,6 +152,17 @@ class _Child:
                 return code
         return -9
 
+    @staticmethod
+    def stop_together(children: list[_Child], timeout: float = 10.0) -> None:
+        """:meth:`stop` for several at once: each signal to all of them, then the wait (they flush in parallel)."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            for c in children:
+                c.signal(sig)
+            deadline = time.monotonic() + (timeout / 2 if sig != signal.SIGKILL else timeout)
+            children = [c for c in children if c.wait(max(0.0, deadline - time.monotonic())) is None]
+            if not children:
+                return
+
     def tail(self, n: int = 20) -> str:
         try:
             return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
@@ -292,12 +303,13 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     except Exception as exc:  # noqa: BLE001 - re-raised below after the bag is finalised
         error = exc
     finally:
-        # stop the clock master first (the simulation stops advancing), then the other nodes, each of which
-        # publishes its final /diagnostics (its totals) and waits for the recorder to have everything; last, let
-        # the recorder drain and finalise the bag
-        for name in ("arm_node", "satellite_node", "controller_node", "contact_node"):
-            if name in children:
-                children[name].stop()
+        # stop the clock master first (the simulation stops advancing), then the other nodes together, each of
+        # which publishes its final /diagnostics (its totals) and waits for the recorder to have everything; last,
+        # let the recorder drain and finalise the bag
+        if "arm_node" in children:
+            children["arm_node"].stop()
+        _Child.stop_together([children[name] for name in ("satellite_node", "controller_node", "contact_node")
+                              if name in children])
         if "recorder_node" in children:
             code = children["recorder_node"].stop(timeout=120.0)
             if code not in (0, None) and error is None:

@@ -895,14 +895,14 @@ heartbeat period of 3 s later: the wait covers that."""
 
 def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT,
                      cancelled: Callable[[], bool] | None = None,
-                     waiting: Callable[[str, float], None] | None = None) -> list[str]:
+                     waiting: Callable[[str, float], None] | None = None, notice_after: float = 0.5) -> list[str]:
     """Wait until every reliable reader acknowledged what ``node`` published (at most ``timeout`` s in all).
 
     A reliable writer keeps each sample until its readers have it; a process that exits first takes the samples
     still in flight with it. The recorder, a few ms behind on a loaded machine, would miss the last messages of
     a run (seen: the last 40 joint states of a lockstep run). Waits in slices of at most 50 ms and gives up as
-    soon as ``cancelled()`` is true (a second signal). ``waiting(topic, seconds_left)`` is called once, when a
-    first slice ends unconfirmed (the wait is going to be noticeable). Returns the topics not confirmed: the one
+    soon as ``cancelled()`` is true (a second signal). ``waiting(topic, seconds_left)`` is called once, when the
+    wait has lasted ``notice_after`` s (long enough to be noticed). Returns the topics not confirmed: the one
     whose wait timed out or was cancelled and those not waited for after it (empty: every reader acknowledged
     everything).
     """
@@ -922,7 +922,7 @@ def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT,
                 return [p.topic_name for p in pubs[i:]]
             if left <= 0.05:
                 return [p.topic_name for p in pubs[i:]]
-            if waiting is not None:
+            if waiting is not None and timeout - left >= notice_after:
                 waiting(pub.topic_name, left)
                 waiting = None
     return []
@@ -960,8 +960,8 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
             log = node.get_logger()
 
             def waiting(topic: str, seconds: float) -> None:
-                log.info(f"stopping: waiting up to {seconds:.1f} s for the reliable readers of {topic} (and of the "
-                         "node's other topics) to acknowledge; a second Ctrl-C (SIGINT/SIGTERM) stops at once")
+                log.info(f"stopping: waiting up to {seconds:.1f} s more for the reliable readers of {topic} (and of "
+                         "the node's other topics) to acknowledge; a second Ctrl-C (SIGINT/SIGTERM) stops at once")
 
             left = flush_publishers(node, cancelled=lambda: len(stops.received) > 1, waiting=waiting)
             if left:
