@@ -435,7 +435,11 @@ def fault_findings(bag: str | os.PathLike[str]) -> list[Finding]:
 
 
 def format_summary(summaries: dict[str, dict[str, Any]]) -> str:
-    """A table per strategy: one line per contact; a warning first if the run missed steps of its loops."""
+    """A table per strategy: one line per contact, after the run's warnings.
+
+    A warning if the run missed steps of its loops, one if its nodes counted faults (``node_health``), and a note
+    naming the nodes whose final status is missing.
+    """
     lines = []
     for strategy, s in summaries.items():
         cov = s.get("loop_coverage", {})

@@ -58,6 +58,11 @@ def config_dir() -> Path:
     return find_default_urdf().parent
 
 
+SUITE_LOCKSTEP_TIMEOUT = 5.0
+"""Wall seconds the suite's lockstep arm and satellite wait for a command (and the arm for the satellite's
+message) before a miss: ten times the nodes' default."""
+
+
 def node_command(node: str) -> list[str]:
     """The console script of ``node`` next to this interpreter, or ``python -m <module>``."""
     script = shutil.which(node, path=str(Path(sys.executable).parent))
@@ -93,6 +98,13 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
                      "use_sim_time": False, "start_delay": 1.0, "min_state_subscribers": 2 if lockstep else 3},
         "contact_node": {"use_sim_time": lockstep},
     }
+    if lockstep:
+        # a run of the suite is meant to be the deterministic one, so a load spike must not become a miss (seen
+        # with two busy processes on this 2-core machine: the controller's answer later than the default 0.5 s,
+        # once in 9 runs); a node that dies is seen by the runner at once, whatever these are
+        for node in ("satellite_node", "arm_node"):
+            params[node]["lockstep_timeout"] = SUITE_LOCKSTEP_TIMEOUT
+        params["arm_node"]["coupling_timeout"] = SUITE_LOCKSTEP_TIMEOUT
     if contacts:
         params["contact_node"].update({
             "contact_start": col([c.start for c in contacts]),
