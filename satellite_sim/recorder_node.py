@@ -323,10 +323,12 @@ class RecorderNode(Node):
                 self._single_publisher.discard(name)
             if not self.bag.is_registered(name):
                 self._store_offers(name, pubs)
+            if not pubs:  # nothing to adapt to (the publishers left, e.g. at the end of a run): keep the QoS
+                continue
             want = self._adapted_qos(name, pubs)
             have = self._sub_qos[name]
             if want.reliability != have.reliability or want.durability != have.durability:
-                self.get_logger().warning(
+                self.get_logger().info(  # the designed adaptation (every run: the latched topics), not a problem
                     f"{name}: publishers offer {want.reliability.name}/{want.durability.name}; re-subscribing "
                     f"(was {have.reliability.name}/{have.durability.name})")
                 self._subscribe(name, self._types[name], want)

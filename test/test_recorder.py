@@ -166,6 +166,54 @@ def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_peri
         node.destroy_publisher(p)
 
 
+def test_a_latched_topic_keeps_its_subscription_when_its_publisher_leaves(ros, tmp_path):
+    """The recorder adapts its subscription to what the publishers offer; with no publisher left (the nodes end
+    before the recorder) there is nothing to adapt to. It re-subscribed VOLATILE, with a warning at the end of
+    every run, and a latched topic published again after that would have lost its latched sample."""
+    from geometry_msgs.msg import PoseStamped
+
+    node, ex = ros
+    latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = node.create_publisher(PoseStamped, "/controller/target", latched)
+    first = PoseStamped()
+    first.header.frame_id, first.pose.position.x = "world", 1.0
+    pub.publish(first)
+    out = tmp_path / "bag"
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.1")
+
+    def recorder_durability() -> list:
+        return [i.qos_profile.durability for i in node.get_subscriptions_info_by_topic("/controller/target")
+                if i.node_name == "recorder_node"]
+
+    try:
+        wait_matched(ex, [pub], proc, log)
+        end = time.monotonic() + 30.0  # the recorder subscribes VOLATILE at start, then adapts to the offer
+        while recorder_durability() != [DurabilityPolicy.TRANSIENT_LOCAL]:
+            assert time.monotonic() < end, (recorder_durability(), log.read_text())
+            ex.spin_once(timeout_sec=0.05)
+        node.destroy_publisher(pub)
+        time.sleep(1.0)  # ten discovery passes without a publisher
+        assert recorder_durability() == [DurabilityPolicy.TRANSIENT_LOCAL], log.read_text()
+        pub = node.create_publisher(PoseStamped, "/controller/target", latched)
+        second = PoseStamped()
+        second.header.frame_id, second.pose.position.x = "world", 2.0
+        pub.publish(second)  # before the recorder is matched again: only a latched subscription gets it
+        wait_matched(ex, [pub], proc, log)
+        assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        node.destroy_publisher(pub)
+    text = log.read_text()
+    assert "(was RELIABLE/TRANSIENT_LOCAL)" not in text, text
+    got = [msg.pose.position.x for topic, _, _, msg in read_messages(out) if topic == "/controller/target"]
+    assert got == [1.0, 2.0], (got, text)
+
+
 def test_sigkill_leaves_all_but_the_last_second_readable(ros, tmp_path):
     node, ex = ros
     out = tmp_path / "killed"
