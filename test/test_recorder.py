@@ -176,9 +176,6 @@ def test_a_latched_topic_keeps_its_subscription_when_its_publisher_leaves(ros, t
     latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
     pub = node.create_publisher(PoseStamped, "/controller/target", latched)
-    first = PoseStamped()
-    first.header.frame_id, first.pose.position.x = "world", 1.0
-    pub.publish(first)
     out = tmp_path / "bag"
     proc, log = start_recorder(tmp_path, out, "discovery_period:=0.1")
 
@@ -189,9 +186,13 @@ def test_a_latched_topic_keeps_its_subscription_when_its_publisher_leaves(ros, t
     try:
         wait_matched(ex, [pub], proc, log)
         end = time.monotonic() + 30.0  # the recorder subscribes VOLATILE at start, then adapts to the offer
-        while recorder_durability() != [DurabilityPolicy.TRANSIENT_LOCAL]:
+        while recorder_durability() != [DurabilityPolicy.TRANSIENT_LOCAL] or pub.get_subscription_count() != 1:
             assert time.monotonic() < end, (recorder_durability(), log.read_text())
             ex.spin_once(timeout_sec=0.05)
+        first = PoseStamped()
+        first.header.frame_id, first.pose.position.x = "world", 1.0
+        pub.publish(first)
+        assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
         node.destroy_publisher(pub)
         time.sleep(1.0)  # ten discovery passes without a publisher
         assert recorder_durability() == [DurabilityPolicy.TRANSIENT_LOCAL], log.read_text()
