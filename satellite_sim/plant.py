@@ -244,10 +244,9 @@ class ArmPart:
     stalled (a loaded machine, a debugger) sends the state of a past tick when it resumes. Anchored with the arm's
     state of that time it is exact. An older one (seen: an arm process stopped for 3 s got four satellite
     messages 1 s after it resumed, the ones sent to it while it was stopped: DDS's reliable repair, as far as
-    measured) is counted (``stale_messages``) and
-    its base pose and momentum are not used: anchored as if current they would set the base back by that much
-    of its motion; the next message on time re-anchors exactly. Its base wrench is taken (it is the satellite's
-    newest command: DDS delivers in order)."""
+    measured) is counted (``stale_messages``) and its base pose and momentum are not used: anchored as if
+    current they would set the base back by that much of its motion; the next message on time re-anchors
+    exactly. Its base wrench is taken (it is the satellite's newest command: DDS delivers in order)."""
 
     def __init__(
         self,
@@ -300,7 +299,7 @@ class ArmPart:
         self._draw_noise()
         self._hist: list[tuple[np.ndarray, np.ndarray]] = [(self._q, self._v)] * self.HISTORY
         self.stale_messages = 0
-        """Satellite messages older than the history (anchored as if current); counted for diagnostics."""
+        """Satellite messages older than the history (only their base wrench taken); counted for diagnostics."""
 
     # ------------------------------------------------------------------ state
     @property
@@ -322,6 +321,11 @@ class ArmPart:
     def friction_state(self) -> np.ndarray:
         """Bristle deflections ``z`` of the stiction model (rad); a copy."""
         return self._z.copy()
+
+    @property
+    def base_wrench(self) -> np.ndarray:
+        """Base wrench ``[f_b; tau_b]`` the arm applies (``base_link``, N, N m; the last satellite message's)."""
+        return self._wb.copy()
 
     def message(self) -> ArmToSatellite:
         """The coupling message of the current state with no contact impulse (used at start-up)."""

@@ -243,10 +243,10 @@ def test_messages_round_trip_through_flat_arrays(robot, home):
 
 def test_a_message_older_than_the_arms_history_gives_its_wrench_only(robot, home):
     """A satellite message older than ArmPart.HISTORY (seen over ROS: delivered 1 s after a stopped arm process
-    resumed) cannot be anchored with the arm's own state of its time. Anchored as if
-    current it set the base pose and momentum back by a second of motion; now it is counted, its wrench (the
-    satellite's newest command) is taken, and the arm's state is left alone. One within the history still
-    re-anchors (exactly: its correction is zero here, as the plant's own satellite part sent it)."""
+    resumed) cannot be anchored with the arm's own state of its time. Anchored as if current it set the base
+    pose and momentum back by a second of motion; now it is counted, its wrench (the satellite's newest command)
+    is taken, and the arm's state is left alone. One within the history still re-anchors, with the arm's state
+    of its time."""
     import dataclasses
 
     sp = SplitPlant(robot, _start(robot, home))
@@ -264,7 +264,7 @@ def test_a_message_older_than_the_arms_history_gives_its_wrench_only(robot, home
     assert arm.stale_messages == 1
     np.testing.assert_array_equal(arm.q, q)
     np.testing.assert_array_equal(arm.v, v)
-    np.testing.assert_array_equal(arm._wb, wrench)
+    np.testing.assert_array_equal(arm.base_wrench, wrench)
     # one step late, within the history: re-anchored with the arm's own state of its time, so only the split's
     # own difference between the parts is corrected (~1e-10); as if current, it would set the base back by one
     # step of its motion (> 1e-6 m here)
