@@ -389,6 +389,9 @@ FAULT_COUNTERS: dict[str, tuple[str, ...]] = {
     "controller_node": ("watchdog_zero_commands", "watchdog_zero_wrenches", "abandoned_steps", "unmatched_odom",
                         "compute_errors", "late_wrench_records", "time_resets", "deadline_misses"),
     "contact_node": (),
+    # the recorder writes its own final counts into the bag: samples it could not write, and sequence gaps
+    # (samples of a single-publisher topic that DDS never delivered to it)
+    "recorder_node": ("lost", "sequence_gaps"),
 }
 
 

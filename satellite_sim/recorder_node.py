@@ -47,16 +47,19 @@ with margin. Note that a reliable *publisher* with KEEP_LAST n overwrites sample
 pause the whole chain survives is min(publisher depth, ``history_depth``) / rate (1 s for the project's
 KEEP_LAST 1000 publishers at 1 kHz). When a topic's publishers are discovered, the request is adapted to their
 offers as rosbag2 does: BEST_EFFORT if any publisher is best effort (a RELIABLE reader would silently never match
-it; the subscription is replaced and a warning logged), TRANSIENT_LOCAL if all are (latched ``/sim/`` topics).
+it; the subscription is replaced and logged), TRANSIENT_LOCAL if all are (latched ``/sim/`` topics). With no
+publisher left there is nothing to adapt to: the subscription is kept.
 The offered profiles of the publishers are stored in the bag's metadata.
 
 Stopping
 --------
 SIGINT or SIGTERM (handlers installed by this node; rclpy's own are off so the context stays up): stop
 waiting for new work, drain the DDS reader queues (spin until no message arrived for ``drain_timeout`` s, at
-most ``drain_max`` s; a second signal skips the drain), close the bag (MCAP summary and indexes, then
-``metadata.yaml``), then log and publish on ``/diagnostics`` the received and written counts per topic (equal
-unless a write failed: that is counted as lost and makes the exit code 1). After a SIGKILL, the bag holds
+most ``drain_max`` s; a second signal skips the drain), write this node's own final counts into the bag (on
+``/diagnostics``, marked ``final: true``, when that topic is recorded: ``sequence_gaps`` there are samples DDS
+never delivered), close the bag (MCAP summary and indexes, then ``metadata.yaml``), then log and publish on
+``/diagnostics`` the received and written counts per topic (equal unless a write failed: that is counted as
+lost and makes the exit code 1). After a SIGKILL, the bag holds
 every message but those of the last ``flush_period`` s (chunks are closed at ``chunk_size`` bytes or
 ``flush_period`` s, whichever comes first); see :mod:`satellite_sim.bag`.
 """
@@ -374,6 +377,13 @@ class RecorderNode(Node):
 
     def publish_diagnostics(self, final: bool = False) -> None:
         """Publish the counters on /diagnostics (1 Hz, and once more after the bag is closed)."""
+        try:
+            self._diag_pub.publish(self._diagnostics(final))
+        except Exception:  # noqa: BLE001 - the context may be going down
+            pass
+
+    def _diagnostics(self, final: bool = False) -> DiagnosticArray:
+        """The counters as a DiagnosticArray (``final``: the totals at the close, marked ``final: true``)."""
         st = DiagnosticStatus()
         st.name = self.get_name()
         st.hardware_id = "space_robot_control"
@@ -386,14 +396,13 @@ class RecorderNode(Node):
               KeyValue(key="sequence_gaps", value=str(sum(self.sequence_gaps.values()))),
               KeyValue(key="topics", value=str(len(self._subs)))]
         kv += [KeyValue(key=f"received{t}", value=str(n)) for t, n in sorted(self.received.items())]
+        if final:
+            kv.append(KeyValue(key="final", value="true"))
         st.values = kv
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [st]
-        try:
-            self._diag_pub.publish(msg)
-        except Exception:  # noqa: BLE001 - the context may be going down
-            pass
+        return msg
 
     def drain(self, executor: LeanExecutor, stop_now: Callable[[], bool] | None = None) -> None:
         """Take the messages still queued: spin until none arrived for ``drain_timeout`` s (<= ``drain_max``)."""
@@ -413,13 +422,26 @@ class RecorderNode(Node):
         if self._closed:
             return not any(self.lost.values())
         self._closed = True
+        own = "/diagnostics" in self._subs  # recorded: the bag also gets this node's own final counts
         for sub in list(self._subs.values()):
             self.destroy_subscription(sub)
         self._subs.clear()
+        expected = dict(self.written)
+        if own:
+            # like the other nodes' final statuses, so the bag says whether its recording lost anything upstream
+            # (sequence gaps: samples DDS never delivered); not counted as received or written
+            from rclpy.serialization import serialize_message
+
+            t = max(self.get_clock().now().nanoseconds, self._newest_stamp[0])
+            try:
+                self.bag.write("/diagnostics", serialize_message(self._diagnostics(final=True)), t, t)
+                expected["/diagnostics"] = expected.get("/diagnostics", 0) + 1
+            except ValueError as exc:
+                self.get_logger().error(f"own final counts not written to the bag: {exc}")
         self.bag.close()
         ok = self.total_received == self.total_written and not any(self.lost.values())
         counts = self.bag.topic_counts
-        ok = ok and all(counts.get(t, 0) == n for t, n in self.written.items())
+        ok = ok and all(counts.get(t, 0) == n for t, n in expected.items())
         text = f"bag closed: {self.output}: {self.counts_text()}"
         (self.get_logger().info if ok else self.get_logger().error)(text)
         self.publish_diagnostics(final=True)

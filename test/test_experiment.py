@@ -118,7 +118,8 @@ def test_experiment_lockstep_end_to_end(tmp_path):
         assert (out / "logs" / strategy / "recorder_node.log").is_file()
         # every node recorded its totals when it was stopped, and counted no fault (the protocol held)
         health = json.loads((out / "summary.json").read_text())["strategies"][strategy]["node_health"]
-        assert set(health) == {"arm_node", "satellite_node", "controller_node", "contact_node"}, health
+        assert set(health) == {"arm_node", "satellite_node", "controller_node", "contact_node", "recorder_node"}, \
+            health
         assert all(h == {"final": True, "faults": {}} for h in health.values()), health
         # the lockstep protocol held to the end: no wait for a command or a coupling message timed out, not even
         # the last one, which the runner's stop ends (that was logged as a miss and an error)
@@ -274,6 +275,8 @@ def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
         (300_000_000, status("controller_node", abandoned_steps="1", dropped_joint_states="3", overruns="7")),
         (500_000_000, status("satellite_node", misses="0", final="true")),
         (500_000_000, status("some_other_node", misses="9", final="true")),
+        # the recorder's own final counts: 3 samples DDS never delivered to it
+        (700_000_000, status("recorder_node", lost="0", sequence_gaps="3", received="900", final="true")),
     ]
     for t_ns, data in diag:
         writer.write("/diagnostics", data, t_ns)
@@ -284,12 +287,14 @@ def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
         # overruns is not a fault of the controller (a real-time control step longer than its period)
         "controller_node": {"final": False, "faults": {"abandoned_steps": 1, "dropped_joint_states": 3}},
         "satellite_node": {"final": True, "faults": {}},
+        "recorder_node": {"final": True, "faults": {"sequence_gaps": 3}},
     }
     summary = summarize_bag(tmp_path / "faulty", scenario)
     assert summary["node_health"] == health
     text = format_summary({"com_control": summary})
     assert text.startswith("WARNING: com_control: the nodes counted faults (arm_node misses=2; controller_node "
-                           "abandoned_steps=1, dropped_joint_states=3; their logs say when)")
+                           "abandoned_steps=1, dropped_joint_states=3; recorder_node sequence_gaps=3; their logs "
+                           "say when)")
     assert "note: com_control: no final /diagnostics of controller_node in the bag" in text
     assert "WARNING" not in format_summary({"com_control": summarize_bag(bag, scenario)})
     # and `space-robot info --check` reports them, with the time of the status they come from
@@ -299,4 +304,5 @@ def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
     assert "/diagnostics: fault 0.600..0.600 s: arm_node counted misses=2\n" in info.stdout
     assert ("/diagnostics: fault 0.300..0.300 s: controller_node counted abandoned_steps=1, dropped_joint_states=3 "
             "(not its final status: the counts may be short)") in info.stdout
+    assert "/diagnostics: fault 0.700..0.700 s: recorder_node counted sequence_gaps=3\n" in info.stdout
     assert "satellite_node" not in info.stdout

@@ -147,6 +147,13 @@ def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_peri
     m = re.search(r"received=(\d+) written=(\d+) lost=(\d+)", text)
     assert m is not None, text
     assert m.group(1) == m.group(2) and m.group(3) == "0"
+    # the bag ends with the recorder's own final counts (the summary's node_health reads them): everything but
+    # itself, nothing lost, no message that DDS failed to deliver
+    last = [msg for topic, _, _, msg in read_messages(out) if topic == "/diagnostics"][-1]
+    final = {kv.key: kv.value for kv in last.status[0].values}
+    assert last.status[0].name == "recorder_node" and final["final"] == "true", final
+    assert final["lost"] == "0" and final["sequence_gaps"] == "0", final
+    assert int(final["written"]) == meta["message_count"] - 1 == int(m.group(2)), (final, meta["message_count"])
     # metadata.yaml: types, the publisher's own type hash, offered QoS as seen on the graph
     topics = {t["topic_metadata"]["name"]: t["topic_metadata"] for t in meta["topics_with_message_count"]}
     js = topics["/arm/joint_states"]
