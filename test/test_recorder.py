@@ -153,6 +153,7 @@ def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_peri
     final = {kv.key: kv.value for kv in last.status[0].values}
     assert last.status[0].name == "recorder_node" and final["final"] == "true", final
     assert final["lost"] == "0" and final["sequence_gaps"] == "0", final
+    assert int(final["topics"]) >= len(pubs) + 1, final  # as recorded (not the subscriptions left at the close)
     assert int(final["written"]) == meta["message_count"] - 1 == int(m.group(2)), (final, meta["message_count"])
     # metadata.yaml: types, the publisher's own type hash, offered QoS as seen on the graph
     topics = {t["topic_metadata"]["name"]: t["topic_metadata"] for t in meta["topics_with_message_count"]}
