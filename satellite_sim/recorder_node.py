@@ -181,7 +181,6 @@ class RecorderNode(Node):
         self._newest_stamp = [-1]  # newest header stamp recorded (ns), shared by the callbacks
         self.total_written = 0
         self._closed = False
-        self._topics_at_close: int | None = None  # how many topics were recorded (the subscriptions go at close)
         for name, mtype in self._explicit.items():
             if mtype is not None and name not in self._exclude:
                 self._subscribe(name, mtype, self._base_qos())
@@ -395,8 +394,7 @@ class RecorderNode(Node):
               KeyValue(key="written", value=str(self.total_written)),
               KeyValue(key="lost", value=str(sum(self.lost.values()))),
               KeyValue(key="sequence_gaps", value=str(sum(self.sequence_gaps.values()))),
-              KeyValue(key="topics", value=str(len(self._subs) if self._topics_at_close is None
-                                               else self._topics_at_close))]
+              KeyValue(key="topics", value=str(len(self._types)))]  # recorded (the subscriptions go at close)
         kv += [KeyValue(key=f"received{t}", value=str(n)) for t, n in sorted(self.received.items())]
         if final:
             kv.append(KeyValue(key="final", value="true"))
@@ -425,7 +423,6 @@ class RecorderNode(Node):
             return not any(self.lost.values())
         self._closed = True
         own = "/diagnostics" in self._subs  # recorded: the bag also gets this node's own final counts
-        self._topics_at_close = len(self._subs)
         for sub in list(self._subs.values()):
             self.destroy_subscription(sub)
         self._subs.clear()

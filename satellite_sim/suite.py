@@ -156,13 +156,10 @@ class _Child:
                 self._log.close()
 
     def stop(self, timeout: float = 10.0) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL, each after ``timeout`` / 2 s."""
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-            self.signal(sig)
-            code = self.wait(timeout / 2 if sig != signal.SIGKILL else timeout)
-            if code is not None:
-                return code
-        return -9
+        """SIGINT, then SIGTERM, then SIGKILL, each after ``timeout`` / 2 s; the exit code."""
+        _Child.stop_together([self], timeout)
+        code = self.proc.poll()
+        return -9 if code is None else code
 
     @staticmethod
     def stop_together(children: list[_Child], timeout: float = 10.0) -> None:
