@@ -429,10 +429,15 @@ def _node_health_at(bag: str | os.PathLike[str]) -> dict[str, tuple[int, dict[st
     return out
 
 
+def _faults_text(faults: dict[str, int]) -> str:
+    """``key=value, ...`` of a node's faults, sorted by key."""
+    return ", ".join(f"{k}={v}" for k, v in sorted(faults.items()))
+
+
 def fault_findings(bag: str | os.PathLike[str]) -> list[Finding]:
     """``fault`` findings for ``space-robot info --check``: one per node whose last status counts faults."""
     return [Finding("/diagnostics", "fault", t_ns, t_ns,
-                    f"{name} counted " + ", ".join(f"{k}={v}" for k, v in sorted(h["faults"].items()))
+                    f"{name} counted {_faults_text(h['faults'])}"
                     + ("" if h["final"] else " (not its final status: the counts may be short)"))
             for name, (t_ns, h) in sorted(_node_health_at(bag).items()) if h["faults"]]
 
@@ -454,8 +459,7 @@ def format_summary(summaries: dict[str, dict[str, Any]]) -> str:
                          "their deadlines (a real-time run on a machine too slow for the suite?), so the figures "
                          "below are of a degraded run")
         health = s.get("node_health", {})
-        faults = "; ".join(f"{name} " + ", ".join(f"{k}={v}" for k, v in sorted(h["faults"].items()))
-                           for name, h in sorted(health.items()) if h["faults"])
+        faults = "; ".join(f"{name} {_faults_text(h['faults'])}" for name, h in sorted(health.items()) if h["faults"])
         if faults:
             lines.append(f"WARNING: {strategy}: the nodes counted faults ({faults}; their logs say when): the "
                          "figures below are of a run that did not follow its protocol throughout")

@@ -533,7 +533,8 @@ class SatelliteNode(Node):
             # messages older than the arm's history (seen: an overloaded real-time suite, the satellite 16 s
             # behind after 12 s, the controller diverged); following the arm's schedule by the original one
             # instead made every tick a miss once the arm had overrun (no odometry at all).
-            reached = round(part.newest_sample_t * 1e9) >= need
+            newest_ns = round(part.newest_sample_t * 1e9)  # the arm's newest sample in (ns)
+            reached = newest_ns >= need
             src = self._sample_source.pop(need, None)
             if not reached or src is not None:
                 ref = time.monotonic() if not reached else src * 1e-9 + (time.monotonic() - time.time())
@@ -542,7 +543,7 @@ class SatelliteNode(Node):
                     wall0 += arm_late * dt
                     self.diag.count("overruns")
                     self.diag.count("overrun_steps", arm_late)
-            if not reached and need - round(part.newest_sample_t * 1e9) > PREDICTION_LIMIT_NS:
+            if not reached and need - newest_ns > PREDICTION_LIMIT_NS:
                 # the arm is silent (stopped, or stalled): wait for it instead of predicting ever farther ahead of
                 # its last sample (each tick would cost more than the one before: seen after the arm stopped)
                 self.diag.count("arm_silent_waits")

@@ -107,6 +107,8 @@ from space_robot_control.ros_util import (
 )
 
 NODE_NAME = "controller_node"
+STALE_REASONS = ("stale_joint_states", "stale_odom")
+"""Watchdog reasons for inputs that stopped coming in time (real time: counted when the episode ends)."""
 WORLD_FRAME = "world"
 BASE_FRAME = "base_link"
 GAIN_NAMES = tuple(f.name for f in fields(ControllerGains))
@@ -651,12 +653,12 @@ class ControllerNode(Node):
             j.answered = True
             if not self.est.ready:
                 reason = "waiting_for_inputs"
-        if reason != "stale_joint_states" and reason != "stale_odom":
+        if reason not in STALE_REASONS:
             self._end_zero_streak()
         if reason is not None:
             self._publish_zero_effort(stamp)
             self._steps += 1
-            if reason in ("stale_joint_states", "stale_odom"):
+            if reason in STALE_REASONS:
                 self._rt_zero_streak += 1  # counted once the inputs come back (see _end_zero_streak)
             elif reason != "waiting_for_inputs":
                 self.diag.count("watchdog_zero_commands")
