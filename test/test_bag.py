@@ -22,6 +22,7 @@ from geometry_msgs.msg import PointStamped, WrenchStamped
 from mcap.data_stream import ReadDataStream
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
+from msgcompare import assert_same
 from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
@@ -110,22 +111,6 @@ def write_bag(path: Path, msgs, chunk_size: int = 4096) -> dict[str, int]:
             bag.write(topic, data, t, publish_time_ns=t + 5)
             counts[topic] += 1
     return counts
-
-
-def assert_same(ref, other, path="msg"):
-    """Field-by-field comparison of an rclpy message with any object exposing the same attribute names."""
-    if hasattr(ref, "get_fields_and_field_types"):
-        for name in ref.get_fields_and_field_types():
-            assert_same(getattr(ref, name), getattr(other, name), f"{path}.{name}")
-        return
-    if isinstance(ref, list | tuple | np.ndarray) or (hasattr(ref, "__len__") and not isinstance(ref, str | bytes)):
-        assert len(ref) == len(other), path
-        for i, (a, b) in enumerate(zip(ref, other, strict=True)):
-            assert_same(a, b, f"{path}[{i}]")
-        return
-    if isinstance(ref, bytes) and len(ref) == 1 and not isinstance(other, bytes):
-        ref = ref[0]  # a .msg 'byte' field: rclpy gives b'\x01', rosbags and mcap_ros2 an integer
-    assert ref == other, f"{path}: {ref!r} != {other!r}"
 
 
 @pytest.fixture(scope="module")

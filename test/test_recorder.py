@@ -19,6 +19,7 @@ import pytest
 import rclpy
 import yaml
 from geometry_msgs.msg import PointStamped, Vector3Stamped
+from msgcompare import assert_same, read_with_mcap, read_with_rosbags
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -163,13 +164,15 @@ def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_peri
     assert js["offered_qos_profiles"][0]["reliability"] == "reliable"
     assert topics["/controller/com"]["offered_qos_profiles"][0]["reliability"] == "best_effort"
     assert topics["/sim/test_coupling"]["type"] == "geometry_msgs/msg/Vector3Stamped"
-    # an independent reader agrees
-    from rosbags.rosbag2 import Reader
-
-    with Reader(out) as r:
-        rc = {c.topic: c.msgcount for c in r.connections}
-        assert all(rc[t] == len(sent[t]) for t in pubs)
-        assert sum(1 for _ in r.messages()) == meta["message_count"]
+    # two independent readers, decoding from the bag's own definitions, give back every published message, field
+    # by field, at its header stamp
+    stamps = {topic: [t for t, _ in got[topic]] for topic in pubs}
+    for reader, items in (("rosbags", read_with_rosbags(out)), ("mcap", read_with_mcap(out / f"{out.name}_0.mcap"))):
+        assert sum(len(v) for v in items.values()) == meta["message_count"], reader
+        for topic in pubs:
+            assert [t for t, _ in items[topic]] == stamps[topic], (reader, topic)
+            for k, (ref, (_, other)) in enumerate(zip(sent[topic], items[topic], strict=True)):
+                assert_same(ref, other, f"{reader} {topic}[{k}]")
     for p in [*pubs.values(), be]:
         node.destroy_publisher(p)
 
