@@ -24,10 +24,10 @@ def assert_same(ref: Any, other: Any, path: str = "msg") -> None:
     assert ref == other, f"{path}: {ref!r} != {other!r}"
 
 
-def read_with_rosbags(bag: Path) -> dict[str, list[tuple[int, Any]]]:
-    """Every message of a rosbag2 folder, per topic in log-time order, read and decoded by the independent
-    ``rosbags`` library with types registered from the bag's own message definitions only (so a definition text
-    that is missing or wrong fails here)."""
+def read_with_rosbags(bag: Path, topics: list[str] | None = None) -> dict[str, list[tuple[int, Any]]]:
+    """Every message of a rosbag2 folder (of ``topics``, default all), per topic in log-time order, read and
+    decoded by the independent ``rosbags`` library with types registered from the bag's own message definitions
+    only (so a definition text that is missing or wrong fails here)."""
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -36,7 +36,8 @@ def read_with_rosbags(bag: Path) -> dict[str, list[tuple[int, Any]]]:
     with Reader(bag) as reader:
         for c in reader.connections:
             store.register(get_types_from_msg(c.msgdef.data, c.msgtype))
-        for conn, t, raw in reader.messages():
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        for conn, t, raw in reader.messages(connections=conns):
             out.setdefault(conn.topic, []).append((t, store.deserialize_cdr(raw, conn.msgtype)))
     return out
 

@@ -9,6 +9,9 @@ Physics asserted from the bags (quick.yaml: two contacts of 15 N s and 12 N s, 5
 - under com_control the CoM comes back to where it started: after 5 s the second-order loop with time
   constants 1.4 s and 0.17 s has decayed by exp(-5 / 1.4) ~ 3 %, so the 13.9 mm an impulse would cause
   leaves < 1 mm.
+Both are checked twice: in the summary (which reads the controller's /controller/com) and from the plant's own
+recorded state (the CoM of the /satellite/odom base pose and the /arm/joint_states angles, decoded by the
+independent rosbags reader), so an estimator that told the controller a wrong CoM would not pass.
 """
 
 from __future__ import annotations
@@ -18,11 +21,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+from msgcompare import read_with_rosbags
 
 from satellite_sim.bag import bag_info, read_messages
 from satellite_sim.experiment import summarize_bag
 from satellite_sim.scenario import load_scenario
+from space_robot_control.model import SpaceRobotModel
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "config" / "scenarios" / "quick.yaml"
@@ -73,8 +79,52 @@ def check_outputs(out: Path) -> None:
     for c in cc:
         assert c["com_offset_from_start_m"] < 1e-3
         assert c["angular_momentum_left_Nms"] < 1e-3
+    # the same physics from the plant's own state, not from the controller's telemetry: the CoM of the recorded
+    # base pose and joint angles (decoded by rosbags), at the start, before each contact and at the end
+    marks = [0.0, *[c.start for c in scenario.contacts], scenario.duration]
+    for strategy in summary:
+        com = plant_com(out / strategy, marks)
+        # the controller's /controller/com at those stamps is that CoM (the estimator is exact at an odometry)
+        told = controller_com(out / strategy, marks)
+        assert np.abs(told - com).max() < 1e-9, (strategy, told - com)
+        for i, c in enumerate(scenario.contacts):
+            if strategy == "momentum_dumping":  # from its start to the next one's (the end)
+                moved = float(np.linalg.norm(com[i + 2] - com[i + 1]))
+                assert moved == pytest.approx(float(np.linalg.norm(c.impulse)) / D_C, rel=0.02), (i, moved)
+            else:
+                assert np.linalg.norm(com[i + 2] - com[0]) < 1e-3, (i, com[i + 2] - com[0])
     # the contrast the paper is about: momentum dumping leaves the CoM J_total / d_c away, CoM control does not
     assert summary["momentum_dumping"]["com_final_offset_m"] > 10 * summary["com_control"]["com_final_offset_m"]
+
+
+def _rosbags_at(bag: Path, topic: str, marks: list[float]) -> list:
+    """The messages of ``topic`` stamped exactly at each of ``marks`` (s), decoded by rosbags."""
+    wanted = {round(t * 1e9): k for k, t in enumerate(marks)}
+    found: list = [None] * len(marks)
+    for t_ns, msg in read_with_rosbags(bag, topics=[topic]).get(topic, []):
+        if t_ns in wanted:
+            found[wanted[t_ns]] = msg
+    assert all(m is not None for m in found), (topic, marks, found)
+    return found
+
+
+def plant_com(bag: Path, marks: list[float]) -> np.ndarray:
+    """The system CoM (world, m) at each of ``marks`` from the recorded /satellite/odom and /arm/joint_states."""
+    robot = SpaceRobotModel.default()
+    out = []
+    for odom, js in zip(_rosbags_at(bag, "/satellite/odom", marks), _rosbags_at(bag, "/arm/joint_states", marks),
+                        strict=True):
+        joints = dict(zip(js.name, js.position, strict=True))
+        p, o = odom.pose.pose.position, odom.pose.pose.orientation
+        q = robot.configuration(np.array([joints[n] for n in robot.joint_names]), np.array([p.x, p.y, p.z]),
+                                np.array([o.x, o.y, o.z, o.w]))
+        out.append(robot.state(q).com_position)
+    return np.array(out)
+
+
+def controller_com(bag: Path, marks: list[float]) -> np.ndarray:
+    """The controller's /controller/com (world, m) at each of ``marks``."""
+    return np.array([[m.point.x, m.point.y, m.point.z] for m in _rosbags_at(bag, "/controller/com", marks)])
 
 
 def test_experiment_offline_end_to_end(tmp_path):
@@ -154,7 +204,6 @@ def test_summary_ignores_what_the_run_recorded_after_its_duration(tmp_path):
 def test_figure_data_start_the_contact_force_at_zero(tmp_path):
     """/contact/wrench is published only while a contact lasts; the figures' series starts with a zero at t = 0,
     so the first contact's rising edge is drawn (it was not: the plot began at the contact's force)."""
-    import numpy as np
 
     from satellite_sim.experiment import run_offline
     from satellite_sim.figures import load_run
@@ -174,7 +223,6 @@ def test_summary_does_not_depend_on_when_the_recorder_got_the_manipulability(tmp
     """/controller/manipulability (std_msgs/Float64) has no stamp: the recorder logs it at its time of receipt,
     which may trail its step by one, differently from run to run. The summary pairs the i-th with the i-th
     /controller/com, so a copy of a bag with those log times shifted gives the same summary."""
-    import numpy as np
 
     from satellite_sim.bag import BagWriter
     from satellite_sim.experiment import run_offline
