@@ -400,8 +400,10 @@ class BagWriter:
     """
 
     def __init__(self, path: str | os.PathLike[str], name: str | None = None, *,
-                 chunk_size: int = DEFAULT_CHUNK_SIZE, flush_period: float = DEFAULT_FLUSH_PERIOD) -> None:
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, flush_period: float = DEFAULT_FLUSH_PERIOD,
+                 custom_data: Mapping[str, str] | None = None) -> None:
         self.path = Path(path)
+        self.custom_data = check_custom_data(custom_data or {})
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise ValueError(f"bag folder {self.path} already exists and is not empty (refusing to overwrite)")
         if int(chunk_size) < 1024:
@@ -676,7 +678,7 @@ class BagWriter:
         return {"rosbag2_bagfile_information": _metadata_dict(
             start, duration, self.message_count,
             [(t.name, t.msg_type, t.serialization_format, t.qos, type_description_hash(t.msg_type), self._count(t))
-             for t in self._topics.values()], fname)}
+             for t in self._topics.values()], fname, self.custom_data)}
 
     def close(self) -> None:
         """Finish the MCAP file (summary, indexes) and write ``metadata.yaml``; idempotent."""
@@ -794,10 +796,28 @@ class _McapLibraryBagWriter(BagWriter):
         self._mcap.finish()
 
 
+def check_custom_data(custom_data: Mapping[str, str]) -> dict[str, str]:
+    """A checked copy of a bag's ``custom_data``: rosbag2's string map (``ros2 bag record --custom-data``).
+
+    ``ValueError`` names the first entry that is not a non-empty string key (without ``=``) with a string value.
+    """
+    out: dict[str, str] = {}
+    for key, value in custom_data.items():
+        if not isinstance(key, str) or not key.strip() or "=" in key:
+            raise ValueError(f"custom_data key {key!r} must be a non-empty string without '='")
+        if not isinstance(value, str):
+            raise ValueError(f"custom_data[{key!r}] must be a string, got {type(value).__name__} {value!r}")
+        out[key] = value
+    return out
+
+
 def _metadata_dict(start: int, duration: int, count: int,
                    topics: Sequence[tuple[str, str, str, list[dict[str, Any]], str, int]],
-                   fname: str) -> dict[str, Any]:
-    """rosbag2 v9 ``rosbag2_bagfile_information`` (keys in the order rosbag2 writes them)."""
+                   fname: str, custom_data: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """rosbag2 v9 ``rosbag2_bagfile_information`` (keys in the order rosbag2 writes them).
+
+    ``custom_data``: the user's string map (``None``, YAML ``null``, when empty, as rosbag2 writes it).
+    """
     return {
         "version": ROSBAG2_VERSION,
         "storage_identifier": "mcap",
@@ -814,7 +834,7 @@ def _metadata_dict(start: int, duration: int, count: int,
         "relative_file_paths": [fname],
         "files": [{"path": fname, "starting_time": {"nanoseconds_since_epoch": int(start)},
                    "duration": {"nanoseconds": int(duration)}, "message_count": int(count)}],
-        "custom_data": None,
+        "custom_data": dict(custom_data) if custom_data else None,
         "ros_distro": ROS_DISTRO,
     }
 
@@ -922,7 +942,9 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
     ``duration_ns``, ``duration_s``, ``message_count`` and ``topics``: ``{name: {type, count, rate_hz,
     serialization_format, offered_qos_profiles}}``. ``rate_hz`` is (count - 1) / (last - first message time)
     of that topic when the messages are scanned, else count / bag duration (metadata and summary do not hold
-    per-topic time ranges).
+    per-topic time ranges). ``custom_data``: the bag's rosbag2 custom data (a string map; this project's runs
+    record the controller's parameters there), ``{}`` if none or if the bag was not finished (rosbag2 and this
+    writer store it at the close, in ``metadata.yaml`` and in the MCAP's ``rosbag2`` metadata record).
     """
     p = Path(path)
     meta = p / METADATA_FILE if p.is_dir() else None
@@ -941,7 +963,8 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
                                   "serialization_format": tm.get("serialization_format", "cdr"),
                                   "offered_qos_profiles": qos}
         return _info(p, "metadata.yaml", True, [str(p / f) for f in m.get("relative_file_paths", [])],
-                     m.get("storage_identifier", "mcap"), start, dur, int(m["message_count"]), topics)
+                     m.get("storage_identifier", "mcap"), start, dur, int(m["message_count"]), topics,
+                     _custom_data_of(m))
     files = _mcap_files(p)
     summaries = [_summary(f) for f in files]
     if all(s is not None for s in summaries):
@@ -962,7 +985,12 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         topics = {name: {"type": t, "count": n, "rate_hz": _rate(n, dur), "serialization_format": "cdr",
                          "offered_qos_profiles": yaml.safe_load(md.get("offered_qos_profiles", "") or "[]") or []}
                   for name, (t, n, md) in counts.items()}
-        return _info(p, "mcap summary", True, [str(f) for f in files], "mcap", start, dur, total, topics)
+        custom: dict[str, str] = {}
+        for _, metas in summaries:  # type: ignore[misc]
+            serialized = metas.get("rosbag2", {}).get("serialized_metadata")
+            if serialized:
+                custom.update(_custom_data_of(yaml.safe_load(serialized) or {}))
+        return _info(p, "mcap summary", True, [str(f) for f in files], "mcap", start, dur, total, topics, custom)
     # no summary: scan the chunks that made it to disk
     per_topic: dict[str, dict[str, Any]] = {}
     complete = True
@@ -1000,11 +1028,19 @@ def _rate(n: int, duration_ns: int) -> float:
     return n * NS / duration_ns if duration_ns > 0 else 0.0
 
 
+def _custom_data_of(info: Mapping[str, Any]) -> dict[str, str]:
+    """The ``custom_data`` map of a ``rosbag2_bagfile_information`` dict (``{}`` for none or a malformed one)."""
+    custom = info.get("custom_data") if isinstance(info, Mapping) else None
+    if not isinstance(custom, Mapping):
+        return {}
+    return {str(k): str(v) for k, v in custom.items()}
+
+
 def _info(p: Path, source: str, complete: bool, files: list[str], storage: str, start: int, dur: int,
-          count: int, topics: dict[str, dict[str, Any]]) -> dict[str, Any]:
+          count: int, topics: dict[str, dict[str, Any]], custom_data: dict[str, str] | None = None) -> dict[str, Any]:
     return {"path": str(p), "source": source, "complete": complete, "files": files, "storage_identifier": storage,
             "start_ns": start, "end_ns": start + dur, "duration_ns": dur, "duration_s": dur / NS,
-            "message_count": count, "topics": dict(sorted(topics.items()))}
+            "message_count": count, "topics": dict(sorted(topics.items())), "custom_data": custom_data or {}}
 
 
 def format_info(info: Mapping[str, Any]) -> str:
@@ -1029,6 +1065,10 @@ def format_info(info: Mapping[str, Any]) -> str:
     for name, t in info["topics"].items():
         lines.append(f"  Topic: {name:<{width}} | Type: {t['type']} | Count: {t['count']} | "
                      f"Rate: {t['rate_hz']:.2f} Hz | Serialization Format: {t['serialization_format']}")
+    custom = info.get("custom_data") or {}
+    if custom:
+        lines.append("Custom data:")
+        lines += [f"  {key}: {value}" for key, value in custom.items()]
     warnings = list(info.get("warnings", []))
     if start < WALL_CLOCK_NS <= info["end_ns"]:
         warnings.append("the log times mix simulated time and wall-clock time, so the duration and the rates mean "

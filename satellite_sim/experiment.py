@@ -16,6 +16,7 @@ error after settling, the angular momentum left before the next contact and the 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -51,6 +52,82 @@ RECORDED_TOPICS = [name for name in TOPIC_TYPES if name not in ("/diagnostics", 
 """What an offline run records: the topics of DESIGN.md but ``/diagnostics`` (no nodes run) and the target input."""
 
 STRATEGIES = ("com_control", "momentum_dumping", "free_floating")
+
+
+def controller_parameters_from_file(path: str | os.PathLike[str], node: str = "controller_node") -> dict[str, Any]:
+    """The ``ros__parameters`` a ROS 2 params file gives ``node`` (its ``/**`` section, then its own).
+
+    ``ValueError`` names the file and what is wrong with it (unreadable YAML, no parameters for the node).
+    """
+    import yaml
+
+    text = Path(path).read_text(encoding="utf-8")
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not YAML ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a params file is a mapping of node names, got {type(data).__name__}")
+    out: dict[str, Any] = {}
+    found = False
+    for key in ("/**", node, "/" + node):
+        section = data.get(key)
+        if section is None:
+            continue
+        params = section.get("ros__parameters") if isinstance(section, dict) else None
+        if not isinstance(params, dict):
+            raise ValueError(f"{path}: {key}: expected a 'ros__parameters' mapping")
+        out.update(params)
+        found = True
+    if not found:
+        raise ValueError(f"{path}: no parameters for {node} (no '/**' or '{node}' section)")
+    return out
+
+
+def controller_gains_from_parameters(params: dict[str, Any], source: str = "parameters") -> ControllerGains:
+    """The :class:`ControllerGains` among a controller node's parameters (the rest is ignored).
+
+    Checked as the node checks them: a gain must be a float (a YAML ``700`` is an integer, which the node's double
+    parameter refuses), finite and in range. ``ValueError`` names ``source`` and the gain.
+    """
+    names = {f.name for f in dataclasses.fields(ControllerGains)}
+    values: dict[str, float] = {}
+    for name in sorted(names & params.keys()):
+        value = params[name]
+        if not isinstance(value, float):
+            hint = f" (write {value}.0)" if isinstance(value, int) and not isinstance(value, bool) else ""
+            raise ValueError(f"{source}: {name} must be a float, got {type(value).__name__} {value!r}{hint}")
+        values[name] = value
+    gains = ControllerGains(**values)
+    try:
+        gains.validate()
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from exc
+    return gains
+
+
+def configured_controller_gains() -> ControllerGains:
+    """The gains of the packaged ``config/controller.yaml``, which the node suite's controller runs with.
+
+    The CLI's offline runs use them too, so a change to that file changes both modes alike.
+    """
+    from satellite_sim.suite import CONFIG_FILES, config_dir
+
+    path = config_dir() / CONFIG_FILES["controller_node"]
+    return controller_gains_from_parameters(controller_parameters_from_file(path), str(path))
+
+
+def run_custom_data(scenario: Scenario, strategy: str, mode: str, gains: ControllerGains) -> dict[str, str]:
+    """The rosbag2 ``custom_data`` a run of this project writes into its bag: what produced it.
+
+    So the bag alone says it (``space-robot info`` shows it; :func:`summarize_bag` takes ``d_c`` from it). Keys:
+    ``run.mode``, ``run.strategy``, ``run.scenario`` (the file), ``run.effects``, and ``controller.<gain>`` for
+    every gain (the repr of the float, so it reads back exactly).
+    """
+    out = {"run.mode": mode, "run.strategy": strategy, "run.scenario": scenario.source or "",
+           "run.effects": scenario.effects_name}
+    out.update({f"controller.{k}": repr(float(v)) for k, v in dataclasses.asdict(gains).items()})
+    return out
 
 
 def effects_from_scenario(scenario: Scenario) -> FacilityEffects:
@@ -170,7 +247,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     ratio = round(SATELLITE_DT / ARM_DT)
     bar = make_progress(strategy, scenario.duration, progress)
     path = Path(bag_dir)
-    writer = BagWriter(path)
+    writer = BagWriter(path, custom_data=run_custom_data(scenario, strategy, "offline", controller.gains))
     for name in RECORDED_TOPICS:
         writer.add_topic(name, TOPIC_TYPES[name])
     write = writer.write
@@ -251,8 +328,13 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     hold) over the window. ``settle_s``: the first this-many seconds of the run are skipped for nothing; the
     value is recorded for the reader.
     """
+    from satellite_sim.bag import bag_info
     from satellite_sim.figures import Series, read_series
 
+    # the controller's d_c (the momentum-dumping displacement J / d_c): the bag's own record of the gains it ran
+    # with, else (a bag of another recorder) the default
+    recorded_d_c = bag_info(bag)["custom_data"].get("controller.d_c")
+    d_c = float(recorded_d_c) if recorded_d_c is not None else ControllerGains().d_c
     run = read_series(bag, SUMMARY_TOPICS)
     man_series, com_series = run["/controller/manipulability"], run["/controller/com"]
     if len(man_series.t) == len(com_series.t):
@@ -316,7 +398,7 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
             "com_displacement_m": float(np.linalg.norm(settled - before)),
             "com_peak_excursion_m": peak,
             "com_offset_from_start_m": float(np.linalg.norm(settled - com[0])),
-            "expected_momentum_dumping_displacement_m": float(np.linalg.norm(c.impulse)) / 1080.0,
+            "expected_momentum_dumping_displacement_m": float(np.linalg.norm(c.impulse)) / d_c,
             "min_manipulability": float(np.min(man[msel])) if np.any(msel) else float("nan"),
             "ee_error_settled_m": float(np.linalg.norm(last_before(ee_t, ee, b) - target)),
             "angular_momentum_left_Nms": float(np.linalg.norm(last_before(hr_t, hr, b))),
@@ -329,6 +411,8 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
         "loop_coverage": loop_coverage(loops, t0, t0 + scenario.duration),
         "node_health": node_health(bag),
         "bag": str(bag),
+        "d_c_Ns_per_m": d_c,
+        "d_c_from": "bag" if recorded_d_c is not None else "default",
         "duration_s": float(com_t[-1] - t0),
         "manipulability_start": float(man[0]) if len(man) else float("nan"),
         "manipulability_min": float(np.min(man)) if len(man) else float("nan"),

@@ -77,6 +77,7 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.node import Node
@@ -109,9 +110,30 @@ def _check_topics(entries: list[str]) -> str | None:
     return None
 
 
+def _check_custom_data(entries: list[str]) -> str | None:
+    """Each entry 'key=value' (rosbag2 custom data, as ``ros2 bag record --custom-data``), each key once."""
+    keys: set[str] = set()
+    for e in entries:
+        key, sep, _ = e.partition("=")
+        if not sep or not key.strip():
+            return f"bad custom_data entry {e!r}: expected 'key=value'"
+        if key in keys:
+            return f"custom_data key {key!r} given twice"
+        keys.add(key)
+    return None
+
+
+def custom_data_map(entries: list[str]) -> dict[str, str]:
+    """The ``custom_data`` parameter's 'key=value' entries as the bag's string map."""
+    return dict(e.partition("=")[::2] for e in entries)
+
+
 PARAMS = [
     ParamSpec("output", "", "bag folder to create (must not exist); empty: bags/recording_<UTC date-time>",
               read_only=True),
+    ParamSpec("custom_data", [], "'key=value' entries written into the bag's metadata.yaml custom_data (as ros2 "
+              "bag record --custom-data): the experiment runner records the run and the controller's gains there",
+              read_only=True, check=_check_custom_data, empty_type=ParameterType.PARAMETER_STRING_ARRAY),
     ParamSpec("topics", DEFAULT_TOPICS, "topics to record: '/name', '/name:pkg/msg/Type', or a prefix '/ns/'",
               read_only=True, check=_check_topics),
     ParamSpec("discover", False, "also record every other topic that appears (except 'exclude' and /_hidden)",
@@ -155,7 +177,8 @@ class RecorderNode(Node):
         self.params = declare_parameters(self, PARAMS)
         out = self.params.output or str(Path("bags") / ("recording_" + _dt.datetime.now(_dt.UTC)
                                                           .strftime("%Y%m%d-%H%M%S")))
-        self.bag = BagWriter(out, chunk_size=int(self.params.chunk_size), flush_period=float(self.params.flush_period))
+        self.bag = BagWriter(out, chunk_size=int(self.params.chunk_size), flush_period=float(self.params.flush_period),
+                             custom_data=custom_data_map(list(self.params.custom_data)))
         self.output = str(self.bag.path)
         self._explicit: dict[str, str | None] = {}
         self._prefixes: list[str] = []

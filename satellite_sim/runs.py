@@ -72,9 +72,10 @@ def check_jobs(mode: str, jobs: int) -> None:
 def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progress: Any,
              domain_id: int | None) -> Path:
     if mode == "offline":
-        from satellite_sim.experiment import run_offline
+        from satellite_sim.experiment import configured_controller_gains, run_offline
 
-        return run_offline(scenario, strategy, bag_dir, progress=progress)
+        # the gains of config/controller.yaml, as the suite's controller node runs with
+        return run_offline(scenario, strategy, bag_dir, gains=configured_controller_gains(), progress=progress)
     from satellite_sim.suite import run_suite
 
     return run_suite(scenario, strategy, bag_dir, mode=mode, progress=progress, domain_id=domain_id)

@@ -166,7 +166,8 @@ class ParamSpec:
     ``lo``/``hi`` bound a number or every element of a number array (inclusive); ``lengths`` lists the
     allowed lengths of an array; ``choices`` the allowed values of a string; ``check`` is a further
     validator returning a reason string (refused) or ``None`` (accepted); ``read_only`` parameters can only be
-    set at start-up (``--ros-args -p`` or a params file).
+    set at start-up (``--ros-args -p`` or a params file); ``empty_type``: the ``ParameterType`` of an empty
+    array default (a double array if not given).
     """
 
     name: str
@@ -179,10 +180,17 @@ class ParamSpec:
     choices: tuple[str, ...] | None = None
     check: Checker | None = None
     unit: str = ""
+    empty_type: int | None = None
 
     @property
-    def ptype(self) -> ParameterType:
-        """The ROS parameter type implied by the default value."""
+    def ptype(self) -> int:
+        """The ROS parameter type implied by the default value.
+
+        An empty array default has none of its own: ``empty_type`` (e.g. ``ParameterType.PARAMETER_STRING_ARRAY``)
+        if given, else a double array.
+        """
+        if self.empty_type is not None and _is_empty_array(self.default):
+            return self.empty_type
         return _ros_type(self.default, self.name)
 
     def descriptor(self) -> ParameterDescriptor:
@@ -381,7 +389,7 @@ def declare_parameters(
         try:
             # ranges are enforced by our validator (which also catches NaN); declare with the descriptor
             # an empty array default would be typed BYTE_ARRAY by rclpy: declare it by type (NOT_SET == [])
-            default = Parameter.Type.DOUBLE_ARRAY if _is_empty_array(spec.default) else spec.default
+            default = Parameter.Type(int(spec.ptype)) if _is_empty_array(spec.default) else spec.default
             param = node.declare_parameter(spec.name, default, spec.descriptor())
         except Exception as exc:  # rclpy raises several exception types; all mean "refused"
             raise ValueError(f"parameter {spec.name} refused: {_exception_reason(exc, spec)}") from exc

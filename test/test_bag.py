@@ -214,6 +214,37 @@ def test_metadata_yaml(bag):
     qos = odom["offered_qos_profiles"][0]
     assert qos["reliability"] == "reliable" and qos["history"] == "keep_last" and qos["depth"] == 100
     assert meta["ros_distro"] == "jazzy"
+    assert meta["custom_data"] is None  # none given: rosbag2's ~
+
+
+def test_custom_data_round_trip(tmp_path):
+    """rosbag2's custom data (``ros2 bag record --custom-data``): in metadata.yaml and in the MCAP's rosbag2
+    record, read back by bag_info from either, shown by format_info; rosbags opens the bag."""
+    from rosbags.rosbag2 import Reader
+
+    custom = {"controller.d_c": "1080.0", "run.scenario": "quick.yaml"}
+    path = tmp_path / "run"
+    w = BagWriter(path, custom_data=custom)
+    w.add_topic("/controller/manipulability", "std_msgs/msg/Float64")
+    w.write("/controller/manipulability", serialize_message(Float64(data=0.5)), 7)
+    w.close()
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["custom_data"] == custom
+    assert bag_info(path)["custom_data"] == custom
+    assert "Custom data:\n  controller.d_c: 1080.0\n  run.scenario: quick.yaml" in format_info(bag_info(path))
+    with Reader(path) as r:  # rosbags parses the metadata with it (it has no public accessor for it)
+        assert r.message_count == 1 and r.ros_distro == "jazzy"
+    (path / "metadata.yaml").unlink()  # then from the MCAP file alone
+    info = bag_info(path)
+    assert info["source"] == "mcap summary" and info["custom_data"] == custom
+
+
+@pytest.mark.parametrize(("custom", "named"), [({"": "x"}, "key ''"), ({"a=b": "x"}, "key 'a=b'"),
+                                               ({"d_c": 1080.0}, "custom_data['d_c'] must be a string")])
+def test_bad_custom_data_is_refused_before_anything_is_written(tmp_path, custom, named):
+    with pytest.raises(ValueError, match=re.escape(named)):
+        BagWriter(tmp_path / "run", custom_data=custom)
+    assert not (tmp_path / "run").exists()
 
 
 def test_message_definition_format():

@@ -85,7 +85,8 @@ def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_peri
     """Both stop signals; the batched wait loop (the default) and the one that waits for every message."""
     node, ex = ros
     out = tmp_path / f"bag_{sig.name}"
-    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.2", f"batch_period:={batch_period}")
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.2", f"batch_period:={batch_period}",
+                               "custom_data:=[run.mode=test, note=a=b]")
     try:
         pubs = {
             "/arm/joint_states": node.create_publisher(JointState, "/arm/joint_states", reliable(N)),
@@ -132,6 +133,7 @@ def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_peri
     assert (out / "metadata.yaml").is_file(), text
     meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    assert meta["custom_data"] == {"run.mode": "test", "note": "a=b"}  # the first '=' splits key from value
     got: dict[str, list] = {}
     for topic, _, t, msg in read_messages(out):
         got.setdefault(topic, []).append((t, msg))
@@ -265,6 +267,17 @@ def test_sigkill_leaves_all_but_the_last_second_readable(ros, tmp_path):
 
     with Reader(out) as r:
         assert sum(1 for _ in r.messages()) == n
+
+
+@pytest.mark.parametrize(("entry", "reason"), [("[nokey]", "bad custom_data entry 'nokey'"),
+                                               ("[=x]", "bad custom_data entry '=x'"),
+                                               ("[a=1, a=2]", "custom_data key 'a' given twice")])
+def test_refuses_bad_custom_data(tmp_path, entry, reason):
+    out = tmp_path / "bag"
+    proc, log = start_recorder(tmp_path, out, f"custom_data:={entry}")
+    assert proc.wait(timeout=30) == 2, log.read_text()
+    assert reason in log.read_text()
+    assert not out.exists()  # refused before the bag was created
 
 
 def test_refuses_existing_output(tmp_path):
