@@ -234,4 +234,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from space_robot_control.paths import use_dds_profile
+
+    use_dds_profile()  # config/fastdds.xml, as the nodes load it (the children inherit it)
     main()

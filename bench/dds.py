@@ -1,6 +1,6 @@
 """Benchmark of one message's cost over rclpy + Fast DDS on this machine: the publish, and the receiving side.
 
-Run: ``/tmp/venv/bin/python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4]``.
+Run: ``python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4] [--acks]``.
 
 * ``publish``: a sensor_msgs/JointState of 7 joints (pre-serialized bytes, as the nodes publish them) from this
   process with 0, 1 or 2 reader processes matched (RELIABLE, KEEP_LAST 1000, the project's QoS), paced at
@@ -9,6 +9,10 @@ Run: ``/tmp/venv/bin/python bench/dds.py [--readers 0,1,2] [--transports default
 * ``receive``: 8 topics at 1 kHz from a publisher process into one reader process spinning the project's
   :class:`~space_robot_control.ros_util.LeanExecutor` with a callback that does nothing (raw bytes); CPU
   microseconds per message of the reader process (its main thread and the DDS threads), over 6 s.
+
+* ``--acks`` (only this): how long ``wait_for_all_acked`` takes after a burst of 200 joint states to one reader
+  process, the wait of a node stopped with Ctrl-C (``ros_util.flush_publishers``): with the project's Fast DDS
+  profile (``config/fastdds.xml``, heartbeats every 100 ms) and with Fast DDS's defaults (3 s); median of 6.
 
 Each for the Fast DDS built-in transports named (``FASTDDS_BUILTIN_TRANSPORTS``: default = UDPv4 + SHM). The
 numbers explain where the lockstep suite's CPU goes (README, Performance): a node's per-message cost is about
@@ -145,6 +149,56 @@ def receive_cost() -> tuple[float, int]:
     return float(out[0]), int(out[1])
 
 
+DEFAULT_HEARTBEAT_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"><profiles>
+  <data_writer profile_name="fast_dds_default_heartbeat" is_default_profile="true">
+    <times><heartbeatPeriod><sec>3</sec><nanosec>0</nanosec></heartbeatPeriod></times>
+  </data_writer>
+</profiles></dds>
+"""
+"""Fast DDS's own default heartbeat period (3 s), written out: the comparison's baseline."""
+
+
+def ack_waits(bursts: int = 6) -> list[float]:
+    """Seconds ``wait_for_all_acked`` takes after each of ``bursts`` bursts of 200 messages to one reader.
+
+    The messages 1 ms apart, 0.37 s between bursts (so the waits fall at different phases of the heartbeat).
+    """
+    import rclpy
+    from rclpy.duration import Duration
+
+    rclpy.init()
+    node = rclpy.create_node(f"bench_acks_{os.getpid()}")
+    pub = node.create_publisher(_sensor_joint_state(), "/bench_dds_0", _qos())  # the reader's first topic
+    proc = subprocess.Popen([sys.executable, __file__, "--reader", "1", "--seconds", "30", "--quiet"],
+                            stdout=subprocess.DEVNULL)
+    try:
+        while pub.get_subscription_count() < 1:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        payload = _payload()
+        waits = []
+        for _ in range(bursts):
+            for _ in range(200):
+                pub.publish(payload)
+                time.sleep(0.001)
+            t0 = time.perf_counter()
+            assert pub.wait_for_all_acked(Duration(seconds=10.0))
+            waits.append(time.perf_counter() - t0)
+            time.sleep(0.37)
+        return waits
+    finally:
+        proc.kill()
+        proc.wait()
+        rclpy.try_shutdown()
+
+
+def _sensor_joint_state() -> Any:
+    from sensor_msgs.msg import JointState
+
+    return JointState
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--readers", default="0,1,2")
@@ -152,8 +206,30 @@ def main() -> None:
     ap.add_argument("--reader", type=int, default=0, help=argparse.SUPPRESS)  # internal: run as a reader
     ap.add_argument("--seconds", type=float, default=DURATION, help=argparse.SUPPRESS)
     ap.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--only", choices=("publish", "receive"), help=argparse.SUPPRESS)
+    ap.add_argument("--only", choices=("publish", "receive", "acks"), help=argparse.SUPPRESS)
+    ap.add_argument("--acks", action="store_true", help="measure the wait for acknowledgements (see above)")
     a = ap.parse_args()
+    if a.acks:
+        import statistics
+        import tempfile
+
+        from space_robot_control.paths import DDS_PROFILE_ENV, find_config_file
+
+        with tempfile.NamedTemporaryFile("w", suffix=".xml", delete=False) as f:
+            f.write(DEFAULT_HEARTBEAT_PROFILE)
+        for label, profile in (("project profile (config/fastdds.xml)", str(find_config_file("fastdds.xml"))),
+                               ("Fast DDS default heartbeat (3 s)", f.name)):
+            env = dict(os.environ, **{DDS_PROFILE_ENV: profile})
+            out = subprocess.run([sys.executable, __file__, "--only", "acks"], env=env, check=True,
+                                 capture_output=True, text=True).stdout.splitlines()
+            waits = [float(x) for x in out[-1].split()]  # the last line (Fast DDS may log before it)
+            print(f"  wait for all acknowledgements, {label}: median {statistics.median(waits) * 1e3:6.1f} ms "
+                  f"(min {min(waits) * 1e3:.1f}, max {max(waits) * 1e3:.1f}, {len(waits)} bursts)", flush=True)
+        os.unlink(f.name)
+        return
+    if a.only == "acks":
+        print(" ".join(f"{w:.6f}" for w in ack_waits()), flush=True)
+        return
     if a.reader:
         reader(a.reader, a.seconds, not a.quiet)
         return
@@ -180,4 +256,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from space_robot_control.paths import use_dds_profile
+
+    use_dds_profile()  # config/fastdds.xml, as the nodes load it (the children inherit it)
     main()

@@ -86,6 +86,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
 from satellite_sim.topics import TOPIC_TYPES
+from space_robot_control.paths import use_dds_profile
 from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters, drain
 
 #: Topics logged at the recorder's receive time (its ROS time: simulated time in lockstep) although they carry a
@@ -473,6 +474,7 @@ class RecorderNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``recorder_node``: record until SIGINT/SIGTERM, then finalise the bag."""
+    use_dds_profile()  # config/fastdds.xml (space_robot_control.paths)
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     with StopSignals() as stop_signals:
         signals = stop_signals.received

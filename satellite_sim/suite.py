@@ -235,6 +235,9 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
 
+    from space_robot_control.paths import use_dds_profile
+
+    use_dds_profile()  # the nodes load config/fastdds.xml themselves; this is for the runner's own node
     old_domain = os.environ.get("ROS_DOMAIN_ID")
     context = rclpy.Context()
     os.environ["ROS_DOMAIN_ID"] = str(domain)

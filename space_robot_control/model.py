@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import xml.etree.ElementTree as ET
 from functools import cached_property
 from pathlib import Path
@@ -59,15 +58,9 @@ def find_default_urdf() -> Path:
     Looks, in order, in the ament index share directory (a ``colcon build``), in ``<prefix>/share`` (a pip
     install with ``data_files``) and in the source tree (an editable install or a checkout).
     """
-    candidates: list[Path] = []
-    try:
-        from ament_index_python.packages import get_package_share_directory
+    from space_robot_control.paths import config_candidates
 
-        candidates.append(Path(get_package_share_directory("space_robot_control")) / "config" / "robot.urdf")
-    except Exception:  # noqa: BLE001 - ament index absent or package not registered: try the next place
-        pass
-    candidates.append(Path(sys.prefix) / "share" / "space_robot_control" / "config" / "robot.urdf")
-    candidates.append(Path(__file__).resolve().parents[1] / "config" / "robot.urdf")
+    candidates = config_candidates("robot.urdf")
     env = os.environ.get("SPACE_ROBOT_URDF")
     if env:
         candidates.insert(0, Path(env))

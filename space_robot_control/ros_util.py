@@ -953,6 +953,9 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
     """
     from rclpy.signals import SignalHandlerOptions
 
+    from space_robot_control.paths import use_dds_profile
+
+    use_dds_profile()  # config/fastdds.xml: a stop's wait for acknowledgements takes 0.06 s, not 2.4-3 s
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     node: Node | None = None
     shutter: list[threading.Thread] = []

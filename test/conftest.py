@@ -3,8 +3,8 @@
 Every pytest session gets its own ``ROS_DOMAIN_ID`` (derived from the process id, so two sessions on one
 machine do not hear each other) and each test module a domain of its own within it, discovery is limited to
 this host, and rclpy checks message field types
-(``ROS_PYTHON_CHECK_FIELDS=1``). These are set before any test imports rclpy; child processes started by tests
-inherit them.
+(``ROS_PYTHON_CHECK_FIELDS=1``); Fast DDS loads the project's profile (``config/fastdds.xml``), as the nodes do.
+These are set before any test imports rclpy; child processes started by tests inherit them.
 """
 
 from __future__ import annotations
@@ -21,6 +21,11 @@ _module_count = [0]
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ["ROS_PYTHON_CHECK_FIELDS"] = "1"
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+# the project's Fast DDS profile (config/fastdds.xml: 100 ms heartbeats), as every node loads it, for this
+# process's publishers too (their wait_for_all_acked)
+from space_robot_control.paths import use_dds_profile  # noqa: E402 - after the variables above
+
+use_dds_profile()
 
 HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
 

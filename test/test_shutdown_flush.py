@@ -182,6 +182,25 @@ def test_a_second_sigint_cuts_the_wait_short():
     assert after_second < 1.2, after_second
 
 
+def test_sigint_with_live_readers_stops_without_a_noticeable_wait():
+    """The readers are alive: they acknowledge at the writer's next heartbeat, every 100 ms with the project's Fast
+    DDS profile (config/fastdds.xml; Fast DDS's default, 3 s, made every stop wait 2.4 s, ``bench/dds.py
+    --acks``). So the node's wait stays below the half second after which it says that it waits."""
+    import os
+
+    from space_robot_control.paths import DDS_PROFILE_ENV, find_config_file
+
+    assert os.environ.get(DDS_PROFILE_ENV) == str(find_config_file("fastdds.xml"))  # conftest, as every node
+    with frozen_reader_setup() as (_, arm, _watcher):
+        t0 = time.monotonic()
+        arm.send_signal(signal.SIGINT)
+        code = arm.wait(timeout=10)
+        took = time.monotonic() - t0
+        err = arm.stderr.read() if arm.stderr else ""
+    assert code == 0, err[-2000:]
+    assert "stopping: waiting" not in err, (took, err[-2000:])
+
+
 BUSY_NODE = r'''
 import sys
 from rclpy.node import Node
