@@ -868,6 +868,19 @@ def _mcap_files(path: Path) -> list[Path]:
     return files
 
 
+def _check_magic(files: list[Path]) -> None:
+    """``ValueError`` naming the first file that does not start with the MCAP magic.
+
+    Such a file is not an MCAP file at all: a bag cut short still has the magic, and an empty file is one whose
+    writer has not flushed anything yet.
+    """
+    for f in files:
+        with open(f, "rb") as fh:
+            head = fh.read(len(MCAP_MAGIC))
+        if not MCAP_MAGIC.startswith(head):  # (empty or a part of the magic: a writer that has not flushed yet)
+            raise ValueError(f"{f}: not an MCAP file (starts with {head!r}, not the MCAP magic {MCAP_MAGIC!r})")
+
+
 def _load_metadata(meta: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(meta.read_text(encoding="utf-8"))
@@ -966,6 +979,7 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
                      m.get("storage_identifier", "mcap"), start, dur, int(m["message_count"]), topics,
                      _custom_data_of(m))
     files = _mcap_files(p)
+    _check_magic(files)
     summaries = [_summary(f) for f in files]
     if all(s is not None for s in summaries):
         counts: dict[str, list[Any]] = {}
@@ -1363,8 +1377,9 @@ def reindex(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class Finding:
-    """One problem found by :func:`check_bag`: ``kind`` is ``missing``, ``gap``, ``rate_drop`` or ``time_base``.
+    """One problem found by :func:`check_bag`.
 
+    ``kind`` is ``incomplete``, ``unreadable``, ``empty``, ``missing``, ``gap``, ``rate_drop`` or ``time_base``.
     Also ``fault``: a node's fault counters (:func:`satellite_sim.experiment.fault_findings`). ``start_ns`` and
     ``end_ns`` delimit it in message time; ``detail`` says what was expected and seen.
     """
@@ -1404,6 +1419,9 @@ def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float |
               gap_factor: float = 3.0, rate_tolerance: float = 0.8, window_s: float = 1.0) -> list[Finding]:
     """Gaps and rate drops per topic, in message time (header stamps: simulated time in lockstep).
 
+    First the bag itself: ``incomplete`` (its writer did not finish), ``unreadable`` (a corrupt chunk or a cut
+    file: what comes after it is not read), ``empty`` (no message at all).
+
     ``expected_rates`` maps topic -> nominal rate in Hz (``None``: skip that topic); topics not in it are
     checked against their own median message interval. A ``gap`` is an interval between consecutive messages
     longer than ``gap_factor`` nominal periods; a ``rate_drop`` is a run of ``window_s`` windows (from the
@@ -1426,10 +1444,20 @@ def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float |
     for name, rate in expected.items():
         if rate is not None and not rate > 0.0:
             raise ValueError(f"expected rate of {name} must be > 0 Hz or None, got {rate}")
+    findings: list[Finding] = []
+    info = bag_info(path)
+    if not info["complete"]:
+        findings.append(Finding("(bag)", "incomplete", info["start_ns"], info["end_ns"],
+                                "the writer did not finish (killed?): no summary or index, the last chunk may be "
+                                "lost; `space-robot reindex BAG` rewrites it from what is readable"))
+    for warning in info.get("warnings", []):
+        if "corrupt" in warning:  # (a file that just ends early is the incomplete finding's)
+            findings.append(Finding("(bag)", "unreadable", info["end_ns"], info["end_ns"], warning))
+    if info["message_count"] == 0:
+        findings.append(Finding("(bag)", "empty", 0, 0, "no messages"))
     times: dict[str, list[int]] = {}
     for topic, _, t, _ in read_messages(path, raw=True, log_time_order=False):
         times.setdefault(topic, []).append(t)
-    findings: list[Finding] = []
     for name, rate in expected.items():
         if rate is not None and not times.get(name):
             findings.append(Finding(name, "missing", 0, 0, f"no messages (expected {rate:g} Hz)"))

@@ -11,6 +11,8 @@ Subcommands:
   one, from the MCAP summary or a scan); ``--check`` also reports gaps and rate drops per topic, topics logged on
   another clock, and the fault counters the nodes recorded in ``/diagnostics``.
 * ``space-robot plot BAG [BAG ...] [--out DIR]``: the paper's figures from bags alone (satellite_sim.figures).
+* ``space-robot reindex BAG``: finish a bag whose writer was killed (summary, indexes, ``metadata.yaml``) from
+  the messages that are readable.
 """
 
 from __future__ import annotations
@@ -29,10 +31,18 @@ HOME_JOINTS = (0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1)
 
 
 def _cmd_model(args: argparse.Namespace) -> int:
-    robot = SpaceRobotModel.from_urdf(args.urdf) if args.urdf else SpaceRobotModel.default()
+    try:
+        robot = SpaceRobotModel.from_urdf(args.urdf) if args.urdf else SpaceRobotModel.default()
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     joints = np.array(args.joints if args.joints else HOME_JOINTS, dtype=float)
     if joints.shape != (robot.n,):
         print(f"error: --joints needs {robot.n} values, got {joints.size}", file=sys.stderr)
+        return 2
+    bad = [f"{robot.joint_names[i]} = {joints[i]}" for i in np.flatnonzero(~np.isfinite(joints))]
+    if bad:
+        print(f"error: --joints must be finite: {', '.join(bad)}", file=sys.stderr)
         return 2
     q = robot.configuration(joints)
     summary = robot.summary(q)
@@ -111,17 +121,45 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 1 if findings else 0
 
 
+def _cmd_reindex(args: argparse.Namespace) -> int:
+    from satellite_sim.bag import format_info, reindex
+
+    try:
+        info = reindex(args.bag)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"rewrote {args.bag}: {info['rosbag2_bagfile_information']['message_count']} messages")
+    from satellite_sim.bag import bag_info
+
+    print(format_info(bag_info(args.bag)))
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from satellite_sim.figures import draw_figures, load_run
+    from satellite_sim.bag import bag_info
+    from satellite_sim.figures import TOPICS, draw_figures, load_run
 
     runs = []
     for bag in args.bags:
         if not Path(bag).exists():
             print(f"error: no such bag: {bag}", file=sys.stderr)
             return 2
-        runs.append(load_run(bag))
+        try:
+            info = bag_info(bag)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        if not set(info["topics"]) & set(TOPICS.values()):
+            print(f"error: {bag}: none of the figures' topics is in it ({', '.join(sorted(TOPICS.values()))}): not a "
+                  "run of this project's nodes?", file=sys.stderr)
+            return 2
+        if not info["complete"]:
+            print(f"warning: {bag}: the writer did not finish; drawing what is readable", file=sys.stderr)
+        # the panel titles: the strategy the bag says it ran (its rosbag2 custom data), else the folder's name
+        runs.append(load_run(bag, name=info["custom_data"].get("run.strategy")))
     out = Path(args.out) if args.out else Path(args.bags[0]).resolve().parent
     for path in draw_figures(runs, out):
         print(path)
@@ -217,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(exit 1 if any)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_info)
+    p = sub.add_parser("reindex", help="rewrite a bag whose writer did not finish (like `ros2 bag reindex`)")
+    p.add_argument("bag", help="bag folder or .mcap file")
+    p.set_defaults(func=_cmd_reindex)
     p = sub.add_parser("plot", help="draw the paper's figures from bags")
     p.add_argument("bags", nargs="+", help="bag folders, one per strategy (drawn side by side)")
     p.add_argument("--out", help="output folder (default: the folder that holds the first bag)")

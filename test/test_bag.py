@@ -304,6 +304,8 @@ def test_info_from_metadata_summary_and_scan(bag, tmp_path):
     c = bag_info(copy)
     assert c["source"] == "mcap scan" and not c["complete"]
     assert 0 < c["message_count"] < len(msgs)
+    # ... which the check reports (the topics it holds are checked as well)
+    assert [f.kind for f in check_bag(copy) if f.topic == "(bag)"] == ["incomplete"]
     js = c["topics"]["/arm/joint_states"]
     assert js["rate_hz"] == pytest.approx(1000.0, rel=1e-9)
     # the readable part is an exact prefix of what was written, per topic
@@ -329,6 +331,21 @@ def test_info_from_metadata_summary_and_scan(bag, tmp_path):
     for topic, _, t, m in read_messages(copy):
         after.setdefault(topic, []).append((t, m))
     assert after == got
+
+
+def test_a_file_that_is_not_mcap_is_named_and_an_empty_bag_is_a_finding(tmp_path):
+    not_mcap = tmp_path / "x.mcap"
+    not_mcap.write_text("hello world")
+    with pytest.raises(ValueError, match=r"x.mcap: not an MCAP file \(starts with b'hello wo'"):
+        bag_info(not_mcap)
+    (tmp_path / "zero.mcap").write_bytes(b"")  # a writer that has not flushed yet: no message so far
+    assert bag_info(tmp_path / "zero.mcap")["message_count"] == 0
+    empty = tmp_path / "empty"
+    w = BagWriter(empty)
+    w.add_topic("/satellite/odom", "nav_msgs/msg/Odometry")
+    w.close()
+    assert [(f.topic, f.kind) for f in check_bag(empty)] == [("(bag)", "empty")]
+    assert check_bag(empty, expected_rates={"/satellite/odom": 250.0})[1].kind == "missing"
 
 
 def test_check_bag_finds_gaps_rate_drops_and_missing(tmp_path):

@@ -1,0 +1,80 @@
+"""``space-robot`` on bad input: each error names the problem and exits 2, a broken bag is a finding (exit 1)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from satellite_sim.cli import main
+from satellite_sim.experiment import run_offline
+from satellite_sim.scenario import Scenario
+
+
+@pytest.fixture(scope="module")
+def short_bag(tmp_path_factory) -> Path:
+    """A 0.3 s offline run of com_control (one contact), as the experiment writes it."""
+    scenario = Scenario.from_dict({"duration": 0.3, "contacts": [
+        {"start": 0.1, "duration": 0.05, "force": [30.0, 0.0, 0.0]}]})
+    return run_offline(scenario, "com_control", tmp_path_factory.mktemp("cli") / "com_control")
+
+
+def test_info_and_plot_name_a_file_that_is_not_a_bag(tmp_path, capsys):
+    not_mcap = tmp_path / "x.mcap"
+    not_mcap.write_text("hello world")
+    for argv in (["info", str(not_mcap)], ["info", "--check", str(not_mcap)], ["plot", str(not_mcap)]):
+        assert main(argv) == 2, argv
+        assert "x.mcap: not an MCAP file" in capsys.readouterr().err
+    assert main(["plot", str(tmp_path / "nothing")]) == 2
+    assert "no such bag" in capsys.readouterr().err
+    assert not list(tmp_path.glob("*.png"))
+
+
+def test_plot_refuses_a_bag_without_the_figures_topics(tmp_path, capsys):
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64
+
+    from satellite_sim.bag import BagWriter
+
+    bag = tmp_path / "other"
+    w = BagWriter(bag)
+    w.add_topic("/something/else", "std_msgs/msg/Float64")
+    w.write("/something/else", serialize_message(Float64(data=1.0)), 5)
+    w.close()
+    assert main(["plot", str(bag), "--out", str(tmp_path / "fig")]) == 2
+    assert "none of the figures' topics is in it" in capsys.readouterr().err
+    assert not (tmp_path / "fig").exists()
+
+
+def test_a_cut_bag_fails_the_check_until_reindexed(short_bag, tmp_path, capsys):
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    data = (short_bag / "com_control_0.mcap").read_bytes()
+    (cut / "com_control_0.mcap").write_bytes(data[: len(data) * 3 // 4])  # killed: no summary, no metadata.yaml
+    assert main(["info", "--check", str(cut)]) == 1
+    out = capsys.readouterr().out
+    assert "(bag): incomplete" in out and "space-robot reindex BAG" in out
+    # the figures are drawn from what is readable, with a warning
+    assert main(["plot", str(cut), "--out", str(tmp_path / "fig")]) == 0
+    assert "the writer did not finish" in capsys.readouterr().err
+    assert main(["reindex", str(cut)]) == 0
+    assert "rewrote" in capsys.readouterr().out
+    assert main(["info", "--check", str(cut)]) == 0
+    assert main(["reindex", str(cut)]) == 2  # finished now: nothing to do, said so
+    assert "exists already: the bag is finished" in capsys.readouterr().err
+
+
+def test_info_shows_what_produced_the_bag(short_bag, capsys):
+    assert main(["info", str(short_bag)]) == 0
+    out = capsys.readouterr().out
+    assert "Custom data:\n  run.mode: offline\n  run.strategy: com_control" in out
+    assert "  controller.d_c: 1080.0" in out
+
+
+def test_model_names_bad_input(tmp_path, capsys):
+    assert main(["model", "--urdf", str(tmp_path / "missing.urdf")]) == 2
+    assert "missing.urdf" in capsys.readouterr().err
+    assert main(["model", "--joints", "1", "2", "3", "4", "5", "6", "nan"]) == 2
+    assert "--joints must be finite: lwr_joint_7 = nan" in capsys.readouterr().err
+    assert main(["model", "--joints", "1", "2", "3"]) == 2
+    assert "needs 7 values, got 3" in capsys.readouterr().err
