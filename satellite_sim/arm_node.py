@@ -79,6 +79,7 @@ from space_robot_control.ros_util import (
     LeanExecutor,
     ParamSpec,
     StampedInbox,
+    StepGuard,
     declare_parameters,
     drain,
     run_node,
@@ -157,6 +158,7 @@ class ArmNode(Node):
         self.contact_inbox = StampedInbox(maxlen=4)
         self.cmd_publishers = PublisherCount(self, EFFORT_CMD_TOPIC)
         self.received = 0  # messages taken by the callbacks (for drain())
+        self.step_guard = StepGuard()  # a stop comes between steps, never among one step's messages
         self.diag = Diagnostics(self, expected_rate=p["rate"],
                                 warn_keys=("misses", "dropped_effort_cmd", "dropped_contact", "dropped_coupling",
                                            "coupling_misses", "command_timeouts"),
@@ -299,16 +301,17 @@ class ArmNode(Node):
         # 4 ms instead of 4; the same values, so the same trajectory). Real time, or no satellite: every step.
         self._a2s_batch.append(coupling.to_array())
         tick = self.lockstep and self.satellite_present and part.steps % self.ratio == 0
-        if tick:  # first at a tick: the controller's answer waits for the odometry the satellite makes of it
-            self._publish_coupling()
-        if joint_state:  # else first: the controller's answer to it is the next wait of this loop
-            m = part.measure()
-            # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
-            self.js_pub.publish(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
-        if not (self.lockstep and self.satellite_present):
-            self._publish_coupling()
-        if self.clock_pub is not None:  # last: nobody in the lockstep loop waits for it
-            self.clock_pub.publish(serialize_clock(stamp_ns))
+        m = part.measure() if joint_state else None
+        with self.step_guard:  # a stop signal waits until the step's messages are all out (see StepGuard)
+            if tick:  # first at a tick: the controller's answer waits for the odometry the satellite makes of it
+                self._publish_coupling()
+            if m is not None:  # else first: the controller's answer to it is the next wait of this loop
+                # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
+                self.js_pub.publish(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
+            if not (self.lockstep and self.satellite_present):
+                self._publish_coupling()
+            if self.clock_pub is not None:  # last: nobody in the lockstep loop waits for it
+                self.clock_pub.publish(serialize_clock(stamp_ns))
 
     def _publish_coupling(self) -> None:
         """Publish the coupling samples since the last message, in one ``/sim/arm_to_satellite`` message."""

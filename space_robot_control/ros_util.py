@@ -936,6 +936,31 @@ def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT,
     return []
 
 
+class StepGuard:
+    """A stop signal that comes while a step's messages go out is handled once they all have gone.
+
+    ``with node.step_guard: pub_a.publish(...); pub_b.publish(...)``: :func:`run_node`'s stop handler, which runs
+    between two Python steps of the main thread, anywhere, defers itself to the end of the block. Else a stop
+    could fall between two messages of one step that other nodes wait for together (the arm's coupling sample
+    and its joint state at a satellite tick: the satellite would make the odometry of a step whose joint state
+    never came, and count the controller's missing answer as a miss). Only for blocks that do not wait.
+    """
+
+    def __init__(self) -> None:
+        self.active = False
+        self.deferred: Callable[[], None] | None = None
+
+    def __enter__(self) -> StepGuard:
+        self.active = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.active = False  # first: a signal from here on is handled at once, not deferred
+        deferred, self.deferred = self.deferred, None
+        if deferred is not None:
+            deferred()
+
+
 def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> int:
     """Build ``node_cls()``, spin it, and shut down cleanly on SIGINT/SIGTERM; return the exit code.
 
@@ -943,7 +968,8 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
     false); otherwise it is spun with a :class:`LeanExecutor`. A ``ValueError`` from the constructor (refused
     parameters) is printed as ``<node>: refused: <reason>`` on stderr and gives exit code 2.
 
-    SIGINT/SIGTERM: this function's own handlers (rclpy's are off), which first publish the node's final
+    SIGINT/SIGTERM: this function's own handlers (rclpy's are off; inside a node's :class:`StepGuard` block the
+    first signal is handled at the block's end), which first publish the node's final
     ``/diagnostics`` status (its totals, ``final: true``; for a node with a :class:`Diagnostics` as ``diag``),
     then let the reliable readers acknowledge what the node published (:func:`flush_publishers`, at most
     :data:`FLUSH_TIMEOUT` s, logged once the wait is noticeable; a second signal cuts it short within 50 ms),
@@ -961,6 +987,10 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
     shutter: list[threading.Thread] = []
 
     def on_signal(count: int) -> None:
+        guard = getattr(node, "step_guard", None)
+        if count == 1 and isinstance(guard, StepGuard) and guard.active:
+            guard.deferred = lambda: on_signal(count)  # after the step's last message (see StepGuard)
+            return
         if count == 1 and node is not None:
             diag = getattr(node, "diag", None)
             if isinstance(diag, Diagnostics):

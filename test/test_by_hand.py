@@ -83,6 +83,8 @@ def test_shipped_params_files_give_one_time_base(ros, tmp_path):
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
+                if name == "arm":
+                    time.sleep(1.0)  # a user's time to reach the next terminal: longer than lockstep_timeout
     logs = {name: p.stderr.read() if p.stderr else "" for name, p in procs.items()}
     assert procs["recorder"].returncode == 0, logs["recorder"]
     # the nodes' own check of their clock (ros_util.warn_time_source, the recorder's and the contact node's)
@@ -99,6 +101,11 @@ def test_shipped_params_files_give_one_time_base(ros, tmp_path):
     assert not late, f"log times outside the simulated 0..{t_end / NS:.3f} s: {late}"
     assert info["duration_ns"] <= t_end + NS // 10
     assert not [f for f in check_bag(bag) if f.kind == "time_base"]
+    # and the whole check is clean, faults included: stopping the arm first ended the run between two steps (the
+    # satellite counted no miss for a step whose joint state the arm never sent)
+    from satellite_sim.cli import main
+
+    assert main(["info", "--check", str(bag)]) == 0, logs["satellite"][-2000:]
 
     # the contact node ran on /clock: its record holds the scheduled contact at the scheduled simulated time
     stamps, forces = [], []

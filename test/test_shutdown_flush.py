@@ -201,6 +201,82 @@ def test_sigint_with_live_readers_stops_without_a_noticeable_wait():
     assert "stopping: waiting" not in err, (took, err[-2000:])
 
 
+PAIRS_NODE = r'''
+import sys, time
+from rclpy.node import Node
+from std_msgs.msg import Int64
+from space_robot_control.ros_util import QOS_PUB, StepGuard, run_node
+
+class Pairs(Node):
+    """Each step publishes k on /pairs/a and, 20 ms later, on /pairs/b: two messages that belong together."""
+
+    def __init__(self):
+        super().__init__("pairs_node")
+        self.step_guard = StepGuard() if sys.argv[1] == "guarded" else None
+        self.a = self.create_publisher(Int64, "/pairs/a", QOS_PUB)
+        self.b = self.create_publisher(Int64, "/pairs/b", QOS_PUB)
+
+    def run(self):
+        k = 0
+        while self.context.ok():
+            if k == 20:
+                print("running", flush=True)
+            guard = self.step_guard if self.step_guard is not None else open("/dev/null")
+            with guard:
+                self.a.publish(Int64(data=k))
+                time.sleep(0.02)  # most of the time is spent here, between the two messages
+                self.b.publish(Int64(data=k))
+            k += 1
+            time.sleep(0.001)
+
+sys.exit(run_node(Pairs, sys.argv))
+'''
+
+
+def run_pairs(ros, mode: str) -> tuple[list[int], list[int]]:
+    """Start the pairs node, SIGINT it while it runs; the k it published on /pairs/a and on /pairs/b."""
+    from std_msgs.msg import Int64
+
+    from space_robot_control.ros_util import QOS_RECORD
+
+    node, ex = ros
+    got: dict[str, list[int]] = {"a": [], "b": []}
+    subs = [node.create_subscription(Int64, f"/pairs/{n}", lambda m, n=n: got[n].append(m.data), QOS_RECORD)
+            for n in "ab"]
+    proc = subprocess.Popen([sys.executable, "-c", PAIRS_NODE, mode], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "running"
+        end = time.monotonic() + 20
+        while min(len(got["a"]), len(got["b"])) < 5 and time.monotonic() < end:  # matched and receiving
+            ex.spin_once(timeout_sec=0.01)
+        assert min(len(got["a"]), len(got["b"])) >= 5, got
+        proc.send_signal(signal.SIGINT)
+        end = time.monotonic() + 10
+        while proc.poll() is None and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert proc.wait(timeout=10) == 0
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for sub in subs:
+            node.destroy_subscription(sub)
+    return got["a"], got["b"]
+
+
+def test_a_stop_signal_waits_for_the_end_of_a_guarded_step(ros):
+    """A stop signal inside a StepGuard block is handled at its end: the last step's two messages both go out
+    (the arm's coupling sample and joint state at a satellite tick; a stop between them made the satellite count
+    a miss). Without the guard the stop falls between them, since this node spends 95 % of its time there:
+    measured with ``plain`` (no guard), the last /pairs/b was missing in 3 runs of 3."""
+    a, b = run_pairs(ros, "guarded")
+    assert a[-1] == b[-1], (a[-3:], b[-3:])
+
+
 BUSY_NODE = r'''
 import sys
 from rclpy.node import Node
