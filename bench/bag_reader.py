@@ -1,6 +1,6 @@
 """Benchmark: microseconds per message of raw ``read_messages``, the chunk-walking fast path vs ``mcap.reader``.
 
-Run: ``/tmp/venv/bin/python bench/bag_reader.py [-n 500000] [--topics 8] [--repeats 3]``.
+Run: ``python bench/bag_reader.py [-n 500000] [--topics 8] [--repeats 3]``.
 
 Workload (as bench/bag_writer.py): a finished bag of ``n`` messages of 50-300 random bytes over 13 topics, 13
 messages per simulated ms (1 ms log-time steps), default chunk size (256 KiB), written by ``BagWriter`` to a

@@ -1,6 +1,6 @@
 """Benchmark: microseconds per ``BagWriter.write`` (rosbag2 MCAP bag), the direct chunk writer vs ``mcap.writer``.
 
-Run: ``/tmp/venv/bin/python bench/bag_writer.py [--writer fast|mcap|both] [-n 200000] [--repeats 3]``.
+Run: ``python bench/bag_writer.py [--writer fast|mcap|both] [-n 200000] [--repeats 3]``.
 
 Workload: ``n`` messages of 50-300 random bytes (uniform) over 13 topics, 13 messages per simulated ms with
 log times in 1 ms steps (the offline experiment's rate, satellite_sim/experiment.py: run_offline), default

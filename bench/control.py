@@ -1,6 +1,6 @@
 """Benchmark: microseconds per 1 kHz controller step, before/after the fast path, median and p99.
 
-Run: ``/tmp/venv/bin/python bench/control.py [--before REV] [--rounds R] [--n N]``.
+Run: ``python bench/control.py [--before REV] [--rounds R] [--n N]``.
 
 Measured, each for the current code ("after") and for the code at git revision ``REV`` ("before", default
 ``ebf4afd``, the first implementation of the laws and the estimator; loaded from ``git show``, skipped if git or

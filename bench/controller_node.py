@@ -1,6 +1,6 @@
 """Benchmark: microseconds per control step of the controller node's whole callback, per strategy.
 
-Run: ``/tmp/venv/bin/python bench/controller_node.py [--steps 4000]``. The node runs in this process.
+Run: ``python bench/controller_node.py [--steps 4000]``. The node runs in this process.
 
 Two measurements:
 

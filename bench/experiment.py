@@ -1,6 +1,6 @@
 """Benchmark of the main job: wall time of ``space-robot experiment``, strategies one after the other or side by side.
 
-Run: ``/tmp/venv/bin/python bench/experiment.py [--modes offline,lockstep] [--seconds 20] [--repeats 1]``.
+Run: ``python bench/experiment.py [--modes offline,lockstep] [--seconds 20] [--repeats 1]``.
 
 For each mode, the paper's two strategies (``--strategy paper``) on ``config/scenarios/repeated_impulses.yaml``
 cut to ``--seconds`` simulated seconds (its first contacts included), run through the CLI as a user runs it,

@@ -1,6 +1,6 @@
 """Lockstep and real-time speed of the node suite over ROS (run by hand; numbers in its output).
 
-    /tmp/venv/bin/python bench/lockstep.py [--modes sim,suite,realtime] [--sim-seconds 4] [--suite-seconds 6]
+    python bench/lockstep.py [--modes sim,suite,realtime] [--sim-seconds 4] [--suite-seconds 6]
                                            [--repeats 3] [--pyspy DIR]
 
 Modes (each repeated ``--repeats`` times; the median and the spread are printed):

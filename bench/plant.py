@@ -1,6 +1,6 @@
 """Benchmark of the offline plants: simulated seconds per wall second, per-part step cost, a profile.
 
-Run: ``/tmp/venv/bin/python bench/plant.py [--seconds 5] [--compare OLD_PLANT_PY]``. Measures, on the 10 s-style
+Run: ``python bench/plant.py [--seconds 5] [--compare OLD_PLANT_PY]``. Measures, on the 10 s-style
 scenario of the tests (3-D pose, PD joint motion, base damping, a 20 N s contact impulse from 2 s to 2.5 s of
 every 5 s):
 

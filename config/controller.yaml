@@ -1,6 +1,7 @@
-# controller_node defaults (DESIGN.md "Parameters"; space_robot_control/controller_node.py documents each one,
-# `ros2 param describe /controller_node <name>` gives its description and range). Floats are written with a
-# decimal point (a YAML 700 is an integer and a double parameter refuses it).
+# controller_node defaults (docs/DESIGN.md "Parameters"; space_robot_control/controller_node.py documents each
+# one; with a ROS 2 install, `ros2 param describe /controller_node <name>` gives its description and range).
+# Floats are written with a decimal point (a YAML 700 is an integer and a double parameter refuses it).
+# `space-robot experiment --mode offline` runs with these gains too.
 # Gains: the paper's, Sec. V-B (FACTS.md): K_e = 1000 N/m, 70 N m/rad; D_e by the ref. [12] design, zeta 0.7;
 # k_c = 700 N/m, d_c = 1080 N s/m; d_hr = 16 1/s. k_null, min_mode_frequency and the base limits are ours.
 /**:

@@ -1,4 +1,5 @@
-# recorder_node parameters (satellite_sim/recorder_node.py documents each one; `ros2 param describe` too).
+# recorder_node parameters (satellite_sim/recorder_node.py documents each one; with a ROS 2 install,
+# `ros2 param describe` too).
 /**:
   ros__parameters:
     use_sim_time: true         # lockstep: log times in simulated time (/clock); false to record a real-time run
