@@ -191,17 +191,17 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     if existing:
         print(f"error: {existing[0]} exists; choose another --out", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
-    print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
-          f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)
     from satellite_sim.runs import check_jobs, default_jobs, run_strategies
 
     jobs = args.jobs if args.jobs is not None else default_jobs(args.mode, len(strategies))
     try:
         check_jobs(args.mode, jobs)
-    except ValueError as exc:
+    except ValueError as exc:  # before anything is written
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
+          f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)
     if len(strategies) > 1:
         print(f"{len(strategies)} runs, {min(jobs, len(strategies))} at a time", flush=True)
     results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True, analyse=True)

@@ -558,11 +558,11 @@ def format_summary(summaries: dict[str, dict[str, Any]]) -> str:
                      f"(before the first contact: {s['base_force_impulse_before_first_contact_Ns']:.2e} N s)")
         lines.append(f"{'#':>3s} {'t [s]':>7s} {'J [N s]':>8s} {'dCoM [mm]':>10s} {'CoM off [mm]':>12s} "
                      f"{'min manip':>10s} {'EE err [mm]':>11s} {'|h_r| [Nms]':>11s} {'int|f_b| [Ns]':>13s} "
-                     f"{'int|tau_b|':>10s}")
+                     f"{'int|tau_b| [Nms]':>16s}")
         for c in s["contacts"]:
             lines.append(f"{c['index']:3d} {c['start_s']:7.2f} {c['impulse_norm_Ns']:8.2f} "
                          f"{1000 * c['com_displacement_m']:10.2f} {1000 * c['com_offset_from_start_m']:12.2f} "
                          f"{c['min_manipulability']:10.4f} {1000 * c['ee_error_settled_m']:11.3f} "
                          f"{c['angular_momentum_left_Nms']:11.2e} {c['base_force_impulse_Ns']:13.2f} "
-                         f"{c['base_torque_impulse_Nms']:10.2f}")
+                         f"{c['base_torque_impulse_Nms']:16.2f}")
     return "\n".join(lines)

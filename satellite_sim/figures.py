@@ -277,8 +277,12 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
         plt.close(fig)  # type: ignore[arg-type]
         paths.append(path)
 
+    def outside_legend(ax: object) -> None:
+        """The legend right of the axes: it never covers a line (inside, one did, wherever it was put)."""
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=7)  # type: ignore[attr-defined]
+
     def grid(nrow: int) -> tuple[object, np.ndarray]:
-        fig, axes = plt.subplots(nrow, ncol, figsize=(6.0 * ncol, 2.6 * nrow), sharex="col", squeeze=False)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(6.8 * ncol, 2.6 * nrow), sharex="col", squeeze=False)
         return fig, axes
 
     def lines(ax: object, s: Series, labels: tuple[str, ...], scale: float = 1.0, steps: bool = False) -> None:
@@ -288,7 +292,7 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
                         drawstyle="steps-post" if steps else "default")
         ax.grid(True, alpha=0.3)  # type: ignore[attr-defined]
         if len(s.t):
-            ax.legend(loc="upper right", fontsize=7)  # type: ignore[attr-defined]
+            outside_legend(ax)
 
     # Fig. 3 / 5
     fig, axes = grid(3)
@@ -341,26 +345,38 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
 
     # Workspace (Figs. 1-2 in spirit)
     r = reach_radius() if radius is None else radius
-    fig, axes = plt.subplots(2, ncol, figsize=(6.0 * ncol, 7.0), squeeze=False)
+    fig, axes = plt.subplots(2, ncol, figsize=(6.8 * ncol, 7.6), squeeze=False)
     for c, run in enumerate(runs):
         com = run.get("com", 3)
         target = _target_position(run)
         ax = axes[0, c]
+        top = r
         if len(com.t) and target is not None:
             dist = np.linalg.norm(com.y - target, axis=1)
             ax.plot(com.t, dist, label="|p_target - p_c|")
-        ax.axhline(r, color="r", ls="--", label=f"reach radius about the CoM ({r:.2f} m)")
+            top = max(top, float(dist.max()))
+        ax.axhline(r, color="r", ls="--", label=f"reach radius about\nthe CoM ({r:.2f} m)")
+        ax.set_ylim(0.0, 1.1 * top)  # from 0: the margin to the reach is what matters
         ax.set_title(f"{run.name}: target vs maximum reachable workspace")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("distance [m]")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="lower right", fontsize=7)
+        outside_legend(ax)
         ax = axes[1, c]
         if len(com.t):
+            moved = 1000.0 * float(np.linalg.norm(com.y[-1, :2] - com.y[0, :2]))
             ax.plot(com.y[:, 0], com.y[:, 1], label="CoM path")
-            for idx, style, lab in ((0, "-", "start"), (-1, ":", "end")):
+            for idx, style, lab in ((0, "-", "start"), (-1, ":", f"end (CoM {moved:.1f} mm\nfrom its start)")):
                 circle = plt.Circle(com.y[idx, :2], r, fill=False, ls=style, label=f"reach, {lab}")
                 ax.add_patch(circle)
+            # the CoM moves by millimetres, the reach is metres: its path zoomed, in mm from its start
+            ins = ax.inset_axes([0.66, 0.08, 0.3, 0.3])
+            ins.plot(1000.0 * (com.y[:, 0] - com.y[0, 0]), 1000.0 * (com.y[:, 1] - com.y[0, 1]), lw=1.0)
+            ins.plot([0.0], [0.0], "k.", ms=4)
+            ins.set_aspect("equal", adjustable="datalim")
+            ins.set_title("CoM path, x-y from its start [mm]", fontsize=7)
+            ins.tick_params(labelsize=6)
+            ins.grid(True, alpha=0.3)
         if target is not None:
             ax.plot(target[0], target[1], "r*", ms=12, label="target")
         ax.set_aspect("equal", adjustable="datalim")
@@ -368,6 +384,6 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
         ax.set_ylabel("world y [m]")
         ax.set_title("top view (world x-y)")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=7)
+        outside_legend(ax)
     save(fig, "workspace.png")
     return paths

@@ -82,12 +82,11 @@ from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 
 from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
 from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.paths import use_dds_profile
-from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters, drain
+from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters, drain, init_ros
 
 #: Topics logged at the recorder's receive time (its ROS time: simulated time in lockstep) although they carry a
 #: header: every node stamps its ``/diagnostics`` with its own clock, and the simulator's clock master runs on the
@@ -475,7 +474,8 @@ class RecorderNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``recorder_node``: record until SIGINT/SIGTERM, then finalise the bag."""
     use_dds_profile()  # config/fastdds.xml (space_robot_control.paths)
-    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    if not init_ros(list(args if args is not None else sys.argv), "recorder_node"):
+        return 2
     with StopSignals() as stop_signals:
         signals = stop_signals.received
         node: RecorderNode | None = None

@@ -276,5 +276,9 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ValueError(f"{p}: not valid YAML: {exc}") from exc
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        context = getattr(exc, "context", None)
+        raise ValueError(f"{p}: not valid YAML{where}: {problem}" + (f" ({context})" if context else "")) from exc
     return Scenario.from_dict(data, source=str(p))

@@ -31,6 +31,7 @@ time sources subscribe BEST_EFFORT depth 1 (compatible: they only want the newes
 
 from __future__ import annotations
 
+import itertools
 import math
 import signal
 import sys
@@ -38,6 +39,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -961,6 +963,27 @@ class StepGuard:
             deferred()
 
 
+def init_ros(args: list[str], who: str) -> bool:
+    """``rclpy.init`` for a node's process (rclpy's signal handlers off); False if it cannot start.
+
+    Then it has said why on stderr, instead of a traceback: a ``--params-file`` that does not exist, or rcl's own
+    reason (e.g. a params file it cannot parse).
+    """
+    from rclpy.signals import SignalHandlerOptions
+
+    for flag, value in itertools.pairwise(args):
+        if flag == "--params-file" and not Path(value).is_file():
+            print(f"{who}: cannot start: params file {value}: no such file", file=sys.stderr, flush=True)
+            return False
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - rclpy raises RCLError and others; each means "cannot start"
+        print(f"{who}: cannot start: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+              file=sys.stderr, flush=True)
+        return False
+    return True
+
+
 def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> int:
     """Build ``node_cls()``, spin it, and shut down cleanly on SIGINT/SIGTERM; return the exit code.
 
@@ -977,12 +1000,11 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
     The handler runs in the main thread between two of its Python steps, within a wait of the executor (at most
     its housekeeping period), so the node publishes nothing more while it waits.
     """
-    from rclpy.signals import SignalHandlerOptions
-
     from space_robot_control.paths import use_dds_profile
 
-    use_dds_profile()  # config/fastdds.xml: a stop's wait for acknowledgements takes 0.06 s, not 2.4-3 s
-    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    use_dds_profile()  # config/fastdds.xml: a stop's wait for acknowledgements takes 0.07 s, not 2.4 s
+    if not init_ros(list(args if args is not None else sys.argv), getattr(node_cls, "__name__", "node")):
+        return 2
     node: Node | None = None
     shutter: list[threading.Thread] = []
 

@@ -78,3 +78,35 @@ def test_model_names_bad_input(tmp_path, capsys):
     assert "--joints must be finite: lwr_joint_7 = nan" in capsys.readouterr().err
     assert main(["model", "--joints", "1", "2", "3"]) == 2
     assert "needs 7 values, got 3" in capsys.readouterr().err
+
+
+def test_a_node_names_a_params_file_it_cannot_use(tmp_path):
+    """No traceback: the node says which file and why, and exits 2 (as for a refused parameter)."""
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("- a\n- b\n")  # YAML, but not a params file
+    for module, params, reason in (
+            ("space_robot_control.controller_node", tmp_path / "missing.yaml", "missing.yaml: no such file"),
+            ("satellite_sim.recorder_node", bad, "Couldn't parse params file")):
+        proc = subprocess.run([sys.executable, "-m", module, "--ros-args", "--params-file", str(params)],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        assert "cannot start" in proc.stderr and reason in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_a_scenario_that_is_not_yaml_is_named_with_its_line(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("duration: [1\n")
+    assert main(["experiment", "--scenario", str(bad), "--mode", "offline", "--out", str(tmp_path / "x")]) == 2
+    assert f"{bad}: not valid YAML at line 2, column 1" in capsys.readouterr().err
+    assert main(["experiment", "--scenario", str(bad.parent / "none.yaml"), "--jobs", "0",
+                 "--out", str(tmp_path / "y")]) == 2
+    good = tmp_path / "good.yaml"
+    good.write_text("duration: 1.0\n")
+    assert main(["experiment", "--scenario", str(good), "--mode", "offline", "--jobs", "0",
+                 "--out", str(tmp_path / "z")]) == 2
+    assert "jobs must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "z").exists()  # refused before anything was written
