@@ -88,6 +88,10 @@ from space_robot_control.ros_util import (
     warn_time_source,
 )
 
+HOUSEKEEPING_STEPS = 64
+"""Lockstep: a non-blocking executor pass every this many steps (parameter services, timers), for a run that
+never waits (no controller, no satellite)."""
+
 JOINT_STATES_TOPIC = "/arm/joint_states"
 EFFORT_CMD_TOPIC = "/arm/effort_cmd"
 HOME = [0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1]  # rad, a 3-D home pose (PREAMBLE)
@@ -399,6 +403,10 @@ class ArmNode(Node):
             coupling = part.step(tau, self._contact(t))
             self._publish(coupling)
             self.diag.tick()
+            if part.steps % HOUSEKEEPING_STEPS == 0:
+                # without a controller and a satellite nothing above waits, so nothing would serve the parameter
+                # services and timers: a non-blocking pass now and then (about every 5 ms of wall time then)
+                ex.spin_once(timeout_sec=0.0)
 
     def _run_realtime(self) -> None:
         part = self.part

@@ -233,7 +233,7 @@ def test_summary_does_not_depend_on_when_the_recorder_got_the_manipulability(tmp
         {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
     bag = run_offline(scenario, "momentum_dumping", tmp_path / "bag")
     rng = np.random.default_rng(5)
-    writer = BagWriter(tmp_path / "shifted")
+    writer = BagWriter(tmp_path / "shifted", custom_data=bag_info(bag)["custom_data"])  # a faithful copy
     for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)}):
         writer.add_topic(name, TOPIC_TYPES[name])
     n_man = 0

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -197,7 +198,7 @@ class Client:
 
 
 # ----------------------------------------------------------------------------------------------- lockstep
-T_END_MS = 400  # simulated ms per lockstep run (0.4 s: 400 joint states, 100 odometry messages)
+T_END_MS = 1200  # simulated ms per lockstep run (1.2 s: 1200 joint states, 300 odometry messages)
 
 
 def lockstep_run(ros) -> tuple[dict[int, bytes], dict[int, bytes], Client, list[str]]:
@@ -265,8 +266,10 @@ def test_lockstep_counts_and_grid(lockstep_runs):
     assert sorted(js) == [k * MS for k in range(T_END_MS + 1)]
     assert sorted(od) == [k * 4 * MS for k in range(T_END_MS // 4 + 1)]
     assert len(client.js_order) >= T_END_MS + 1
-    # 1000 joint states and 250 odometry messages per simulated second
-    assert len([t for t in js if t < 200 * MS]) == 200 and len([t for t in od if t < 200 * MS]) == 50
+    # 1000 joint states and 250 odometry messages per simulated second (in [0, 1 s) and in [0.2 s, 1.2 s))
+    for a in (0, 200 * MS):
+        assert len([t for t in js if a <= t < a + 1000 * MS]) == 1000
+        assert len([t for t in od if a <= t < a + 1000 * MS]) == 250
     js0 = client.js[0]
     assert list(js0.name) == NAMES
     o = client.odom[0]
@@ -464,13 +467,18 @@ def test_realtime_command_timeout_gives_zero(ros):
                     and not SatelliteToArm.from_array(client.s2a[-1]).base_wrench.any())
 
         # command_timeout is 0.2 s of wall time: zero by 0.6 s on an idle machine; a loaded one (a node's
-        # process descheduled, its queue taken late) can take longer, so wait for it, but not for ever
+        # process descheduled, its queue taken late) can take longer, so wait for it, but not for ever. Meanwhile
+        # only invalid commands come (NaN): they are dropped, so they do not keep the last valid one alive
         t_stop = time.monotonic()
-        spin(ex, 10.0, until=lambda: time.monotonic() - t_stop > 0.6 and zero_after_timeout())
+        while time.monotonic() - t_stop < 10.0 and not (time.monotonic() - t_stop > 0.6 and zero_after_timeout()):
+            client.send_effort(0, NAMES, [math.nan] * 7)
+            client.send_wrench(0, [math.nan] * 6)
+            spin(ex, 0.01)
+        assert zero_after_timeout(), "the held command outlived command_timeout under a stream of invalid ones"
         after = client.js[max(client.js)]
         after_s2a = client.s2a[-1]
-        n = len(client.diag["arm_node"])
-        spin(ex, 2.5, until=lambda: len(client.diag["arm_node"]) > n)  # a report after the timeout
+        n, m = len(client.diag["arm_node"]), len(client.diag["satellite_node"])
+        spin(ex, 2.5, until=lambda: len(client.diag["arm_node"]) > n and len(client.diag["satellite_node"]) > m)
     finally:
         stop(*procs)
         client.close()
@@ -480,6 +488,8 @@ def test_realtime_command_timeout_gives_zero(ros):
     np.testing.assert_array_equal(after.effort, np.zeros(7))
     np.testing.assert_array_equal(SatelliteToArm.from_array(after_s2a).base_wrench, np.zeros(6))
     assert int(client.last_diag("arm_node").get("command_timeouts", "0")) >= 1
+    assert int(client.last_diag("arm_node").get("dropped_effort_cmd", "0")) >= 10  # the NaN stream, dropped
+    assert int(client.last_diag("satellite_node").get("dropped_wrench_cmd", "0")) >= 10
 
 
 # ----------------------------------------------------------------------------------------------- bad input
@@ -517,9 +527,15 @@ def test_bad_commands_are_dropped_counted_and_replaced_by_zero(ros):
         d_arm, d_sat = client.last_diag("arm_node"), client.last_diag("satellite_node")
         alive = [p.poll() is None for p in procs]
     finally:
-        stop(*procs)
+        err_sat, err_arm = stop(*procs)
         client.close()
     assert all(alive), "a node died on bad input"
+    # logged with the reason, throttled: the 8 bad messages of the arm (6 commands, 2 contacts) came within 10 ms
+    # and give one line, as the satellite's 2
+    arm_lines = [line for line in err_arm.splitlines() if "dropped: " in line]
+    assert len(arm_lines) == 1 and "contact wrench with NaN/inf" in arm_lines[0], arm_lines  # the first one
+    sat_lines = [line for line in err_sat.splitlines() if "dropped: " in line]
+    assert len(sat_lines) == 1 and "wrench_cmd" in sat_lines[0], sat_lines
     assert int(d_arm["dropped_effort_cmd"]) == len(bad)
     assert int(d_arm["dropped_contact"]) == 2
     assert int(d_sat["dropped_wrench_cmd"]) == 2
@@ -558,15 +574,35 @@ def test_bad_parameters_refused_at_start_up(module, config, args, needle):
     assert "refused" in err and needle in err, err
 
 
-def test_bad_parameters_refused_at_run_time(ros):
+RUN_TIME_CASES = {
+    "satellite_node": ([("lockstep_timeout", -1.0, "lockstep_timeout"),
+                        ("lockstep_timeout", float("nan"), "lockstep_timeout"),
+                        ("command_timeout", 3, "type"),
+                        ("mass", -1.0, "read-only"),
+                        ("inertia", [1.0, 1.0, 1.0, 5.0, 0.0, 0.0], "read-only")],
+                       ("lockstep_timeout", 0.25), ("mass", 150.0)),
+    "arm_node": ([("lockstep_timeout", 0.0, "lockstep_timeout"),
+                  ("coupling_timeout", float("inf"), "coupling_timeout"),
+                  ("command_timeout", "soon", "type"),
+                  ("initial_joint_positions", [0.0] * 7, "read-only"),
+                  ("contact_source", "topic", "read-only")],
+                 ("coupling_timeout", 3.0), ("command_timeout", 0.1)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(RUN_TIME_CASES))
+def test_bad_parameters_refused_at_run_time(ros, name):
+    """Each refused with its reason, and the old value kept; a good value is taken."""
     from rcl_interfaces.srv import GetParameters, SetParameters
     from rclpy.parameter import Parameter
 
     node, ex = ros
-    p = start("satellite_node", "satellite.yaml", "-p", "wait_for:=[none]")
+    bad, (good_name, good_value), (kept_name, kept_value) = RUN_TIME_CASES[name]
+    cfg = "satellite.yaml" if name == "satellite_node" else "arm.yaml"
+    p = start(name, cfg, "-p", "wait_for:=[none]")
     try:
-        cli = node.create_client(SetParameters, "/satellite_node/set_parameters")
-        get = node.create_client(GetParameters, "/satellite_node/get_parameters")
+        cli = node.create_client(SetParameters, f"/{name}/set_parameters")
+        get = node.create_client(GetParameters, f"/{name}/get_parameters")
         assert spin(ex, 20.0, until=lambda: cli.service_is_ready() and get.service_is_ready())
 
         def call(param: Parameter):
@@ -574,18 +610,19 @@ def test_bad_parameters_refused_at_run_time(ros):
             assert spin(ex, 10.0, until=fut.done)
             return fut.result().results[0]
 
-        for param, needle in ((Parameter("lockstep_timeout", value=-1.0), "lockstep_timeout"),
-                              (Parameter("lockstep_timeout", value=float("nan")), "lockstep_timeout"),
-                              (Parameter("command_timeout", value=3), "type"),
-                              (Parameter("mass", value=-1.0), "read-only"),
-                              (Parameter("inertia", value=[1.0, 1.0, 1.0, 5.0, 0.0, 0.0]), "read-only")):
-            r = call(param)
-            assert not r.successful and needle in r.reason, (param.name, r.reason)
-        assert call(Parameter("lockstep_timeout", value=0.25)).successful
-        fut = get.call_async(GetParameters.Request(names=["lockstep_timeout", "mass"]))
-        assert spin(ex, 10.0, until=fut.done)
-        vals = fut.result().values
-        assert vals[0].double_value == 0.25 and vals[1].double_value == 150.0  # old value kept where refused
+        def value(param: str):  # its rcl_interfaces/ParameterValue
+            fut = get.call_async(GetParameters.Request(names=[param]))
+            assert spin(ex, 10.0, until=fut.done)
+            return fut.result().values[0]
+
+        before = {param: value(param) for param, _, _ in bad}
+        for param, v, needle in bad:
+            r = call(Parameter(param, value=v))
+            assert not r.successful and needle in r.reason, (param, r.reason)
+        assert {param: value(param) for param in before} == before  # each refused one kept its value
+        assert value(kept_name).double_value == kept_value
+        assert call(Parameter(good_name, value=good_value)).successful
+        assert value(good_name).double_value == good_value
         node.destroy_client(cli)
         node.destroy_client(get)
     finally:
