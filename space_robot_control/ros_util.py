@@ -898,9 +898,10 @@ class StopSignals:
 FLUSH_TIMEOUT = 5.0
 """On SIGINT/SIGTERM: longest wait (s, all publishers together) for the reliable readers to acknowledge.
 
-Normally they have everything within a few ms. A reader that could not take a sample when it came (it was
-frozen, or its queue was full) gets it again only after the writer's next heartbeat, up to Fast DDS's default
-heartbeat period of 3 s later: the wait covers that."""
+A reader acknowledges in reply to the writer's heartbeats: every 100 ms with the project's Fast DDS profile
+(``config/fastdds.xml``; the wait takes about 0.07 s), every 3 s with Fast DDS's default (2.4 s). A reader that
+could not take a sample when it came (it was frozen, or its queue was full) gets it again after such a heartbeat
+too: the wait covers the default as well."""
 
 
 def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT,
