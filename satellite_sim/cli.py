@@ -21,6 +21,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -80,13 +81,20 @@ coupling topics) are not checked either: their log time is the recorder's estima
 is counted by the recorder itself, in its log and ``/diagnostics``)."""
 
 
+def _on_bag(call: Any, bag: str) -> Any:
+    """``call(bag)``, or None after printing the error (a missing or unreadable bag: the caller exits 2)."""
+    try:
+        return call(bag)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     from satellite_sim.bag import bag_info, check_bag, format_info
 
-    try:
-        info = bag_info(args.bag)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    info = _on_bag(bag_info, args.bag)
+    if info is None:
         return 2
     findings = []
     if args.check:
@@ -122,16 +130,12 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_reindex(args: argparse.Namespace) -> int:
-    from satellite_sim.bag import format_info, reindex
+    from satellite_sim.bag import bag_info, format_info, reindex
 
-    try:
-        info = reindex(args.bag)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    info = _on_bag(reindex, args.bag)
+    if info is None:
         return 2
     print(f"rewrote {args.bag}: {info['rosbag2_bagfile_information']['message_count']} messages")
-    from satellite_sim.bag import bag_info
-
     print(format_info(bag_info(args.bag)))
     return 0
 
@@ -147,10 +151,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         if not Path(bag).exists():
             print(f"error: no such bag: {bag}", file=sys.stderr)
             return 2
-        try:
-            info = bag_info(bag)
-        except (FileNotFoundError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
+        info = _on_bag(bag_info, bag)
+        if info is None:
             return 2
         if not set(info["topics"]) & set(TOPICS.values()):
             print(f"error: {bag}: none of the figures' topics is in it ({', '.join(sorted(TOPICS.values()))}): not a "
