@@ -8,8 +8,9 @@ Subcommands:
   [--out DIR] [--mode lockstep|realtime|offline]``: the paper's experiments (satellite_sim.experiment): one bag
   per strategy under ``DIR/<strategy>/``, the figures ``DIR/*.png``, ``DIR/summary.json`` and a table.
 * ``space-robot info BAG [--check] [--json]``: what ``ros2 bag info`` shows (from ``metadata.yaml`` or, without
-  one, from the MCAP summary or a scan); ``--check`` also reports gaps and rate drops per topic, topics logged on
-  another clock, and the fault counters the nodes recorded in ``/diagnostics``.
+  one, from the MCAP summary or a scan); ``--check`` also reports an unfinished, corrupt or empty bag, gaps and
+  rate drops per topic, topics logged on another clock, and the fault counters the nodes recorded in
+  ``/diagnostics``.
 * ``space-robot plot BAG [BAG ...] [--out DIR]``: the paper's figures from bags alone (satellite_sim.figures).
 * ``space-robot reindex BAG``: finish a bag whose writer was killed (summary, indexes, ``metadata.yaml``) from
   the messages that are readable.

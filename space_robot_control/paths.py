@@ -54,7 +54,7 @@ def use_dds_profile() -> str | None:
     first participant. Child processes inherit it. Why the profile: a reliable writer learns that its readers
     have a sample only from their acknowledgements, which they send in reply to its heartbeats, and Fast DDS's
     default heartbeat period is 3 s. So a node that waits at its stop until its readers (the recorder) have
-    everything waited 2.4-3 s, and a lost sample was repaired only up to 3 s later. With 100 ms: 0.06 s
+    everything waited 2.4-3 s, and a lost sample was repaired only up to 3 s later. With 100 ms: 0.07 s
     (``bench/dds.py --acks``).
     """
     current = os.environ.get(DDS_PROFILE_ENV)

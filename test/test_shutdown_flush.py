@@ -190,7 +190,8 @@ def test_sigint_with_live_readers_stops_without_a_noticeable_wait():
 
     from space_robot_control.paths import DDS_PROFILE_ENV, find_config_file
 
-    assert os.environ.get(DDS_PROFILE_ENV) == str(find_config_file("fastdds.xml"))  # conftest, as every node
+    assert os.environ.get(DDS_PROFILE_ENV) == str(find_config_file("fastdds.xml")), \
+        f"the tests run with the project's Fast DDS profile: unset {DDS_PROFILE_ENV}"  # (conftest sets it)
     with frozen_reader_setup() as (_, arm, _watcher):
         t0 = time.monotonic()
         arm.send_signal(signal.SIGINT)
