@@ -354,3 +354,48 @@ def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
             "(not its final status: the counts may be short)") in info.stdout
     assert "/diagnostics: fault 0.700..0.700 s: recorder_node counted sequence_gaps=3\n" in info.stdout
     assert "satellite_node" not in info.stdout
+
+
+def test_the_summary_takes_d_c_from_the_bag(tmp_path):
+    """A run with another d_c: the bag records it (custom data), the summary's J / d_c uses it, and the CoM under
+    momentum dumping moved by J / d_c with that d_c (2 %, as above)."""
+    from satellite_sim.experiment import run_offline
+    from satellite_sim.scenario import Scenario
+    from space_robot_control.control import ControllerGains
+
+    scenario = Scenario.from_dict({"duration": 2.0, "contacts": [
+        {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
+    bag = run_offline(scenario, "momentum_dumping", tmp_path / "bag", gains=ControllerGains(d_c=540.0))
+    assert bag_info(bag)["custom_data"]["controller.d_c"] == "540.0"
+    s = summarize_bag(bag, scenario)
+    assert s["d_c_Ns_per_m"] == 540.0 and s["d_c_from"] == "bag"
+    c = s["contacts"][0]
+    assert c["expected_momentum_dumping_displacement_m"] == pytest.approx(2.0 / 540.0, rel=1e-12)
+    assert c["com_displacement_m"] == pytest.approx(2.0 / 540.0, rel=0.02)
+
+
+def test_controller_gains_come_from_the_params_file_as_the_node_reads_it(tmp_path):
+    """config/controller.yaml gives the defaults of the code (so offline and node suite agree); a file's gains are
+    read from its '/**' and node sections and checked as the node does (an integer is refused)."""
+    from satellite_sim.experiment import (
+        configured_controller_gains,
+        controller_gains_from_parameters,
+        controller_parameters_from_file,
+    )
+    from space_robot_control.control import ControllerGains
+
+    assert configured_controller_gains() == ControllerGains()
+    f = tmp_path / "controller.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    d_c: 500.0\n    k_c: 100.0\n"
+                 "controller_node:\n  ros__parameters:\n    d_c: 600.0\n")
+    gains = controller_gains_from_parameters(controller_parameters_from_file(f), str(f))
+    assert (gains.d_c, gains.k_c) == (600.0, 100.0)  # the node's own section after '/**'
+    f.write_text("/**:\n  ros__parameters:\n    k_c: 700\n")
+    with pytest.raises(ValueError, match=r"controller.yaml: k_c must be a float, got int 700 \(write 700.0\)"):
+        controller_gains_from_parameters(controller_parameters_from_file(f), str(f))
+    f.write_text("/**:\n  ros__parameters:\n    d_hr: -1.0\n")
+    with pytest.raises(ValueError, match=r"controller\.yaml: gain d_hr must be >= 0"):
+        controller_gains_from_parameters(controller_parameters_from_file(f), str(f))
+    f.write_text("other_node:\n  ros__parameters: {}\n")
+    with pytest.raises(ValueError, match="no parameters for controller_node"):
+        controller_parameters_from_file(f)
