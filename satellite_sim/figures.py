@@ -272,8 +272,7 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
 
     def save(fig: object, name: str) -> None:
         path = out / name
-        fig.tight_layout()  # type: ignore[attr-defined]
-        fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
+        fig.savefig(path, dpi=110)  # the layout: constrained (it makes room for the legends beside the axes)  # type: ignore[attr-defined]
         plt.close(fig)  # type: ignore[arg-type]
         paths.append(path)
 
@@ -282,7 +281,8 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=7)  # type: ignore[attr-defined]
 
     def grid(nrow: int) -> tuple[object, np.ndarray]:
-        fig, axes = plt.subplots(nrow, ncol, figsize=(6.8 * ncol, 2.6 * nrow), sharex="col", squeeze=False)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(6.8 * ncol, 2.6 * nrow), sharex="col", squeeze=False,
+                                 layout="constrained")
         return fig, axes
 
     def lines(ax: object, s: Series, labels: tuple[str, ...], scale: float = 1.0, steps: bool = False) -> None:
@@ -345,7 +345,7 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
 
     # Workspace (Figs. 1-2 in spirit)
     r = reach_radius() if radius is None else radius
-    fig, axes = plt.subplots(2, ncol, figsize=(6.8 * ncol, 7.6), squeeze=False)
+    fig, axes = plt.subplots(2, ncol, figsize=(6.8 * ncol, 7.6), squeeze=False, layout="constrained")
     for c, run in enumerate(runs):
         com = run.get("com", 3)
         target = _target_position(run)
