@@ -168,8 +168,8 @@ class RecorderNode(Node):
     """Subscribe raw to the configured topics and write every message into a :class:`~satellite_sim.bag.BagWriter`.
 
     Counters: ``received[topic]`` (callbacks run), ``written[topic]`` (messages in the bag), ``lost[topic]``
-    (write failures), ``sequence_gaps[topic]`` (holes in the DDS publication sequence numbers of topics with one
-    publisher: samples the middleware did not deliver).
+    (write failures), ``sequence_gaps[topic]`` (holes in the DDS publication sequence numbers of topics that have
+    had one publisher all along: samples the middleware did not deliver).
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -199,6 +199,7 @@ class RecorderNode(Node):
         self.sequence_gaps: dict[str, int] = {}
         self._last_seq: dict[str, int] = {}
         self._single_publisher: set[str] = set()
+        self._had_several_publishers: set[str] = set()
         self._offered: dict[str, list[dict[str, Any]]] = {}
         self.total_received = 0
         self._newest_stamp = [-1]  # newest header stamp recorded (ns), shared by the callbacks
@@ -343,7 +344,12 @@ class RecorderNode(Node):
                 pubs = self.get_publishers_info_by_topic(name)
             except Exception:  # noqa: BLE001
                 continue
-            if len(pubs) == 1:
+            # the sequence numbers are per writer and MessageInfo does not say which writer sent a sample: holes
+            # are counted only on a topic that has had one writer all along (not /diagnostics, say, where every
+            # node publishes: when all but one have left, the last sample of another writer is no predecessor)
+            if len(pubs) > 1:
+                self._had_several_publishers.add(name)
+            if len(pubs) == 1 and name not in self._had_several_publishers:
                 self._single_publisher.add(name)
             else:
                 self._single_publisher.discard(name)

@@ -228,6 +228,52 @@ def test_a_latched_topic_keeps_its_subscription_when_its_publisher_leaves(ros, t
     assert got == [1.0, 2.0], (got, text)
 
 
+def test_no_sequence_gap_where_one_of_two_publishers_leaves(ros, tmp_path):
+    """DDS sequence numbers are per writer, and a received sample does not say which writer sent it. On a topic
+    with several writers (``/diagnostics``: every node, and the recorder itself), when all but one have left, the
+    last sample of a departed writer is no predecessor of the next one: that was counted as a hole (seen in CI:
+    ``sequence_gaps=1`` on /diagnostics, a fault in the summary). Writer A sends 1..2, B 1..10, A 3, A leaves,
+    B sends 11..13: nothing was lost."""
+    from geometry_msgs.msg import Vector3Stamped
+
+    node, ex = ros
+    out = tmp_path / "bag"
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.1")
+    pubs = [node.create_publisher(Vector3Stamped, "/sim/two_writers", reliable(100)) for _ in range(2)]
+
+    def send(pub, k: int) -> None:
+        m = Vector3Stamped()
+        m.header.stamp.sec, m.header.frame_id, m.vector.x = 100, "world", float(k)
+        pub.publish(m)
+
+    try:
+        wait_matched(ex, pubs, proc, log)
+        time.sleep(0.5)  # the recorder's discovery passes see two writers
+        a, b = pubs
+        for k in range(2):
+            send(a, k)
+        for k in range(10):
+            send(b, 10 + k)
+        send(a, 2)
+        for p in pubs:
+            assert p.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
+        node.destroy_publisher(a)
+        time.sleep(0.5)  # five discovery passes with one writer left
+        for k in range(3):
+            send(b, 20 + k)
+        assert b.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        node.destroy_publisher(pubs[1])
+    got = [msg.vector.x for topic, _, _, msg in read_messages(out) if topic == "/sim/two_writers"]
+    assert len(got) == 16, got
+    assert "sequence_gaps=0" in log.read_text(), log.read_text()
+
+
 def test_sigkill_leaves_all_but_the_last_second_readable(ros, tmp_path):
     node, ex = ros
     out = tmp_path / "killed"

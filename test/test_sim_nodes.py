@@ -338,7 +338,10 @@ def test_realtime_rates_and_misses_match_stamp_gaps(ros):
     # step rate over >= 5 s of the nodes' own monotonic clock (from their diagnostics), within 2 % of nominal
     for name, nominal in (("arm_node", 1000.0), ("satellite_node", 250.0)):
         d = [x for x in client.diag[name] if int(x["steps"]) > 0]
-        first = d[0]
+        # from the second report on: in its first second the satellite may still be catching up a burst of the
+        # arm's first samples, a backlog its first report does not show (its loop was waiting for them; seen in
+        # CI: 2025 ticks in 7.78 s, 4 % over, with no overrun and no backlog reported)
+        first = d[1]
         last = d[-1]
         span = float(last["monotonic_s"]) - float(first["monotonic_s"])
         assert span >= 5.0 - 1e-3, (name, span)
