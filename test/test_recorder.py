@@ -44,6 +44,18 @@ def start_recorder(tmp_path: Path, out: Path, *params: str) -> tuple[subprocess.
     return proc, log
 
 
+def stop_recorder(proc: subprocess.Popen, log: Path) -> None:
+    """SIGINT, as Ctrl-C: the recorder finalises the bag and exits 0."""
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=30) == 0, log.read_text()
+
+
+def kill_if_running(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def wait_matched(ex, pubs, proc, log: Path, timeout: float = 30.0) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -215,12 +227,9 @@ def test_a_latched_topic_keeps_its_subscription_when_its_publisher_leaves(ros, t
         pub.publish(second)  # before the recorder is matched again: only a latched subscription gets it
         wait_matched(ex, [pub], proc, log)
         assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0, log.read_text()
+        stop_recorder(proc, log)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_if_running(proc)
         node.destroy_publisher(pub)
     text = log.read_text()
     assert "(was RELIABLE/TRANSIENT_LOCAL)" not in text, text
@@ -262,12 +271,9 @@ def test_no_sequence_gap_where_one_of_two_publishers_leaves(ros, tmp_path):
         for k in range(3):
             send(b, 20 + k)
         assert b.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0, log.read_text()
+        stop_recorder(proc, log)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_if_running(proc)
         node.destroy_publisher(pubs[1])
     got = [msg.vector.x for topic, _, _, msg in read_messages(out) if topic == "/sim/two_writers"]
     assert len(got) == 16, got
