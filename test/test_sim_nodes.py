@@ -533,10 +533,11 @@ def test_bad_commands_are_dropped_counted_and_replaced_by_zero(ros):
         err_sat, err_arm = stop(*procs)
         client.close()
     assert all(alive), "a node died on bad input"
-    # logged with the reason, throttled: the 8 bad messages of the arm (6 commands, 2 contacts) came within 10 ms
-    # and give one line, as the satellite's 2
+    # logged with the reason, throttled (one line a second): the arm's 8 bad messages (2 contacts, then 6
+    # commands) came within about 0.3 s of wall time (the 6 missed steps wait 0.05 s each) and give one line, or
+    # two if the machine stalled in between; the satellite's 2 give one
     arm_lines = [line for line in err_arm.splitlines() if "dropped: " in line]
-    assert len(arm_lines) == 1 and "contact wrench with NaN/inf" in arm_lines[0], arm_lines  # the first one
+    assert 1 <= len(arm_lines) <= 2 and "contact wrench with NaN/inf" in arm_lines[0], arm_lines  # the first one
     sat_lines = [line for line in err_sat.splitlines() if "dropped: " in line]
     assert len(sat_lines) == 1 and "wrench_cmd" in sat_lines[0], sat_lines
     assert int(d_arm["dropped_effort_cmd"]) == len(bad)
