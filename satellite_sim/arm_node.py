@@ -401,8 +401,9 @@ class ArmNode(Node):
             if not self.context.ok():
                 break
             coupling = part.step(tau, self._contact(t))
-            self._publish(coupling)
-            self.diag.tick()
+            with self.step_guard:  # the step's count with its messages (the final report counts this step)
+                self._publish(coupling)
+                self.diag.tick()
             if part.steps % HOUSEKEEPING_STEPS == 0:
                 # without a controller and a satellite nothing above waits, so nothing would serve the parameter
                 # services and timers: a non-blocking pass now and then (about every 5 ms of wall time then)

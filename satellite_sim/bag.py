@@ -801,6 +801,8 @@ def check_custom_data(custom_data: Mapping[str, str]) -> dict[str, str]:
 
     ``ValueError`` names the first entry that is not a non-empty string key (without ``=``) with a string value.
     """
+    if not isinstance(custom_data, Mapping):
+        raise ValueError(f"custom_data must be a mapping of strings, got {type(custom_data).__name__}")
     out: dict[str, str] = {}
     for key, value in custom_data.items():
         if not isinstance(key, str) or not key.strip() or "=" in key:
@@ -1003,7 +1005,10 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         for _, metas in summaries:  # type: ignore[misc]
             serialized = metas.get("rosbag2", {}).get("serialized_metadata")
             if serialized:
-                custom.update(_custom_data_of(yaml.safe_load(serialized) or {}))
+                try:
+                    custom.update(_custom_data_of(yaml.safe_load(serialized) or {}))
+                except yaml.YAMLError:  # another writer's malformed record: no custom data, the rest holds
+                    pass
         return _info(p, "mcap summary", True, [str(f) for f in files], "mcap", start, dur, total, topics, custom)
     # no summary: scan the chunks that made it to disk
     per_topic: dict[str, dict[str, Any]] = {}
@@ -1451,7 +1456,7 @@ def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float |
                                 "the writer did not finish (killed?): no summary or index, the last chunk may be "
                                 "lost; `space-robot reindex BAG` rewrites it from what is readable"))
     for warning in info.get("warnings", []):
-        if "corrupt" in warning:  # (a file that just ends early is the incomplete finding's)
+        if ": corrupt chunk (" in warning:  # (a file that just ends early is the incomplete finding's)
             findings.append(Finding("(bag)", "unreadable", info["end_ns"], info["end_ns"], warning))
     if info["message_count"] == 0:
         findings.append(Finding("(bag)", "empty", 0, 0, "no messages"))

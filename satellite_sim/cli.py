@@ -148,6 +148,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     from satellite_sim.figures import TOPICS, draw_figures, load_run
 
     runs = []
+    strategies: list[str | None] = []
     for bag in args.bags:
         if not Path(bag).exists():
             print(f"error: no such bag: {bag}", file=sys.stderr)
@@ -161,8 +162,13 @@ def _cmd_plot(args: argparse.Namespace) -> int:
             return 2
         if not info["complete"]:
             print(f"warning: {bag}: the writer did not finish; drawing what is readable", file=sys.stderr)
-        # the panel titles: the strategy the bag says it ran (its rosbag2 custom data), else the folder's name
-        runs.append(load_run(bag, name=info["custom_data"].get("run.strategy")))
+        strategies.append(info["custom_data"].get("run.strategy"))
+        runs.append(load_run(bag))
+    # the panel titles: the strategy each bag says it ran (its rosbag2 custom data), unless two bags ran the same
+    # one (two gain sets, say): then the folders' names, as without custom data
+    if None not in strategies and len(set(strategies)) == len(strategies):
+        for run, strategy in zip(runs, strategies, strict=True):
+            run.name = str(strategy)
     out = Path(args.out) if args.out else Path(args.bags[0]).resolve().parent
     for path in draw_figures(runs, out):
         print(path)
@@ -170,9 +176,9 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _default_scenario() -> str:
-    from space_robot_control.model import find_default_urdf
+    from space_robot_control.paths import find_config_file
 
-    return str(find_default_urdf().parent / "scenarios" / "repeated_impulses.yaml")
+    return str(find_config_file("scenarios/repeated_impulses.yaml"))
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
@@ -259,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_info)
     p = sub.add_parser("reindex", help="rewrite a bag whose writer did not finish (like `ros2 bag reindex`)")
-    p.add_argument("bag", help="bag folder or .mcap file")
+    p.add_argument("bag", help="bag folder (a killed bag has no custom data left to keep)")
     p.set_defaults(func=_cmd_reindex)
     p = sub.add_parser("plot", help="draw the paper's figures from bags")
     p.add_argument("bags", nargs="+", help="bag folders, one per strategy (drawn side by side)")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -54,10 +55,47 @@ RECORDED_TOPICS = [name for name in TOPIC_TYPES if name not in ("/diagnostics", 
 STRATEGIES = ("com_control", "momentum_dumping", "free_floating")
 
 
-def controller_parameters_from_file(path: str | os.PathLike[str], node: str = "controller_node") -> dict[str, Any]:
-    """The ``ros__parameters`` a ROS 2 params file gives ``node`` (its ``/**`` section, then its own).
+def _positive_float(text: str | None) -> float | None:
+    """A recorded number (a bag's custom data) if it is a finite float > 0, else None (absent or unusable)."""
+    try:
+        value = float(text) if text is not None else math.nan
+    except ValueError:
+        return None
+    return value if math.isfinite(value) and value > 0.0 else None
 
-    ``ValueError`` names the file and what is wrong with it (unreadable YAML, no parameters for the node).
+
+def _node_pattern(key: str) -> re.Pattern[str]:
+    """A params-file section name as rcl matches it against a node's full name.
+
+    ``/**`` matches any number of namespace tokens, ``*`` one token; a name without a leading ``/`` is relative to
+    the root.
+    """
+    name = key if key.startswith("/") else "/" + key
+    parts = []
+    for token in name.strip("/").split("/"):
+        parts.append("(/[^/]+)*" if token == "**" else "/" + ("[^/]+" if token == "*" else re.escape(token)))
+    return re.compile("".join(parts) + "$")
+
+
+def _rcl_value(value: Any) -> Any:
+    """A YAML scalar as rcl types it: PyYAML reads ``1e3`` as a string, rcl (``strtod``) as the double 1000.0."""
+    if isinstance(value, str):
+        try:
+            int(value)
+        except ValueError:
+            try:
+                return float(value)
+            except ValueError:
+                return value
+    return value
+
+
+def controller_parameters_from_file(path: str | os.PathLike[str], node: str = "/controller_node") -> dict[str, Any]:
+    """The ``ros__parameters`` a ROS 2 params file gives ``node`` (its full name), as rcl reads the file.
+
+    Every section whose name matches the node (``/**``, ``/**/controller_node``, ``controller_node``, ...) in file
+    order, a later one overriding an earlier one. ``ValueError`` names the file and what is wrong with it
+    (unreadable YAML, no parameters for the node).
     """
     import yaml
 
@@ -68,19 +106,19 @@ def controller_parameters_from_file(path: str | os.PathLike[str], node: str = "c
         raise ValueError(f"{path}: not YAML ({exc})") from exc
     if not isinstance(data, dict):
         raise ValueError(f"{path}: a params file is a mapping of node names, got {type(data).__name__}")
+    full = node if node.startswith("/") else "/" + node
     out: dict[str, Any] = {}
     found = False
-    for key in ("/**", node, "/" + node):
-        section = data.get(key)
-        if section is None:
+    for key, section in data.items():
+        if not isinstance(key, str) or not _node_pattern(key).match(full):
             continue
         params = section.get("ros__parameters") if isinstance(section, dict) else None
         if not isinstance(params, dict):
             raise ValueError(f"{path}: {key}: expected a 'ros__parameters' mapping")
-        out.update(params)
+        out.update({k: _rcl_value(v) for k, v in params.items()})
         found = True
     if not found:
-        raise ValueError(f"{path}: no parameters for {node} (no '/**' or '{node}' section)")
+        raise ValueError(f"{path}: no parameters for {full} (no section such as '/**' or '{full.lstrip('/')}')")
     return out
 
 
@@ -333,8 +371,8 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
 
     # the controller's d_c (the momentum-dumping displacement J / d_c): the bag's own record of the gains it ran
     # with, else (a bag of another recorder) the default
-    recorded_d_c = bag_info(bag)["custom_data"].get("controller.d_c")
-    d_c = float(recorded_d_c) if recorded_d_c is not None else ControllerGains().d_c
+    recorded_d_c = _positive_float(bag_info(bag)["custom_data"].get("controller.d_c"))
+    d_c = recorded_d_c if recorded_d_c is not None else ControllerGains().d_c
     run = read_series(bag, SUMMARY_TOPICS)
     man_series, com_series = run["/controller/manipulability"], run["/controller/com"]
     if len(man_series.t) == len(com_series.t):
@@ -398,7 +436,8 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
             "com_displacement_m": float(np.linalg.norm(settled - before)),
             "com_peak_excursion_m": peak,
             "com_offset_from_start_m": float(np.linalg.norm(settled - com[0])),
-            "expected_momentum_dumping_displacement_m": float(np.linalg.norm(c.impulse)) / d_c,
+            "expected_momentum_dumping_displacement_m": float(np.linalg.norm(c.impulse)) / d_c if d_c > 0.0
+            else math.nan,
             "min_manipulability": float(np.min(man[msel])) if np.any(msel) else float("nan"),
             "ee_error_settled_m": float(np.linalg.norm(last_before(ee_t, ee, b) - target)),
             "angular_momentum_left_Nms": float(np.linalg.norm(last_before(hr_t, hr, b))),

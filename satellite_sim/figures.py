@@ -354,7 +354,8 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
         if len(com.t) and target is not None:
             dist = np.linalg.norm(com.y - target, axis=1)
             ax.plot(com.t, dist, label="|p_target - p_c|")
-            top = max(top, float(dist.max()))
+            if np.isfinite(dist).any():
+                top = max(top, float(np.nanmax(dist)))
         ax.axhline(r, color="r", ls="--", label=f"reach radius about\nthe CoM ({r:.2f} m)")
         ax.set_ylim(0.0, 1.1 * top)  # from 0: the margin to the reach is what matters
         ax.set_title(f"{run.name}: target vs maximum reachable workspace")

@@ -52,10 +52,10 @@ CONFIG_FILES = {
 
 
 def config_dir() -> Path:
-    """The installed (or source) ``config/`` folder."""
-    from space_robot_control.model import find_default_urdf
+    """The installed (or source) ``config/`` folder (not that of a ``SPACE_ROBOT_URDF`` of the user's)."""
+    from space_robot_control.paths import find_config_file
 
-    return find_default_urdf().parent
+    return find_config_file("controller.yaml").parent
 
 
 SUITE_LOCKSTEP_TIMEOUT = 5.0

@@ -100,6 +100,7 @@ from space_robot_control.ros_util import (
     ClockFeed,
     Diagnostics,
     ParamSpec,
+    StepGuard,
     declare_parameters,
     run_node,
     sec_to_ns,
@@ -272,6 +273,7 @@ class ControllerNode(Node):
         """Seconds from entering the callback to the commands being published, of the last computed step."""
         self._perf = time.perf_counter
 
+        self.step_guard = StepGuard()  # a stop comes between steps, never among one step's messages
         self.diag = _ControllerDiagnostics(
             self, expected_rate=1.0 / p["control_period"],
             warn_keys=("dropped_joint_states", "dropped_odom", "dropped_target_pose", "watchdog_zero_commands",
@@ -509,6 +511,10 @@ class ControllerNode(Node):
 
     def _step(self, t: int, t_in: float) -> None:
         """Answer whatever is due at stamp ``t`` (lockstep); see the module docstring."""
+        with self.step_guard:  # a stop signal waits until this step's commands and telemetry are all out
+            self._step_guarded(t, t_in)
+
+    def _step_guarded(self, t: int, t_in: float) -> None:
         j = self._joints.get(t)
         o = self._odoms.get(t)
         need_e = j is not None and not j.answered

@@ -271,7 +271,7 @@ def _is_empty_array(value: Any) -> bool:
     return isinstance(value, list | tuple) and len(value) == 0
 
 
-def _ros_type(value: Any, name: str) -> ParameterType:
+def _ros_type(value: Any, name: str) -> int:
     """ROS parameter type of a Python value (bool before int: bool is an int in Python)."""
     if value is None:
         return ParameterType.PARAMETER_NOT_SET
@@ -950,18 +950,24 @@ class StepGuard:
     """
 
     def __init__(self) -> None:
-        self.active = False
+        self.depth = 0  # nested blocks: the outermost one's end runs the deferred stop
         self.deferred: Callable[[], None] | None = None
 
+    @property
+    def active(self) -> bool:
+        """Inside a block."""
+        return self.depth > 0
+
     def __enter__(self) -> StepGuard:
-        self.active = True
+        self.depth += 1
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.active = False  # first: a signal from here on is handled at once, not deferred
-        deferred, self.deferred = self.deferred, None
-        if deferred is not None:
-            deferred()
+        self.depth -= 1  # first: at depth 0 a signal from here on is handled at once, not deferred
+        if self.depth == 0:
+            deferred, self.deferred = self.deferred, None
+            if deferred is not None:
+                deferred()
 
 
 def init_ros(args: list[str], who: str) -> bool:
@@ -1011,9 +1017,11 @@ def run_node(node_cls: Callable[..., Node], args: list[str] | None = None) -> in
 
     def on_signal(count: int) -> None:
         guard = getattr(node, "step_guard", None)
-        if count == 1 and isinstance(guard, StepGuard) and guard.active:
-            guard.deferred = lambda: on_signal(count)  # after the step's last message (see StepGuard)
-            return
+        if isinstance(guard, StepGuard):
+            if count == 1 and guard.active:
+                guard.deferred = lambda: on_signal(count)  # after the step's last message (see StepGuard)
+                return
+            guard.deferred = None  # a second signal: stop at once (no final report and no wait, as documented)
         if count == 1 and node is not None:
             diag = getattr(node, "diag", None)
             if isinstance(diag, Diagnostics):

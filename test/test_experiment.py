@@ -372,9 +372,22 @@ def test_the_summary_takes_d_c_from_the_bag(tmp_path):
     c = s["contacts"][0]
     assert c["expected_momentum_dumping_displacement_m"] == pytest.approx(2.0 / 540.0, rel=1e-12)
     assert c["com_displacement_m"] == pytest.approx(2.0 / 540.0, rel=0.02)
+    # a bag of another recorder whose custom data holds no usable d_c: the default, said so (no crash)
+    from satellite_sim.bag import BagWriter
+    from satellite_sim.topics import TOPIC_TYPES
+
+    for k, text in enumerate(("nonsense", "0.0")):
+        copy = BagWriter(tmp_path / f"copy{k}", custom_data={"controller.d_c": text})
+        for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)}):
+            copy.add_topic(name, TOPIC_TYPES[name])
+        for topic, _, t_ns, data in read_messages(bag, raw=True):
+            copy.write(topic, data, t_ns)
+        copy.close()
+        other = summarize_bag(tmp_path / f"copy{k}", scenario)
+        assert other["d_c_from"] == "default" and other["d_c_Ns_per_m"] == ControllerGains().d_c, text
 
 
-def test_controller_gains_come_from_the_params_file_as_the_node_reads_it(tmp_path):
+def test_controller_gains_come_from_the_params_file_as_the_node_reads_it(tmp_path, monkeypatch):
     """config/controller.yaml gives the defaults of the code (so offline and node suite agree); a file's gains are
     read from its '/**' and node sections and checked as the node does (an integer is refused)."""
     from satellite_sim.experiment import (
@@ -385,6 +398,14 @@ def test_controller_gains_come_from_the_params_file_as_the_node_reads_it(tmp_pat
     from space_robot_control.control import ControllerGains
 
     assert configured_controller_gains() == ControllerGains()
+    # a URDF of the user's elsewhere (SPACE_ROBOT_URDF) does not move the config folder (it did: no controller.yaml)
+    import shutil
+
+    from space_robot_control.model import find_default_urdf
+
+    monkeypatch.setenv("SPACE_ROBOT_URDF", str(shutil.copy(find_default_urdf(), tmp_path / "mine.urdf")))
+    assert configured_controller_gains() == ControllerGains()
+    monkeypatch.delenv("SPACE_ROBOT_URDF")
     f = tmp_path / "controller.yaml"
     f.write_text("/**:\n  ros__parameters:\n    d_c: 500.0\n    k_c: 100.0\n"
                  "controller_node:\n  ros__parameters:\n    d_c: 600.0\n")
@@ -397,5 +418,10 @@ def test_controller_gains_come_from_the_params_file_as_the_node_reads_it(tmp_pat
     with pytest.raises(ValueError, match=r"controller\.yaml: gain d_hr must be >= 0"):
         controller_gains_from_parameters(controller_parameters_from_file(f), str(f))
     f.write_text("other_node:\n  ros__parameters: {}\n")
-    with pytest.raises(ValueError, match="no parameters for controller_node"):
+    with pytest.raises(ValueError, match="no parameters for /controller_node"):
         controller_parameters_from_file(f)
+    # as rcl reads a file: the sections that match the node, in file order; 1e3 is a double (PyYAML: a string)
+    f.write_text("controller_node:\n  ros__parameters:\n    d_c: 500.0\n"
+                 "/**/controller_node:\n  ros__parameters:\n    d_c: 1e3\n"
+                 "/ns/controller_node:\n  ros__parameters:\n    d_c: 7.0\n")
+    assert controller_gains_from_parameters(controller_parameters_from_file(f)).d_c == 1000.0
