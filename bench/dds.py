@@ -217,15 +217,17 @@ def main() -> None:
 
         with tempfile.NamedTemporaryFile("w", suffix=".xml", delete=False) as f:
             f.write(DEFAULT_HEARTBEAT_PROFILE)
-        for label, profile in (("project profile (config/fastdds.xml)", str(find_config_file("fastdds.xml"))),
-                               ("Fast DDS default heartbeat (3 s)", f.name)):
-            env = dict(os.environ, **{DDS_PROFILE_ENV: profile})
-            out = subprocess.run([sys.executable, __file__, "--only", "acks"], env=env, check=True,
-                                 capture_output=True, text=True).stdout.splitlines()
-            waits = [float(x) for x in out[-1].split()]  # the last line (Fast DDS may log before it)
-            print(f"  wait for all acknowledgements, {label}: median {statistics.median(waits) * 1e3:6.1f} ms "
-                  f"(min {min(waits) * 1e3:.1f}, max {max(waits) * 1e3:.1f}, {len(waits)} bursts)", flush=True)
-        os.unlink(f.name)
+        try:
+            for label, profile in (("project profile (config/fastdds.xml)", str(find_config_file("fastdds.xml"))),
+                                   ("Fast DDS default heartbeat (3 s)", f.name)):
+                env = dict(os.environ, **{DDS_PROFILE_ENV: profile})
+                out = subprocess.run([sys.executable, __file__, "--only", "acks"], env=env, check=True,
+                                     capture_output=True, text=True).stdout.splitlines()
+                waits = [float(x) for x in out[-1].split()]  # the last line (Fast DDS may log before it)
+                print(f"  wait for all acknowledgements, {label}: median {statistics.median(waits) * 1e3:6.1f} ms "
+                      f"(min {min(waits) * 1e3:.1f}, max {max(waits) * 1e3:.1f}, {len(waits)} bursts)", flush=True)
+        finally:
+            os.unlink(f.name)
         return
     if a.only == "acks":
         print(" ".join(f"{w:.6f}" for w in ack_waits()), flush=True)

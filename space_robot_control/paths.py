@@ -48,7 +48,9 @@ def find_config_file(name: str) -> Path:
 def use_dds_profile() -> str | None:
     """Point Fast DDS at the project's ``config/fastdds.xml``, unless the user's variable names a file already.
 
-    ``FASTRTPS_DEFAULT_PROFILES_FILE`` set by the user wins. Returns the file in use, or None if there is none.
+    ``FASTRTPS_DEFAULT_PROFILES_FILE`` set by the user wins, and so does a ``DEFAULT_FASTRTPS_PROFILES.xml`` in the
+    working directory (Fast DDS's other place for a user's profile, which the variable would hide). Returns the
+    file in use, or None if there is none.
 
     Call it before the process's first ``rclpy.init``: Fast DDS reads the variable once, when it creates its
     first participant. Child processes inherit it. Why the profile: a reliable writer learns that its readers
@@ -60,6 +62,9 @@ def use_dds_profile() -> str | None:
     current = os.environ.get(DDS_PROFILE_ENV)
     if current:
         return current
+    local = Path.cwd() / "DEFAULT_FASTRTPS_PROFILES.xml"
+    if local.is_file():
+        return str(local)
     try:
         path = find_config_file(DDS_PROFILE_FILE)
     except FileNotFoundError:

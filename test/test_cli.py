@@ -110,3 +110,21 @@ def test_a_scenario_that_is_not_yaml_is_named_with_its_line(tmp_path, capsys):
                  "--out", str(tmp_path / "z")]) == 2
     assert "jobs must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "z").exists()  # refused before anything was written
+
+
+def test_the_project_fast_dds_profile_gives_way_to_the_users(tmp_path, monkeypatch):
+    """use_dds_profile: the packaged config/fastdds.xml, unless FASTRTPS_DEFAULT_PROFILES_FILE names a file or a
+    DEFAULT_FASTRTPS_PROFILES.xml is in the working directory (Fast DDS's two places for a user's profile)."""
+    import os
+
+    from space_robot_control.paths import DDS_PROFILE_ENV, find_config_file, use_dds_profile
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv(DDS_PROFILE_ENV, raising=False)
+    assert use_dds_profile() == str(find_config_file("fastdds.xml")) == os.environ[DDS_PROFILE_ENV]
+    monkeypatch.setenv(DDS_PROFILE_ENV, "/their/profile.xml")
+    assert use_dds_profile() == "/their/profile.xml" == os.environ[DDS_PROFILE_ENV]
+    monkeypatch.delenv(DDS_PROFILE_ENV)
+    (tmp_path / "DEFAULT_FASTRTPS_PROFILES.xml").write_text("<dds/>")
+    assert use_dds_profile() == str(tmp_path / "DEFAULT_FASTRTPS_PROFILES.xml")
+    assert DDS_PROFILE_ENV not in os.environ
