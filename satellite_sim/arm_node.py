@@ -296,7 +296,8 @@ class ArmNode(Node):
         assert self.part is not None
         return self.part.steps * self.dt_ns
 
-    def _publish(self, coupling: Any, joint_state: bool = True) -> None:
+    def _publish(self, coupling: Any, joint_state: bool = True, step: bool = True) -> None:
+        """The messages of the step just made (``step``: also count it in the diagnostics; not for t = 0)."""
         part = self.part
         assert part is not None
         stamp_ns = self.stamp_base_ns + self._t_ns()
@@ -316,6 +317,8 @@ class ArmNode(Node):
                 self._publish_coupling()
             if self.clock_pub is not None:  # last: nobody in the lockstep loop waits for it
                 self.clock_pub.publish(serialize_clock(stamp_ns))
+            if step:  # with its messages: the final report counts the last step published
+                self.diag.tick()
 
     def _publish_coupling(self) -> None:
         """Publish the coupling samples since the last message, in one ``/sim/arm_to_satellite`` message."""
@@ -369,7 +372,7 @@ class ArmNode(Node):
         if not self.lockstep:
             self.stamp_base_ns = self.get_clock().now().nanoseconds
             self.diag.set("stamp_base_ns", self.stamp_base_ns)  # the stamp of step 0: misses are gaps after it
-        self._publish(self.part.message())  # t = 0: the start signal of the satellite node
+        self._publish(self.part.message(), step=False)  # t = 0: the start signal of the satellite node
         if self.lockstep:
             self._run_lockstep()
         else:
@@ -401,9 +404,7 @@ class ArmNode(Node):
             if not self.context.ok():
                 break
             coupling = part.step(tau, self._contact(t))
-            with self.step_guard:  # the step's count with its messages (the final report counts this step)
-                self._publish(coupling)
-                self.diag.tick()
+            self._publish(coupling)
             if part.steps % HOUSEKEEPING_STEPS == 0:
                 # without a controller and a satellite nothing above waits, so nothing would serve the parameter
                 # services and timers: a non-blocking pass now and then (about every 5 ms of wall time then)
@@ -433,7 +434,6 @@ class ArmNode(Node):
                 self._publish(coupling, joint_state=False)
             else:
                 self._publish(coupling)
-            self.diag.tick()
 
 
 def main(args: list[str] | None = None) -> int:

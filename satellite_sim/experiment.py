@@ -144,15 +144,17 @@ def controller_gains_from_parameters(params: dict[str, Any], source: str = "para
     return gains
 
 
-def configured_controller_gains() -> ControllerGains:
-    """The gains of the packaged ``config/controller.yaml``, which the node suite's controller runs with.
+def configured_controller_gains(overrides: dict[str, Any] | None = None) -> ControllerGains:
+    """The gains the node suite's controller runs with: the packaged ``config/controller.yaml``'s.
 
-    The CLI's offline runs use them too, so a change to that file changes both modes alike.
+    ``overrides``: a run's own parameters, on top. The CLI's offline runs use them too, so a change to that file
+    changes both modes alike.
     """
     from satellite_sim.suite import CONFIG_FILES, config_dir
 
     path = config_dir() / CONFIG_FILES["controller_node"]
-    return controller_gains_from_parameters(controller_parameters_from_file(path), str(path))
+    return controller_gains_from_parameters({**controller_parameters_from_file(path), **(overrides or {})},
+                                            str(path))
 
 
 def run_custom_data(scenario: Scenario, strategy: str, mode: str, gains: ControllerGains) -> dict[str, str]:

@@ -201,15 +201,9 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     params = scenario_parameters(scenario, strategy, mode, bag)
     cfg = config_dir()
     # the bag records what produced it (rosbag2 custom data): the run, and the gains the controller runs with
-    from satellite_sim.experiment import (
-        controller_gains_from_parameters,
-        controller_parameters_from_file,
-        run_custom_data,
-    )
+    from satellite_sim.experiment import configured_controller_gains, run_custom_data
 
-    controller_file = cfg / CONFIG_FILES["controller_node"]
-    gains = controller_gains_from_parameters(
-        {**controller_parameters_from_file(controller_file), **params["controller_node"]}, str(controller_file))
+    gains = configured_controller_gains(params["controller_node"])
     params["recorder_node"]["custom_data"] = [
         f"{k}={v}" for k, v in run_custom_data(scenario, strategy, mode, gains).items()]
     domain = domain_id if domain_id is not None else random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
