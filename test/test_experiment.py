@@ -19,7 +19,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -120,6 +122,26 @@ def plant_com(bag: Path, marks: list[float]) -> np.ndarray:
                                 np.array([o.x, o.y, o.z, o.w]))
         out.append(robot.state(q).com_position)
     return np.array(out)
+
+
+def copy_bag(src: Path, dst: Path, log_time: Callable[[str, int], int | None] | None = None,
+             custom_data: dict[str, str] | None = None, extra_topics: tuple[str, ...] = ()) -> Any:
+    """An open BagWriter at ``dst`` holding ``src``'s messages (the caller may add more, then closes it).
+
+    ``log_time(topic, t_ns)``: each message's log time in the copy, or None to leave it out (default: as in
+    ``src``); ``custom_data``: the copy's (default: none); ``extra_topics``: declared as well.
+    """
+    from satellite_sim.bag import BagWriter
+    from satellite_sim.topics import TOPIC_TYPES
+
+    writer = BagWriter(dst, custom_data=custom_data)
+    for name in sorted({topic for topic, *_ in read_messages(src, raw=True)} | set(extra_topics)):
+        writer.add_topic(name, TOPIC_TYPES[name])
+    for topic, _, t_ns, data in read_messages(src, raw=True):
+        t = t_ns if log_time is None else log_time(topic, t_ns)
+        if t is not None:
+            writer.write(topic, data, t)
+    return writer
 
 
 def controller_com(bag: Path, marks: list[float]) -> np.ndarray:
@@ -224,29 +246,26 @@ def test_summary_does_not_depend_on_when_the_recorder_got_the_manipulability(tmp
     which may trail its step by one, differently from run to run. The summary pairs the i-th with the i-th
     /controller/com, so a copy of a bag with those log times shifted gives the same summary."""
 
-    from satellite_sim.bag import BagWriter
     from satellite_sim.experiment import run_offline
     from satellite_sim.scenario import Scenario
-    from satellite_sim.topics import TOPIC_TYPES
 
     scenario = Scenario.from_dict({"duration": 0.8, "contacts": [
         {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
     bag = run_offline(scenario, "momentum_dumping", tmp_path / "bag")
     rng = np.random.default_rng(5)
-    writer = BagWriter(tmp_path / "shifted", custom_data=bag_info(bag)["custom_data"])  # a faithful copy
-    for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)}):
-        writer.add_topic(name, TOPIC_TYPES[name])
-    n_man = 0
-    for topic, _, t_ns, data in read_messages(bag, raw=True):
+    n_man = [0]
+
+    def shifted(topic: str, t_ns: int) -> int:
         if topic == "/controller/manipulability":
-            n_man += 1
+            n_man[0] += 1
             # logged with the next step's time: the last one always (then it lies after the duration), the
             # others at random
             if t_ns == round(scenario.duration * 1e9) or rng.random() < 0.5:
-                t_ns += 1_000_000
-        writer.write(topic, data, t_ns)
-    writer.close()
-    assert n_man == round(scenario.duration * 1e3) + 1
+                return t_ns + 1_000_000
+        return t_ns
+
+    copy_bag(bag, tmp_path / "shifted", shifted, custom_data=bag_info(bag)["custom_data"]).close()  # faithful
+    assert n_man[0] == round(scenario.duration * 1e3) + 1
     a, b = summarize_bag(bag, scenario), summarize_bag(tmp_path / "shifted", scenario)
     a.pop("bag"), b.pop("bag")
     assert a == b
@@ -256,10 +275,8 @@ def test_summary_flags_a_run_that_missed_steps_of_its_loops(tmp_path):
     """A lockstep or offline bag holds every step of the arm's (1 kHz) and the satellite's (250 Hz) loops; a
     real-time run on a machine too slow for the suite does not (seen here: 310 joint states and 4 odometry
     messages per second), and its table then says so before the numbers."""
-    from satellite_sim.bag import BagWriter
     from satellite_sim.experiment import format_summary, run_offline
     from satellite_sim.scenario import Scenario
-    from satellite_sim.topics import TOPIC_TYPES
 
     scenario = Scenario.from_dict({"duration": 0.8, "contacts": [
         {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
@@ -270,17 +287,13 @@ def test_summary_flags_a_run_that_missed_steps_of_its_loops(tmp_path):
     assert "WARNING" not in format_summary({"com_control": full})
     # the same run with the steps a late node would not have published taken out: every 3rd joint state, and
     # the odometry after the first 0.1 s but for one message at the end
-    writer = BagWriter(tmp_path / "late")
-    for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)}):
-        writer.add_topic(name, TOPIC_TYPES[name])
-    for topic, _, t_ns, data in read_messages(bag, raw=True):
+    def published(topic: str, t_ns: int) -> int | None:
         k = t_ns // 1_000_000
-        if topic == "/arm/joint_states" and k % 3 == 1:
-            continue
-        if topic == "/satellite/odom" and 100 < k < 800:
-            continue
-        writer.write(topic, data, t_ns)
-    writer.close()
+        if (topic == "/arm/joint_states" and k % 3 == 1) or (topic == "/satellite/odom" and 100 < k < 800):
+            return None
+        return t_ns
+
+    copy_bag(bag, tmp_path / "late", published).close()
     late = summarize_bag(tmp_path / "late", scenario)
     cov = late["loop_coverage"]
     assert cov["/arm/joint_states"] == {"count": 534, "expected": 801, "fraction": 534 / 801}
@@ -297,10 +310,8 @@ def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.serialization import serialize_message
 
-    from satellite_sim.bag import BagWriter
     from satellite_sim.experiment import format_summary, node_health, run_offline
     from satellite_sim.scenario import Scenario
-    from satellite_sim.topics import TOPIC_TYPES
 
     scenario = Scenario.from_dict({"duration": 0.8, "contacts": [
         {"start": 0.3, "duration": 0.05, "force": [0.0, 40.0, 0.0]}]})
@@ -312,11 +323,7 @@ def test_summary_reports_the_faults_the_nodes_counted(tmp_path):
         msg.status = [DiagnosticStatus(name=node, values=[KeyValue(key=k, value=v) for k, v in values.items()])]
         return serialize_message(msg)
 
-    writer = BagWriter(tmp_path / "faulty")
-    for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)} | {"/diagnostics"}):
-        writer.add_topic(name, TOPIC_TYPES[name])
-    for topic, _, t_ns, data in read_messages(bag, raw=True):
-        writer.write(topic, data, t_ns)
+    writer = copy_bag(bag, tmp_path / "faulty", extra_topics=("/diagnostics",))
     diag = [  # (log time ns, message): the last status of a node counts, the earlier ones not
         (100_000_000, status("arm_node", misses="5", steps="100")),
         (600_000_000, status("arm_node", misses="2", coupling_misses="0", sim_time_s="0.600", final="true")),
@@ -373,16 +380,8 @@ def test_the_summary_takes_d_c_from_the_bag(tmp_path):
     assert c["expected_momentum_dumping_displacement_m"] == pytest.approx(2.0 / 540.0, rel=1e-12)
     assert c["com_displacement_m"] == pytest.approx(2.0 / 540.0, rel=0.02)
     # a bag of another recorder whose custom data holds no usable d_c: the default, said so (no crash)
-    from satellite_sim.bag import BagWriter
-    from satellite_sim.topics import TOPIC_TYPES
-
     for k, text in enumerate(("nonsense", "0.0")):
-        copy = BagWriter(tmp_path / f"copy{k}", custom_data={"controller.d_c": text})
-        for name in sorted({topic for topic, *_ in read_messages(bag, raw=True)}):
-            copy.add_topic(name, TOPIC_TYPES[name])
-        for topic, _, t_ns, data in read_messages(bag, raw=True):
-            copy.write(topic, data, t_ns)
-        copy.close()
+        copy_bag(bag, tmp_path / f"copy{k}", custom_data={"controller.d_c": text}).close()
         other = summarize_bag(tmp_path / f"copy{k}", scenario)
         assert other["d_c_from"] == "default" and other["d_c_Ns_per_m"] == ControllerGains().d_c, text
 
