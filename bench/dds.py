@@ -200,6 +200,14 @@ def _sensor_joint_state() -> Any:
 
 
 def main() -> None:
+    """Command line: see the module docstring (a node killed on the way leaves no Fast DDS shared memory)."""
+    from space_robot_control.dds_shm import DdsShmReaper
+
+    with DdsShmReaper():
+        _main()
+
+
+def _main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--readers", default="0,1,2")
     ap.add_argument("--transports", default="default,SHM,UDPv4")

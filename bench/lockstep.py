@@ -342,6 +342,14 @@ def _report(name: str, runs: list[dict[str, float]]) -> None:
 
 
 def main() -> None:
+    """Command line: see the module docstring (a node killed on the way leaves no Fast DDS shared memory)."""
+    from space_robot_control.dds_shm import DdsShmReaper
+
+    with DdsShmReaper():
+        _main()
+
+
+def _main() -> None:
     """Command line: see the module docstring."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--modes", default="sim,suite")

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from satellite_sim.scenario import Scenario
+from space_robot_control.dds_shm import DdsShmReaper
 
 if TYPE_CHECKING:
     from satellite_sim.experiment import ProgressSink
@@ -211,6 +212,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
                PYTHONUNBUFFERED="1")
     env.pop("ROS_LOCALHOST_ONLY", None)
     children: dict[str, _Child] = {}
+    reaper = DdsShmReaper().snapshot()  # a node that had to be killed leaves its Fast DDS files: removed at the end
     bar = make_progress(f"{strategy} ({mode})", scenario.duration, progress)
 
     def start(node: str) -> None:
@@ -335,6 +337,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
+        reaper.reap()
         bar.done()
     if error is not None:
         raise error

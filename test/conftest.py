@@ -30,6 +30,20 @@ use_dds_profile()
 HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
 
 
+@pytest.fixture(scope="session", autouse=True)
+def dds_shm_reaper():
+    """Removes, at the end of the session, the Fast DDS shared memory of the node processes tests killed.
+
+    Several tests SIGKILL a node on purpose (the recorder's readability after a kill, the runner's Ctrl-C
+    escalation); each killed process leaves ~0.55 MB in ``/dev/shm`` that nothing else removes
+    (:mod:`space_robot_control.dds_shm`). Only files created during the session are considered.
+    """
+    from space_robot_control.dds_shm import DdsShmReaper
+
+    with DdsShmReaper() as reaper:
+        yield reaper
+
+
 @pytest.fixture(scope="session")
 def robot():
     """The packaged satellite + LWR 4+ model (one per session; it is stateless apart from scratch data)."""

@@ -1,0 +1,91 @@
+"""The Fast DDS shared memory a killed process leaves in /dev/shm is removed, and nothing of a live one."""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from space_robot_control.dds_shm import SHM_DIR, DdsShmReaper, dds_shm_files, remove_zombie_dds_files
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Fast DDS shared memory is in /dev/shm")
+
+PARTICIPANT = """
+import sys, time, rclpy
+from rclpy.node import Node
+from std_msgs.msg import Float64
+rclpy.init()
+node = Node("shm_probe")
+node.create_publisher(Float64, "/shm_probe", 10)
+print("up", flush=True)
+time.sleep(120)
+"""
+
+
+def _fake(directory: Path, name: str, age: float) -> None:
+    (directory / name).write_bytes(b"")
+    t = time.time() - age
+    os.utime(directory / name, (t, t))
+
+
+def _segment(directory: Path, hex16: str, age: float = 10.0) -> None:
+    _fake(directory, f"fastrtps_{hex16}", age)
+    _fake(directory, f"fastrtps_{hex16}_el", age)
+
+
+def test_only_unlocked_old_new_files_are_removed(tmp_path: Path) -> None:
+    """Dead owner (lock free, old): removed with its segment; live owner (lock held), young, or older than the
+    snapshot, or not Fast DDS's: kept."""
+    _segment(tmp_path, "00000000000000aa")  # there before the snapshot: not ours
+    _fake(tmp_path, "other_file", 10.0)
+    before = dds_shm_files(tmp_path)
+    assert before == {"fastrtps_00000000000000aa", "fastrtps_00000000000000aa_el"}
+    _segment(tmp_path, "00000000000000bb")  # dead
+    _segment(tmp_path, "00000000000000cc")  # alive: its lock is held below
+    _segment(tmp_path, "00000000000000dd", age=0.5)  # being created
+    for f in ("fastrtps_port7411", "fastrtps_port7411_el", "sem.fastrtps_port7411_mutex"):  # a dead port
+        _fake(tmp_path, f, 10.0)
+    with open(tmp_path / "fastrtps_00000000000000cc_el", "rb") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        removed = remove_zombie_dds_files(before, tmp_path, min_age=2.0)
+    assert removed == sorted(["fastrtps_00000000000000bb", "fastrtps_00000000000000bb_el", "fastrtps_port7411",
+                              "fastrtps_port7411_el", "sem.fastrtps_port7411_mutex"])
+    left = set(os.listdir(tmp_path))
+    assert left == {"other_file", "fastrtps_00000000000000aa", "fastrtps_00000000000000aa_el",
+                    "fastrtps_00000000000000cc", "fastrtps_00000000000000cc_el", "fastrtps_00000000000000dd",
+                    "fastrtps_00000000000000dd_el"}
+    # and once the owner has died, the next call takes it
+    assert remove_zombie_dds_files(before, tmp_path, min_age=2.0) == [
+        "fastrtps_00000000000000cc", "fastrtps_00000000000000cc_el"]
+
+
+@pytest.mark.skipif(not SHM_DIR.is_dir(), reason="no /dev/shm")
+def test_a_killed_participant_leaves_files_the_reaper_removes(ros) -> None:
+    """A real rclpy process, SIGKILLed: its Fast DDS segment stays in /dev/shm, unlocked, until the reaper runs;
+    this process's own (live) participant is untouched."""
+    mine = {n for n in dds_shm_files() if n.endswith("_el")}  # the test process's participant is among them
+    with DdsShmReaper(min_age=0.0) as reaper:
+        before = dds_shm_files()
+        proc = subprocess.Popen([sys.executable, "-c", PARTICIPANT], stdout=subprocess.PIPE, text=True,
+                                env=dict(os.environ))
+        try:
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "up"
+            new = dds_shm_files() - before
+            segments = {n for n in new if n.startswith("fastrtps_") and n.endswith("_el")
+                        and not n.startswith("fastrtps_port")}
+            assert segments, f"the participant made no shared-memory segment (new files: {sorted(new)})"
+            files = segments | {n[:-3] for n in segments}
+            assert not set(reaper.reap()) & files, "the reaper removed the files of a live participant"
+        finally:
+            proc.kill()
+            proc.wait()
+        left = dds_shm_files()
+        assert segments <= left, "a SIGKILLed participant's files should still be there before the reaper"
+    assert files <= set(reaper.removed)
+    assert not dds_shm_files() & files
+    assert mine <= dds_shm_files(), "the reaper removed this (live) process's files"
