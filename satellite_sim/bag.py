@@ -813,6 +813,23 @@ def check_custom_data(custom_data: Mapping[str, str]) -> dict[str, str]:
     return out
 
 
+def custom_data_from_entries(entries: Sequence[str]) -> dict[str, str]:
+    """rosbag2 custom data from ``key=value`` entries, as ``ros2 bag record --custom-data`` takes them.
+
+    ``ValueError`` names the first entry without ``=`` or with an empty key, and a key given twice; the map is
+    then checked by :func:`check_custom_data`.
+    """
+    out: dict[str, str] = {}
+    for e in entries:
+        key, sep, value = str(e).partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"bad custom_data entry {e!r}: expected 'key=value'")
+        if key in out:
+            raise ValueError(f"custom_data key {key!r} given twice")
+        out[key] = value
+    return check_custom_data(out)
+
+
 def _metadata_dict(start: int, duration: int, count: int,
                    topics: Sequence[tuple[str, str, str, list[dict[str, Any]], str, int]],
                    fname: str, custom_data: Mapping[str, str] | None = None) -> dict[str, Any]:

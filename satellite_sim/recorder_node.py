@@ -83,7 +83,14 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from satellite_sim.bag import BagWriter, cdr_leading_stamp_ns, has_leading_stamp, normalize_qos, normalize_type
+from satellite_sim.bag import (
+    BagWriter,
+    cdr_leading_stamp_ns,
+    custom_data_from_entries,
+    has_leading_stamp,
+    normalize_qos,
+    normalize_type,
+)
 from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.paths import use_dds_profile
 from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters, drain, init_ros
@@ -112,20 +119,11 @@ def _check_topics(entries: list[str]) -> str | None:
 
 def _check_custom_data(entries: list[str]) -> str | None:
     """Each entry 'key=value' (rosbag2 custom data, as ``ros2 bag record --custom-data``), each key once."""
-    keys: set[str] = set()
-    for e in entries:
-        key, sep, _ = e.partition("=")
-        if not sep or not key.strip():
-            return f"bad custom_data entry {e!r}: expected 'key=value'"
-        if key in keys:
-            return f"custom_data key {key!r} given twice"
-        keys.add(key)
+    try:
+        custom_data_from_entries(entries)
+    except ValueError as exc:
+        return str(exc)
     return None
-
-
-def custom_data_map(entries: list[str]) -> dict[str, str]:
-    """The ``custom_data`` parameter's 'key=value' entries as the bag's string map."""
-    return dict(e.partition("=")[::2] for e in entries)
 
 
 PARAMS = [
@@ -178,7 +176,7 @@ class RecorderNode(Node):
         out = self.params.output or str(Path("bags") / ("recording_" + _dt.datetime.now(_dt.UTC)
                                                           .strftime("%Y%m%d-%H%M%S")))
         self.bag = BagWriter(out, chunk_size=int(self.params.chunk_size), flush_period=float(self.params.flush_period),
-                             custom_data=custom_data_map(list(self.params.custom_data)))
+                             custom_data=custom_data_from_entries(list(self.params.custom_data)))
         self.output = str(self.bag.path)
         self._explicit: dict[str, str | None] = {}
         self._prefixes: list[str] = []

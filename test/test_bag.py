@@ -35,6 +35,7 @@ from satellite_sim.bag import (
     bag_info,
     cdr_leading_stamp_ns,
     check_bag,
+    custom_data_from_entries,
     format_info,
     has_leading_stamp,
     message_definition,
@@ -245,6 +246,16 @@ def test_bad_custom_data_is_refused_before_anything_is_written(tmp_path, custom,
     with pytest.raises(ValueError, match=re.escape(named)):
         BagWriter(tmp_path / "run", custom_data=custom)
     assert not (tmp_path / "run").exists()
+
+
+def test_custom_data_from_entries():
+    """``ros2 bag record --custom-data`` style entries: split at the first '=', an empty value allowed."""
+    assert custom_data_from_entries(["run.mode=lockstep", "note=a=b", "empty="]) == {
+        "run.mode": "lockstep", "note": "a=b", "empty": ""}
+    for entries, named in ((["x"], "bad custom_data entry 'x'"), ([" =1"], "bad custom_data entry ' =1'"),
+                           (["a=1", "a=2"], "custom_data key 'a' given twice")):
+        with pytest.raises(ValueError, match=re.escape(named)):
+            custom_data_from_entries(entries)
 
 
 def test_message_definition_format():
