@@ -77,8 +77,17 @@ def _node_pattern(key: str) -> re.Pattern[str]:
     return re.compile("".join(parts) + "$")
 
 
+class _QuotedStr(str):
+    """A YAML scalar that was quoted in the file: rcl keeps it a string whatever it looks like."""
+
+
 def _rcl_value(value: Any) -> Any:
-    """A YAML scalar as rcl types it: PyYAML reads ``1e3`` as a string, rcl (``strtod``) as the double 1000.0."""
+    """A YAML scalar as rcl types it: PyYAML reads ``1e3`` as a string, rcl (``strtod``) as the double 1000.0.
+
+    A quoted scalar (``'1e3'``) is a string for both.
+    """
+    if isinstance(value, _QuotedStr):
+        return str(value)
     if isinstance(value, str):
         try:
             int(value)
@@ -88,6 +97,21 @@ def _rcl_value(value: Any) -> Any:
             except ValueError:
                 return value
     return value
+
+
+def _params_loader() -> type:
+    """A ``yaml.SafeLoader`` that marks quoted scalars (:class:`_QuotedStr`), as rcl's parser sees their style."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def construct_str(loader: yaml.SafeLoader, node: yaml.ScalarNode) -> str:
+        value = loader.construct_scalar(node)
+        return _QuotedStr(value) if node.style in ("'", '"') else value
+
+    Loader.add_constructor("tag:yaml.org,2002:str", construct_str)
+    return Loader
 
 
 def controller_parameters_from_file(path: str | os.PathLike[str], node: str = "/controller_node") -> dict[str, Any]:
@@ -101,7 +125,7 @@ def controller_parameters_from_file(path: str | os.PathLike[str], node: str = "/
 
     text = Path(path).read_text(encoding="utf-8")
     try:
-        data = yaml.safe_load(text) or {}
+        data = yaml.load(text, Loader=_params_loader()) or {}  # a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise ValueError(f"{path}: not YAML ({exc})") from exc
     if not isinstance(data, dict):

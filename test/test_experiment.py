@@ -424,3 +424,7 @@ def test_controller_gains_come_from_the_params_file_as_the_node_reads_it(tmp_pat
                  "/**/controller_node:\n  ros__parameters:\n    d_c: 1e3\n"
                  "/ns/controller_node:\n  ros__parameters:\n    d_c: 7.0\n")
     assert controller_gains_from_parameters(controller_parameters_from_file(f)).d_c == 1000.0
+    # quoted, it is a string for rcl (the node refuses it for its double parameter), so here too
+    f.write_text("/**:\n  ros__parameters:\n    d_c: '1e3'\n")
+    with pytest.raises(ValueError, match=r"d_c must be a float, got str '1e3'"):
+        controller_gains_from_parameters(controller_parameters_from_file(f))
