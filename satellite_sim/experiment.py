@@ -31,6 +31,7 @@ import numpy as np
 from satellite_sim.bag import BagWriter, Finding, read_messages
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.plant import SplitPlant
+from satellite_sim.runs import SimRate, eta_text
 from satellite_sim.scenario import Scenario
 from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.cdr import (
@@ -222,6 +223,7 @@ class Progress:
         """``total``: simulated seconds of the run."""
         self.label, self.total, self.enabled, self.sink = label, total, enabled, sink
         self.start = time.perf_counter()
+        self._rate = SimRate()
         self._last = -1.0
         self._decile = -1
 
@@ -246,13 +248,12 @@ class Progress:
             self._decile = decile
         self._last = now
         frac = min(max(t / self.total, 0.0), 1.0) if self.total > 0 else 1.0
-        wall = now - self.start
-        rate = t / wall if wall > 0 else 0.0
+        rate = self._rate(t, now)
         end = "" if tty else "\n"
         head = "\r" if tty else ""
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
         sys.stderr.write(f"{head}{self.label:>18s} [{bar}] {100 * frac:5.1f}%  t={t:7.2f} s  "
-                         f"{rate:5.1f}x real time{end}")
+                         f"{rate:5.2f}x real time{eta_text(t, self.total, rate)}{end}")
         sys.stderr.flush()
 
     def done(self) -> None:

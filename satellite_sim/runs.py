@@ -38,6 +38,33 @@ from satellite_sim.scenario import Scenario
 MODES = ("lockstep", "realtime", "offline")
 
 
+class SimRate:
+    """Simulated seconds per wall second since the simulated time first moved (the start-up does not count).
+
+    Call it with each new simulated time ``t`` (s) and the wall time ``now`` (s, ``time.perf_counter()``).
+    """
+
+    def __init__(self) -> None:
+        self._anchor: tuple[float, float] | None = None
+
+    def __call__(self, t: float, now: float) -> float:
+        """The rate at ``(t, now)``; 0 until the simulated time has moved."""
+        if self._anchor is None:
+            if t <= 0.0:
+                return 0.0
+            self._anchor = (t, now)
+        t0, w0 = self._anchor
+        return (t - t0) / (now - w0) if now > w0 else 0.0
+
+
+def eta_text(t: float, total: float, rate: float) -> str:
+    """`` ETA m:ss`` at ``rate`` (simulated s per wall s) for what is left of ``total``; empty if not known."""
+    if rate <= 0.0 or t >= total:
+        return ""
+    left = round((total - t) / rate)
+    return f"  ETA {left // 60}:{left % 60:02d}"
+
+
 @dataclass
 class RunResults:
     """What :func:`run_strategies` produced: finished (or interrupted, finalised) bags and the failures."""
@@ -111,28 +138,29 @@ class _Board:
     def __init__(self, labels: list[str], total: float) -> None:
         self.total = total
         self.t = dict.fromkeys(labels, 0.0)
-        self.start = time.perf_counter()
         self._decile = dict.fromkeys(labels, -1)
+        self._rates = {name: SimRate() for name in labels}
+        self._rate = dict.fromkeys(labels, 0.0)
         self._tty = sys.stderr.isatty()
 
     def update(self, label: str, t: float) -> None:
         self.t[label] = t
-        wall = time.perf_counter() - self.start
+        self._rate[label] = rate = self._rates[label](t, time.perf_counter())
         if self._tty:
             parts = []
             for name, tt in self.t.items():
                 frac = min(max(tt / self.total, 0.0), 1.0) if self.total > 0 else 1.0
                 parts.append(f"{name} [{'#' * int(15 * frac):-<15s}] {100 * frac:5.1f}%")
-            rate = sum(self.t.values()) / wall if wall > 0 else 0.0
-            sys.stderr.write("\r" + " | ".join(parts) + f" | {rate:4.2f}x real time (sum)")
+            slowest = min(self.t, key=lambda name: self.t[name])
+            eta = eta_text(self.t[slowest], self.total, self._rate[slowest])
+            sys.stderr.write("\r" + " | ".join(parts) + f" | {sum(self._rate.values()):4.2f}x real time (sum){eta}")
         else:
             decile = int(10 * t / self.total) if self.total > 0 else 10
             if decile == self._decile[label]:
                 return
             self._decile[label] = decile
-            rate = t / wall if wall > 0 else 0.0
             sys.stderr.write(f"{label:>18s} {100 * min(t / self.total, 1.0) if self.total > 0 else 100:5.1f}%  "
-                             f"t={t:7.2f} s  {rate:5.2f}x real time\n")
+                             f"t={t:7.2f} s  {rate:5.2f}x real time{eta_text(t, self.total, rate)}\n")
         sys.stderr.flush()
 
     def done(self) -> None:

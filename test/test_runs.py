@@ -13,7 +13,7 @@ import pytest
 from satellite_sim.bag import bag_info, read_messages
 from satellite_sim.experiment import summarize_bag
 from satellite_sim.figures import load_run
-from satellite_sim.runs import check_jobs, default_jobs, run_strategies
+from satellite_sim.runs import SimRate, check_jobs, default_jobs, eta_text, run_strategies
 from satellite_sim.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,6 +31,17 @@ def test_jobs_are_checked():
         check_jobs("realtime", 2)
     with pytest.raises(ValueError, match="mode must be"):
         check_jobs("fast", 1)
+
+
+def test_progress_rate_leaves_out_the_start_up():
+    """The bars' "x real time" counts from the first move of the simulated time (the nodes' start-up, seconds of
+    wall time at t = 0, made a real-time run show 0.6x), and the ETA follows from it."""
+    rate = SimRate()
+    assert [rate(0.0, w) for w in (0.0, 3.0, 8.0)] == [0.0, 0.0, 0.0]
+    assert rate(0.5, 9.0) == 0.0  # the anchor
+    assert rate(2.5, 10.0) == pytest.approx(2.0) and rate(4.5, 11.0) == pytest.approx(2.0)
+    assert eta_text(4.5, 250.0, 2.0) == "  ETA 2:03"  # 122.75 s left
+    assert eta_text(250.0, 250.0, 2.0) == eta_text(1.0, 250.0, 0.0) == ""
 
 
 def test_cli_refuses_parallel_real_time(tmp_path):
