@@ -1,4 +1,4 @@
-# satellite_node defaults (DESIGN.md "Parameters"; ../shared/FACTS.md: the paper's satellite, 150 kg,
+# satellite_node defaults (DESIGN.md "Parameters"; docs/FACTS.md: the paper's satellite, 150 kg,
 # Ixx 21.8, Iyy 15.0, Izz 18.88 kg m^2). Floats are written with a decimal point (a YAML 5 is an int and is
 # refused by a double parameter). mode, rate, mass, inertia, initial_* and effects are read-only (start-up).
 /**:

@@ -15,15 +15,21 @@ Joint friction model (per joint ``i``; an elasto-plastic "reset-integrator" bris
 "On the modeling and simulation of friction", ASME JDSMC 1991, a stick-slip model without LuGre's stiff
 relaxation)::
 
-    tau_f = -(sigma0 z + sigma1 z' + b qdot),    z' = qdot  unless |z| >= tau_s / sigma0 and z qdot > 0, else 0
+    tau_f = -(sigma0 z + sigma1 z' + b qdot),    z' = 0 if |z| >= tau_s / sigma0 and z qdot >= 0, else qdot
 
 The bristle deflection ``z`` (rad) is a state integrated with the joint state. While ``|sigma0 z| < tau_s`` the
 joint *sticks*: friction is a stiff spring ``sigma0`` (pre-sliding deflection ``tau_s/sigma0``, a fraction of a
-mrad), so any external torque below ``tau_s`` is held with no creep (a smooth ``tanh`` law would creep and let
-a compliant controller's steady error decay). Beyond it the joint *slips* at the Coulomb level ``tau_s``. The
-bristle oscillator ``sqrt(sigma0 / I)`` with the smallest joint inertia (armature 0.1 kg m^2) is 316 rad/s for
-``sigma0 = 1e4`` N m/rad, ``0.3/dt`` at 1 ms, well inside RK4's stability region (``|lambda dt| < 2.78``);
-``sigma1`` adds about 0.7 of critical damping to it (``2 * 0.7 * sqrt(sigma0 * 0.1)`` = 44 N m s/rad).
+mrad), so an external torque below ``tau_s`` that builds up gradually is held with no creep (a smooth ``tanh`` law
+would creep and let a compliant controller's steady error decay). Beyond it the joint *slips* at the Coulomb level
+``tau_s``. The bristle oscillator ``sqrt(sigma0 / I)`` with the smallest joint inertia (armature 0.1 kg m^2) is
+316 rad/s for ``sigma0 = 1e4`` N m/rad, ``0.3/dt`` at 1 ms, well inside RK4's stability region
+(``|lambda dt| < 2.78``); ``sigma1`` = 44 N m s/rad is 0.7 of critical damping for that inertia
+(``2 * 0.7 * sqrt(sigma0 * 0.1)``), 0.6-0.7 on joints 5-7 at the home pose, but only 0.17-0.25 on joints 1-4,
+whose effective inertia there is 0.8-1.8 kg m^2 (an audit's measurement). So a torque *step* close to ``tau_s``
+overshoots the bristle's deflection and slips a little: a step to 0.8 ``tau_s`` by up to 0.24 mrad, to 0.95
+``tau_s`` by up to 2 mrad on joints 1-4; a 1 s ramp to 0.95 ``tau_s`` not at all. (A larger ``sigma1`` would
+damp the big joints, at the price of a stiffer bristle on the small ones: ``sigma1 / I`` must stay well inside
+RK4's region at 1 ms.)
 """
 
 from __future__ import annotations
@@ -36,13 +42,25 @@ import numpy as np
 N_JOINTS = 7
 _JOINT_FIELDS = ("friction_static", "friction_viscous")
 
-# KUKA LWR 4+ torque limits (N m), ../shared/FACTS.md (CentroEPiaggio kuka_lwr.urdf.xacro); also robot.effort_limit.
+# KUKA LWR 4+ torque limits (N m), docs/FACTS.md (CentroEPiaggio kuka_lwr.urdf.xacro); also robot.effort_limit.
 LWR_TORQUE_LIMITS = (176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0)
 
 
+MAX_DELAY = 1.0
+"""Longest command transport delay accepted (s): each step of delay is an entry of the part's command queue."""
+
+
 def _as_joint_vector(value: object, name: str) -> np.ndarray:
-    """A scalar or 7-vector as a float 7-vector; ``ValueError`` naming ``name`` if NaN, negative or misshaped."""
-    a = np.asarray(value, dtype=float)
+    """A scalar or 7-vector as a new read-only float 7-vector.
+
+    ``ValueError`` naming ``name`` if it is not numbers, NaN, negative or misshaped.
+    """
+    if isinstance(value, bool) or (isinstance(value, np.ndarray) and value.dtype == bool):
+        raise ValueError(f"{name} must be numbers, got {value!r}")
+    try:
+        a = np.array(value, dtype=float)  # a copy: the caller's array cannot change it afterwards
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number or {N_JOINTS} numbers, got {value!r}") from exc
     if a.ndim == 0:
         a = np.full(N_JOINTS, float(a))
     if a.shape != (N_JOINTS,):
@@ -51,12 +69,15 @@ def _as_joint_vector(value: object, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be finite, got {a.tolist()}")
     if np.any(a < 0.0):
         raise ValueError(f"{name} must be >= 0, got {a.tolist()}")
+    a.setflags(write=False)
     return a
 
 
 def _as_scalar(value: object, name: str, allow_none: bool = False) -> float | None:
     if value is None and allow_none:
         return None
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a number, got {value!r}")
     try:
         x = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError) as exc:
@@ -68,11 +89,13 @@ def _as_scalar(value: object, name: str, allow_none: bool = False) -> float | No
     return x
 
 
-@dataclass
+@dataclass(frozen=True)
 class FacilityEffects:
     """Facility effects, each a parameter, all off by default (see the module docstring for the models).
 
-    Joint vectors may be given as a scalar (same for all 7 joints) or 7 values; they are stored as arrays.
+    Joint vectors may be given as a scalar (same for all 7 joints) or 7 values; they are stored as read-only
+    arrays of their own. The object is frozen: what was validated is what the plant applies
+    (:meth:`with_changes` makes a validated copy).
     """
 
     friction_static: np.ndarray | float = 0.0
@@ -84,11 +107,12 @@ class FacilityEffects:
     friction_damping: float = 44.0
     """Bristle damping ``sigma1`` (N m s/rad); only matters when ``friction_static`` > 0."""
     torque_limit: np.ndarray | float | None = None
-    """Joint torque saturation (N m, per joint), ``None`` = off. The facility uses the LWR limits."""
+    """Joint torque saturation (N m, per joint), ``None`` = off (0: that joint applies no torque). The facility
+    uses the LWR limits."""
     base_force_limit: float | None = None
-    """Base force saturation per ``base_link`` axis (N), ``None`` = off."""
+    """Base force saturation per ``base_link`` axis (N), ``None`` = off (0: no thrust at all)."""
     base_torque_limit: float | None = None
-    """Base torque saturation per ``base_link`` axis (N m), ``None`` = off."""
+    """Base torque saturation per ``base_link`` axis (N m), ``None`` = off (0: no base torque at all)."""
     joint_position_noise: float = 0.0
     """Std of the Gaussian noise on measured joint positions (rad)."""
     joint_velocity_noise: float = 0.0
@@ -102,27 +126,34 @@ class FacilityEffects:
     base_angular_velocity_noise: float = 0.0
     """Std of the noise on the measured base angular velocity, ``base_link`` (rad/s)."""
     torque_delay: float = 0.0
-    """Transport delay of joint torque commands (s), a multiple of the arm step."""
+    """Transport delay of joint torque commands (s), a multiple of the arm step, at most :data:`MAX_DELAY`."""
     wrench_delay: float = 0.0
-    """Transport delay of base wrench commands (s), a multiple of the satellite step."""
+    """Transport delay of base wrench commands (s), a multiple of the satellite step, at most :data:`MAX_DELAY`."""
     seed: int = 0
     """Seed of the noise generators (one stream per part, so each node is deterministic on its own)."""
 
     def __post_init__(self) -> None:
         """Validate and normalise: a negative or NaN value raises ``ValueError`` naming the field."""
+        def put(name: str, value: object) -> None:
+            object.__setattr__(self, name, value)  # frozen: only here
+
         for name in _JOINT_FIELDS:
-            setattr(self, name, _as_joint_vector(getattr(self, name), name))
+            put(name, _as_joint_vector(getattr(self, name), name))
         if self.torque_limit is not None:
-            self.torque_limit = _as_joint_vector(self.torque_limit, "torque_limit")
+            put("torque_limit", _as_joint_vector(self.torque_limit, "torque_limit"))
         for f in fields(self):
             if f.name in (*_JOINT_FIELDS, "torque_limit", "seed"):
                 continue
             allow_none = f.name in ("base_force_limit", "base_torque_limit")
-            setattr(self, f.name, _as_scalar(getattr(self, f.name), f.name, allow_none))
-        if not (isinstance(self.seed, int | np.integer) and self.seed >= 0):
+            put(f.name, _as_scalar(getattr(self, f.name), f.name, allow_none))
+        if isinstance(self.seed, bool) or not (isinstance(self.seed, int | np.integer) and self.seed >= 0):
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        put("seed", int(self.seed))
         if self.friction_stiffness <= 0.0:
             raise ValueError(f"friction_stiffness must be > 0, got {self.friction_stiffness}")
+        for name in ("torque_delay", "wrench_delay"):
+            if getattr(self, name) > MAX_DELAY:
+                raise ValueError(f"{name} must be <= {MAX_DELAY} s, got {getattr(self, name)}")
 
     # ------------------------------------------------------------------ presets
     @classmethod
@@ -139,7 +170,8 @@ class FacilityEffects:
           0.4-0.6 m (joints 1-4) and 0.1-0.2 m (joints 5-7) that is 6-9 N m and 1.5-3 N m at the joints: the
           joints can stick with an error of that size. (Identified LWR Coulomb friction is of the same order,
           a few N m on the big joints: Jubien, Gautier, Janot, "Dynamic identification of the Kuka LightWeight
-          robot", IFAC 2014.) The test checks that a held pose shows a steady error of this magnitude.
+          robot", IFAC 2014.) ``test_split_plant.py`` holds a pose with a 1000 N/m spring: the error sticks at 8.1 mm
+          (asserted: above 3 mm, and constant), where without friction it decays below 1 mm.
         * Viscous ``b`` = [2, 2, 1, 1, 0.5, 0.3, 0.3] N m s/rad (rough, same source's order of magnitude).
         * Torque saturation at the LWR limits (``LWR_TORQUE_LIMITS``, = ``robot.effort_limit``).
         * Base saturation 100 N per axis and 20 N m per axis (a plausible servicer thruster/RW envelope; the

@@ -1,7 +1,7 @@
 """The split plant: a satellite part at 250 Hz and an arm part at 1 kHz, coupled by time-stamped messages.
 
 The facility (DLR OOS-Sim) runs the satellite dynamics every 4 ms on one computer and the arm at 1 kHz on
-another. This module emulates that split with the **momentum split** of ``../shared/DESIGN.md`` ("Coupling"),
+another. This module emulates that split with the **momentum split** of ``docs/DESIGN.md`` ("Coupling"),
 measured there (and in ``test/test_split_plant.py``, ``bench/plant.py``) against the monolithic reference of
 :mod:`satellite_sim.reference`. Frames and units as in DESIGN.md: base twist ``[v_b; w_b]`` in ``base_link``;
 ``H = [P; L_O]`` is the total spatial momentum of the robot with ``world`` axes about the ``world`` origin

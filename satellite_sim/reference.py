@@ -1,6 +1,6 @@
 """The exact reference: monolithic floating-base dynamics of the whole robot, RK4 on the manifold.
 
-This is what the split plant of :mod:`satellite_sim.plant` is checked against (``../shared/DESIGN.md``, "The
+This is what the split plant of :mod:`satellite_sim.plant` is checked against (``docs/DESIGN.md``, "The
 plant"). Equations of motion (zero gravity, armature included through Pinocchio's ``model.armature``)::
 
     M(q) v' + c(q, v) = S^T tau + [w_b; 0] + J_e(q)^T w_c + tau_f(qdot)

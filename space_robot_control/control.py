@@ -3,7 +3,7 @@
 Giordano et al., "Workspace fixation for free-floating space robot operations", Sec. IV, eqs. (15)-(29).
 Plain Python/numpy (no rclpy); the ROS node wraps :class:`WorkspaceFixationController`.
 
-Frames (``../shared/DESIGN.md``): ``world`` inertial; ``base_link`` (B) the satellite body frame at its CoM;
+Frames (``docs/DESIGN.md``): ``world`` inertial; ``base_link`` (B) the satellite body frame at its CoM;
 ``ee_link`` (E) the flange; C the system CoM with world axes; T the target frame, fixed in ``world``.
 
 End-effector error, eq. (15), and its representation Jacobian, eq. (17)

@@ -2,7 +2,7 @@
 
 Run ``python -m space_robot_control.lwr_urdf > config/robot.urdf`` to regenerate the packaged model.
 
-Sources (see ``../shared/FACTS.md``):
+Sources (see ``docs/FACTS.md``):
 
 * Satellite: m = 150 kg, inertia diag(21.8, 15.0, 18.88) kg m^2 about its CoM (the paper, Sec. V-A).
 * Arm kinematics, joint limits, torque and speed limits: CentroEPiaggio/kuka-lwr
@@ -13,7 +13,7 @@ Sources (see ``../shared/FACTS.md``):
 * Joint rotor inertia (armature): an *estimate*, not an identified value. The LWR's joints are driven through
   harmonic drives (ratio about 100 to 160) whose motor rotors, reflected through the gear, add an inertia of
   the order of 0.1 to 1 kg m^2 per joint. We use 0.3 kg m^2 on joints 1-2, 0.2 on joints 3-4 and 0.1 on joints
-  5-7. Without it the arm is numerically stiff (../shared/DESIGN.md, Coupling). Pinocchio carries it in
+  5-7. Without it the arm is numerically stiff (docs/DESIGN.md, Coupling). Pinocchio carries it in
   ``model.armature``; URDF has no standard tag for it, so it is stored as
   ``<space_robot_armature value="..."/>`` inside each ``<joint>``, read by
   :meth:`space_robot_control.model.SpaceRobotModel.from_urdf`.

@@ -3,7 +3,7 @@
 Equation numbers refer to Giordano et al., "Workspace fixation for free-floating space robot operations"
 (``../shared/paper/workspace_fixation_paper.md``): Sec. II-C, III and Appendix VII.
 
-Frames and conventions (``../shared/DESIGN.md``):
+Frames and conventions (``docs/DESIGN.md``):
 
 * ``world``: inertial frame. ``B``/``base_link``: satellite body frame at the satellite CoM.
   ``E``/``ee_link``: end-effector (flange). ``C``: the system CoM with inertial (world) axes.

@@ -5,6 +5,9 @@ Also the facility effects (friction, saturation, noise, delay) and the coupling 
 
 from __future__ import annotations
 
+import dataclasses
+import re
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -214,6 +217,35 @@ def test_command_delay_shifts_by_whole_steps(robot, home):
 def test_effects_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         FacilityEffects(**{field: value})
+
+
+@pytest.mark.parametrize(("kw", "named"), [({"friction_static": ["a"] * 7}, "friction_static must be a number"),
+                                           ({"joint_velocity_noise": True}, "joint_velocity_noise must be a number"),
+                                           ({"seed": True}, "seed must be a non-negative integer"),
+                                           ({"wrench_delay": 2.0}, "wrench_delay must be <= 1.0 s")])
+def test_effects_refuse_what_is_not_a_value(kw, named):
+    with pytest.raises(ValueError, match=re.escape(named)):
+        FacilityEffects(**kw)
+
+
+def test_effects_cannot_change_after_validation(robot, home):
+    """An audit found the validated arrays shared with the caller: changing the caller's array afterwards changed
+    the plant's limits unchecked (a +500 N m command then passed a 176 N m limit on one side only)."""
+    limits = np.array(robot.effort_limit, dtype=float)
+    eff = FacilityEffects(torque_limit=limits, friction_static=limits * 0.01)
+    sp = SplitPlant(robot, robot.configuration(home), effects=eff)
+    limits[0] = 1000.0  # the caller's array: not the effects' own
+    with pytest.raises(ValueError, match="read-only"):
+        eff.torque_limit[0] = 1000.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        eff.joint_position_noise = 1.0  # type: ignore[misc]
+    sp.step(np.array([500.0, 0, 0, 0, 0, 0, 0]))
+    assert sp.joint_state.effort[0] == 176.0
+    sp.step(np.array([-500.0, 0, 0, 0, 0, 0, 0]))
+    assert sp.joint_state.effort[0] == -176.0
+    copy = eff.with_changes(seed=3)
+    assert copy.seed == 3 and copy.torque_limit is not eff.torque_limit
+    np.testing.assert_array_equal(copy.torque_limit, eff.torque_limit)
 
 
 def test_effects_default_off_and_facility_preset():

@@ -1,4 +1,4 @@
-"""The packaged URDF carries what ../shared/FACTS.md says (masses, inertias, limits, frames).
+"""The packaged URDF carries what docs/FACTS.md says (masses, inertias, limits, frames).
 
 The reference values are typed in here from FACTS.md, independently of space_robot_control/lwr_urdf.py, and
 the link inertias are checked through an independent standard-DH forward kinematics of mdl_lwr.m.
