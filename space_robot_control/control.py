@@ -1,6 +1,7 @@
 """The workspace-fixation controller: end-effector impedance, CoM control and angular-momentum dumping.
 
-Giordano et al., "Workspace fixation for free-floating space robot operations", Sec. IV, eqs. (15)-(29).
+Giordano et al., "Workspace fixation for free-floating space robot operations", Sec. IV, eqs. (15)-(28), and
+the manipulability of Sec. V, eq. (29).
 Plain Python/numpy (no rclpy); the ROS node wraps :class:`WorkspaceFixationController`.
 
 Frames (``docs/DESIGN.md``): ``world`` inertial; ``base_link`` (B) the satellite body frame at its CoM;
@@ -52,11 +53,17 @@ Strategies (run-time selectable):
 * ``free_floating``: eq. (28c), no base actuation (``f_b = tau_b = 0``, ``f_c = tau_c = 0``), the joints run
   ``tau = J_m*^T w_e,int + tau_null``.
 
-Saturation: the base force and torque are limited in magnitude (direction kept) to ``max_base_force`` /
-``max_base_torque``; the centroidal force and torque the saturated base wrench actually realises are recovered
-by inverting the first two rows of (27), and the third row compensates *those*, so the end-effector internal
-dynamics stays decoupled from the thrusters even while they saturate. Joint torques are then clipped to the
-arm's limits (``robot.effort_limit``). Each active saturation is counted.
+Saturation: ``|f_b|`` and ``|tau_b|`` are limited to ``max_base_force`` / ``max_base_torque`` by scaling the
+*laws' outputs*, never by turning them: the realised centroidal inputs are ``a f_c`` and ``s tau_c`` with
+``a, s`` in [0, 1]. ``|f_b| = |f_c|`` (a rotation), so ``a = min(1, max_base_force / |f_c|)``. ``tau_b`` is
+``[p_bc]^ f_b + R_cb^T tau_c`` (27): the force's lever-arm term, then ``s`` is the largest value that keeps
+``|tau_b|`` within its limit (the lever-arm term alone beyond it: ``a`` is reduced further, ``s = 0``). Scaling
+``f_b`` and ``tau_b`` each on its own would leave the lever-arm term of the unsaturated force in ``tau_b``: a
+centroidal torque the law never commanded (an audit measured 52 N m of it at a 20 N force limit, spinning the
+system up under momentum dumping). The centroidal inputs the base wrench realises are recovered by inverting the
+first two rows of (27), and the third row compensates *those*, so the end-effector internal dynamics stays
+decoupled from the thrusters even while they saturate. Joint torques are then clipped to the arm's limits
+(``robot.effort_limit``). Each active saturation is counted.
 
 Held base wrench: the satellite takes a base-wrench command every 4 ms and holds it over its step, while the
 joints are commanded every 1 ms. In the three steps between two base commands the wrench acting on the base is
@@ -392,6 +399,32 @@ class WorkspaceFixationController:
         self.nonfinite_count = 0
 
     # ------------------------------------------------------------------ the law
+    def _saturate(self, state: SpaceRobotState, w_b: np.ndarray, f_c_m: np.ndarray,
+                  fn: float) -> tuple[list[float], bool, bool]:
+        """The base wrench ``w_b = [f_b; tau_b]`` of (27) within the limits, the laws' outputs scaled.
+
+        See the module docstring. Returns ``(f_b and tau_b as 6 floats, force limited, torque limited)``.
+        ``f_c_m`` is ``f_c / m`` and ``fn`` is ``|f_b|`` (= ``|f_c|``).
+        """
+        g = self.gains
+        f_b = w_b[:3]
+        lever = f_c_m.dot(state.Ag[:3, 3:6])  # [p_bc]^ f_b: tau_b's part from the force (27)
+        own = w_b[3:] - lever  # R_cb^T tau_c
+        a = min(1.0, g.max_base_force / fn) if fn > 0.0 else 1.0
+        force_sat = a < 1.0
+        ln = a * math.sqrt(lever.dot(lever))
+        if ln > g.max_base_torque:  # the lever-arm term alone is too much: less force, no centroidal torque
+            a *= g.max_base_torque / ln
+            return [*(a * f_b).tolist(), *(a * lever).tolist()], True, True
+        lev = a * lever
+        # largest s in [0, 1] with |lev + s own| <= max: the root of |own|^2 s^2 + 2 lev.own s + |lev|^2 - max^2
+        oo, lo = own.dot(own), lev.dot(own)
+        rest = g.max_base_torque**2 - lev.dot(lev)
+        s = 1.0
+        if oo > 0.0 and oo + 2.0 * lo > rest:
+            s = min(1.0, max(0.0, (-lo + math.sqrt(max(lo * lo + oo * rest, 0.0))) / oo))
+        return [*(a * f_b).tolist(), *(lev + s * own).tolist()], force_sat, s < 1.0
+
     def compute(self, state: SpaceRobotState, held_base_wrench: np.ndarray | None = None) -> ControlOutput:
         """One control step from a consistent ``state`` (``robot.state(q, v)``); see the module docstring.
 
@@ -511,15 +544,10 @@ class WorkspaceFixationController:
                               n20 * tcx + n21 * tcy + n22 * tcz)).dot(state.Ag)
                 fbx, fby, fbz, tbx, tby, tbz = y[:6].tolist()
                 fn = math.sqrt(fbx * fbx + fby * fby + fbz * fbz)
-                if fn > g.max_base_force:
-                    sc = g.max_base_force / fn
-                    fbx, fby, fbz = fbx * sc, fby * sc, fbz * sc
-                    base_f_sat = True
                 tn = math.sqrt(tbx * tbx + tby * tby + tbz * tbz)
-                if tn > g.max_base_torque:
-                    sc = g.max_base_torque / tn
-                    tbx, tby, tbz = tbx * sc, tby * sc, tbz * sc
-                    base_t_sat = True
+                if fn > g.max_base_force or tn > g.max_base_torque:
+                    (fbx, fby, fbz, tbx, tby, tbz), base_f_sat, base_t_sat = self._saturate(
+                        state, np.array(y[:6]), np.array((fcx / m, fcy / m, fcz / m)), fn)
             else:  # saturation was counted when it was commanded
                 fbx, fby, fbz, tbx, tby, tbz = np.asarray(held_base_wrench, dtype=float).tolist()
         realised = base_f_sat or base_t_sat or (held_base_wrench is not None and strategy != "free_floating")

@@ -320,7 +320,7 @@ class SpaceRobotState:
         """``M_m*^-1`` (n x n): the joint block of ``M^-1``, since ``M_m*`` (eq. 8b) is the Schur complement of
         ``M_b`` in ``M``. From Pinocchio's ``computeMinverse`` (an O(n) pass), not by inverting ``M_m*``."""
         self.M_e_star_inv = jm.dot(self.M_m_star_inv).dot(jm.T)
-        """``J_m* M_m*^-1 J_m*^T`` (6 x 6), the inverse of eq. (8b)'s ``M_e*``; finite even at singularities."""
+        """``J_m* M_m*^-1 J_m*^T`` (6 x 6), the inverse of ``M_e*`` (defined with eq. 8b); finite at singularities."""
 
     # ------------------------------------------------------------------ whole system
     @cached_property
@@ -397,7 +397,7 @@ class SpaceRobotState:
 
     @cached_property
     def M_m_star(self) -> np.ndarray:
-        """Free-floating arm inertia ``M_m* = M_m - M_bm^T M_b^-1 M_bm`` (n x n), eq. (8b)."""
+        """Free-floating arm inertia ``M_m* = M_m - M_bm^T M_b^-1 M_bm`` (n x n), defined with eq. (8b)."""
         return self.M_m - self.M_bm.T @ self.M_b_inv_M_bm
 
     @cached_property
@@ -411,7 +411,7 @@ class SpaceRobotState:
 
     @cached_property
     def M_e_star(self) -> np.ndarray:
-        """End-effector inertia in internal coordinates ``M_e* = (J_m* M_m*^-1 J_m*^T)^-1`` (6 x 6), eq. (8b).
+        """End-effector inertia in internal coordinates ``M_e* = (J_m* M_m*^-1 J_m*^T)^-1`` (6 x 6), with eq. (8b).
 
         Unbounded at a singularity of ``J_m*``; exactly there the pseudo-inverse is used (finite, rank deficient).
         Lazy: the controller works with :attr:`M_e_star_inv` (its damping design regularises near singularities).

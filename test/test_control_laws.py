@@ -259,6 +259,38 @@ def test_saturation_counted_and_triangle_kept(robot):
     assert np.allclose(fb, o.f_b) and np.allclose(tb, o.tau_b)
 
 
+def test_base_saturation_scales_the_laws_never_turns_them(robot):
+    """Saturated, the base wrench realises ``a f_c`` and ``s tau_c`` (a, s in [0, 1]). An audit found the old
+    per-vector scaling of f_b and tau_b left the unsaturated force's lever arm in tau_b: at a 20 N limit, a
+    momentum-dumping command with tau_c = 0 realised a centroidal torque of (0, -51.8, 3.7) N m."""
+    q = robot.configuration(HOME)
+    v = np.zeros(robot.nv)
+    v[0] = 0.5  # 83.75 N s of linear momentum, none angular
+    s = robot.state(q, v)
+    ctl = WorkspaceFixationController(robot, strategy="momentum_dumping")
+    ctl.set_gains(max_base_force=20.0)
+    o = ctl.compute(s)
+    assert o.base_force_saturated and not o.base_torque_saturated
+    assert np.linalg.norm(o.f_b) == pytest.approx(20.0, rel=1e-12)
+    np.testing.assert_allclose(o.f_c_applied, o.f_c * 20.0 / np.linalg.norm(o.f_c), rtol=0, atol=1e-12)
+    assert np.abs(o.tau_c).max() < 1e-12 and np.abs(o.tau_c_applied).max() < 1e-12  # was 51.8 N m
+    # with angular momentum too, and the torque limit active: tau_c scaled by s in (0, 1), |tau_b| at its limit
+    v[3:6] = [0.02, -0.03, 0.01]
+    s = robot.state(q, v)
+    ctl.set_gains(max_base_force=20.0, max_base_torque=2.0)
+    o = ctl.compute(s)
+    assert o.base_force_saturated and o.base_torque_saturated
+    assert np.linalg.norm(o.tau_b) == pytest.approx(2.0, rel=1e-12)
+    a = o.f_c_applied @ o.f_c / (o.f_c @ o.f_c)
+    sc = o.tau_c_applied @ o.tau_c / (o.tau_c @ o.tau_c)
+    assert a == pytest.approx(20.0 / np.linalg.norm(o.f_c), rel=1e-12) and 0.0 < sc < 1.0
+    np.testing.assert_allclose(o.f_c_applied, a * o.f_c, rtol=0, atol=1e-12 * np.abs(o.f_c).max())
+    np.testing.assert_allclose(o.tau_c_applied, sc * o.tau_c, rtol=0, atol=1e-12 * np.abs(o.tau_c).max())
+    # the base wrench is what (27) makes of them
+    fb, tb, _ = triangular_map(s, o.f_c_applied, o.tau_c_applied, o.w_e_int)
+    np.testing.assert_allclose(np.r_[fb, tb], np.r_[o.f_b, o.tau_b], rtol=0, atol=1e-12 * 20.0)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The optimised law against a direct evaluation of the same equations (so an optimisation cannot change the physics)
 
@@ -299,11 +331,26 @@ def reference_law(robot, s, gains, strategy, p_t, q_t, p_cd, held=None):
     if strategy != "free_floating" and held is not None:
         f_b, tau_b = held[:3], held[3:]
         f_sat = t_sat = False
+    if strategy != "free_floating" and held is None and (f_sat or t_sat):
+        # the laws' outputs scaled, never turned: a f_c and s tau_c, a, s in [0, 1] (control.py's docstring);
+        # s by bisection here (the controller solves the quadratic)
+        lever = gamma_t[3:6, :3] @ f_c  # tau_b's part from f_c
+        own = gamma_t[3:6, 3:6] @ np.linalg.solve(s.I_C, tau_c)  # R_cb^T tau_c
+        a = min(1.0, gains.max_base_force / np.linalg.norm(f_c))
+        if a * np.linalg.norm(lever) > gains.max_base_torque:
+            a *= gains.max_base_torque / (a * np.linalg.norm(lever))
+            sc, f_sat, t_sat = 0.0, True, True
+        else:
+            lo, hi = 0.0, 1.0
+            if np.linalg.norm(a * lever + own) > gains.max_base_torque:
+                for _ in range(80):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if np.linalg.norm(a * lever + mid * own) <= gains.max_base_torque else (lo, mid)
+            else:
+                lo = 1.0
+            sc, f_sat, t_sat = lo, a < 1.0, lo < 1.0
+        f_b, tau_b = a * (gamma_t[:3, :3] @ f_c), a * lever + sc * own
     if strategy != "free_floating" and (f_sat or t_sat or held is not None):
-        if f_sat:
-            f_b = f_b * gains.max_base_force / np.linalg.norm(f_b)
-        if t_sat:
-            tau_b = tau_b * gains.max_base_torque / np.linalg.norm(tau_b)
         y = np.linalg.solve(gamma_t[:6, :6], np.concatenate((f_b, tau_b)))  # invert the first two rows
         f_c_app, tau_c_app = y[:3], s.I_C @ y[3:]
         cmd = gamma_t @ np.concatenate((f_c_app, y[3:], w_e_int))
@@ -363,7 +410,11 @@ def test_fast_law_matches_direct_evaluation(robot, strategy):
         # operations (and M_m* qdot by a solve on M_m*^-1 instead of crba - M_bm^T M_b^-1 M_bm; cond(M_m*) < 100),
         # measured worst ~1e-14. tau_null is a difference of two terms that nearly cancel when qdot is mostly
         # task motion, so it is compared on the scale of those terms.
-        scales = {"tau_null": ref["_scale_tau_null"], "tau": ref["_scale_tau"], "x_e": 1.0}
+        # the applied centroidal inputs come from inverting the realised wrench: on the scale of what goes in (an
+        # input scaled to zero, s = 0, is round-off of that size)
+        wrench_scale = max(np.abs(ref[k]).max() for k in ("f_c", "tau_c", "f_b", "tau_b"))
+        scales = {"tau_null": ref["_scale_tau_null"], "tau": ref["_scale_tau"], "x_e": 1.0,
+                  "f_c_applied": wrench_scale, "tau_c_applied": wrench_scale}
         for name in ("f_b", "tau_b", "tau", "f_c", "tau_c", "f_c_applied", "tau_c_applied", "w_e_int", "tau_null",
                      "x_e", "com_error"):
             got, want = getattr(out, name), ref[name]
