@@ -15,6 +15,10 @@
     initial_twist: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # [v_b; w_b] in base_link
     effects: ideal              # ideal | facility (satellite_sim.effects.FacilityEffects.facility())
     effects_seed: 0
+    # Each effect the satellite applies is a parameter of its own, its default the preset's (so not set here):
+    # base_force_limit (N), base_torque_limit (N m) (per base_link axis; .inf: none), base_position_noise (m),
+    # base_attitude_noise (rad), base_linear_velocity_noise (m/s), base_angular_velocity_noise (rad/s),
+    # wrench_delay (s). E.g. -p effects:=facility -p base_torque_limit:=.inf
     wait_for: [controller]      # lockstep start-up; an empty list starts without waiting
     min_state_subscribers: 0    # lockstep start-up: also wait for this many matched /satellite/odom readers
     startup_timeout: 10.0

@@ -54,6 +54,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from satellite_sim.contact_node import CONTACT_TOPIC, SCHEDULE_TOPIC, ContactSchedule
+from satellite_sim.effects import ARM_FIELDS
 from satellite_sim.plant import ArmPart, SatelliteToArm
 from satellite_sim.satellite_node import (
     ARM_TO_SAT_TOPIC,
@@ -63,8 +64,8 @@ from satellite_sim.satellite_node import (
     PublisherCount,
     build_robot,
     common_param_specs,
+    declare_effects,
     finite_vector,
-    make_effects,
     wait_for_graph,
     wrench_of,
 )
@@ -129,7 +130,7 @@ class ArmNode(Node):
         p = self.params
         self.lockstep = p["mode"] == "lockstep"
         self.dt_ns = round(1e9 / p["rate"])
-        self.effects = make_effects(p["effects"], p["effects_seed"])
+        self.effects = declare_effects(self, p["effects"], p["effects_seed"], ARM_FIELDS)
         self.effects.delay_steps("torque_delay", self.dt_ns * 1e-9)
         source = p["contact_source"]
         self.contact_from_schedule = source == "schedule" or (source == "auto" and self.lockstep)

@@ -222,6 +222,18 @@ class FacilityEffects:
             or self.base_angular_velocity_noise > 0.0
         )
 
+    def odometry_covariances(self) -> tuple[np.ndarray, np.ndarray]:
+        """Row-major 6 x 6 covariances (36 each) of the measured base pose and twist, as ``nav_msgs/Odometry``.
+
+        The noise variances on the diagonal (pose: position m^2, attitude rad^2; twist: linear, angular), zero
+        without noise.
+        """
+        pose = np.zeros(36)
+        twist = np.zeros(36)
+        pose[::7] = np.array([self.base_position_noise] * 3 + [self.base_attitude_noise] * 3) ** 2
+        twist[::7] = np.array([self.base_linear_velocity_noise] * 3 + [self.base_angular_velocity_noise] * 3) ** 2
+        return pose, twist
+
     def delay_steps(self, name: str, dt: float) -> int:
         """``torque_delay`` or ``wrench_delay`` as a whole number of steps of ``dt``; ``ValueError`` otherwise."""
         delay = float(getattr(self, name))
@@ -262,3 +274,64 @@ class FacilityEffects:
         zdot = np.where(saturated, 0.0, qdot)
         tau -= self.friction_stiffness * z + self.friction_damping * zdot
         return tau, zdot
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the effects as node parameters (each field a read-only ROS parameter of the node whose part applies it)
+ARM_FIELDS = ("friction_static", "friction_viscous", "friction_stiffness", "friction_damping", "torque_limit",
+              "joint_position_noise", "joint_velocity_noise", "torque_delay")
+"""The fields the arm part applies: parameters of ``arm_node``."""
+SATELLITE_FIELDS = ("base_force_limit", "base_torque_limit", "base_position_noise", "base_attitude_noise",
+                    "base_linear_velocity_noise", "base_angular_velocity_noise", "wrench_delay")
+"""The fields the satellite part applies: parameters of ``satellite_node``."""
+LIMIT_FIELDS = ("torque_limit", "base_force_limit", "base_torque_limit")
+"""Saturation limits: ``None`` (off) in :class:`FacilityEffects` is ``.inf`` as a parameter."""
+
+FIELD_HELP: dict[str, tuple[str, str]] = {
+    "friction_static": ("static (Coulomb) friction tau_s per joint; 0 turns stiction off", "N m"),
+    "friction_viscous": ("viscous friction b per joint", "N m s/rad"),
+    "friction_stiffness": ("bristle stiffness sigma0 of the stiction model", "N m/rad"),
+    "friction_damping": ("bristle damping sigma1 of the stiction model", "N m s/rad"),
+    "torque_limit": ("joint torque saturation per joint; .inf: none", "N m"),
+    "joint_position_noise": ("std of the noise on the measured joint positions", "rad"),
+    "joint_velocity_noise": ("std of the noise on the measured joint velocities", "rad/s"),
+    "torque_delay": ("transport delay of joint torque commands, a multiple of the arm step", "s"),
+    "base_force_limit": ("base force saturation per base_link axis; .inf: none", "N"),
+    "base_torque_limit": ("base torque saturation per base_link axis; .inf: none", "N m"),
+    "base_position_noise": ("std of the noise on the measured base position, per world axis", "m"),
+    "base_attitude_noise": ("std of the measured base attitude error (rotation vector, base_link)", "rad"),
+    "base_linear_velocity_noise": ("std of the noise on the measured base linear velocity (base_link)", "m/s"),
+    "base_angular_velocity_noise": ("std of the noise on the measured base angular velocity (base_link)", "rad/s"),
+    "wrench_delay": ("transport delay of base wrench commands, a multiple of the satellite step", "s"),
+}
+"""Description and unit of each field as a node parameter."""
+
+
+def parameter_value(effects: FacilityEffects, name: str) -> float | list[float]:
+    """Field ``name`` as a ROS parameter value: a float, or a list of 7 for the joint vectors.
+
+    A limit that is off (``None``) is ``inf``.
+    """
+    value = getattr(effects, name)
+    if value is None:
+        return [math.inf] * N_JOINTS if name == "torque_limit" else math.inf
+    if isinstance(value, np.ndarray):
+        return [float(x) for x in value]
+    return float(value)
+
+
+def with_parameter_values(effects: FacilityEffects, values: dict[str, object]) -> FacilityEffects:
+    """``effects`` with the fields in ``values`` (node parameter values, see :func:`parameter_value`) changed.
+
+    A limit of ``inf`` (every joint's, for ``torque_limit``) is off. ``ValueError`` names the field.
+    """
+    changes: dict[str, object] = {}
+    for name, value in values.items():
+        if name in LIMIT_FIELDS:
+            a = np.atleast_1d(np.asarray(value, dtype=float))
+            if np.all(a == math.inf):
+                value = None
+            elif np.any(a == math.inf):
+                raise ValueError(f"{name}: either every value .inf (no limit) or none, got {a.tolist()}")
+        changes[name] = value
+    return effects.with_changes(**changes)

@@ -307,7 +307,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     contact_cdr = StampedCdr("world", 6)
     vec3_cdr = StampedCdr("world", 3)  # PointStamped and Vector3Stamped: the same layout
     pose_cdr = StampedCdr("world", 7)
-    cov = np.zeros(36)
+    pose_cov, twist_cov = plant.effects.odometry_covariances()  # as the satellite node publishes them
     n_steps = round(scenario.duration / ARM_DT)
     ratio = round(SATELLITE_DT / ARM_DT)
     bar = make_progress(strategy, scenario.duration, progress)
@@ -332,7 +332,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             if tick:
                 od = plant.odometry
                 write("/satellite/odom", odom_cdr.pack_array(
-                    sec, nsec, np.concatenate((od.position, od.quaternion, cov, od.twist, cov))), t_ns)
+                    sec, nsec, np.concatenate((od.position, od.quaternion, pose_cov, od.twist, twist_cov))), t_ns)
                 estimator.add_base(t, od.position, od.quaternion, od.twist)
             q, v = estimator.estimate()
             state = robot.state(q, v, check=False)

@@ -61,7 +61,16 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from satellite_sim.effects import FacilityEffects
+from satellite_sim.effects import (
+    FIELD_HELP,
+    LIMIT_FIELDS,
+    MAX_DELAY,
+    N_JOINTS,
+    SATELLITE_FIELDS,
+    FacilityEffects,
+    parameter_value,
+    with_parameter_values,
+)
 from satellite_sim.plant import ArmPart, ArmToSatellite, SatellitePart
 from space_robot_control.cdr import odometry_cdr, serialize_float64_multiarray
 from space_robot_control.model import SpaceRobotModel
@@ -130,6 +139,33 @@ def make_effects(name: str, seed: int) -> FacilityEffects:
     if name == "ideal":
         return FacilityEffects(seed=int(seed))
     raise ValueError(f"unknown effects preset {name!r}; use one of {list(EFFECTS)}")
+
+
+def effect_param_specs(preset: FacilityEffects, preset_name: str, names: Sequence[str]) -> list[ParamSpec]:
+    """One read-only parameter per facility effect in ``names``, its default the ``effects`` preset's value.
+
+    So ``-p effects:=facility -p joint_position_noise:=0.0`` is the facility without joint noise. A limit of
+    ``.inf`` is no limit (the ideal preset's).
+    """
+    specs = []
+    for name in names:
+        description, unit = FIELD_HELP[name]
+        default = parameter_value(preset, name)
+        specs.append(ParamSpec(
+            name, default, f"facility effect: {description} (default: the effects preset's, here {preset_name})",
+            lo=0.0, hi=MAX_DELAY if name.endswith("_delay") else None, read_only=True,
+            lengths=(N_JOINTS,) if isinstance(default, list) else None, unit=unit, allow_inf=name in LIMIT_FIELDS))
+    return specs
+
+
+def declare_effects(node: Node, preset_name: str, seed: int, names: Sequence[str]) -> FacilityEffects:
+    """The node's facility effects: the preset, with the effect parameters ``names`` declared on ``node``.
+
+    ``ValueError`` (the node does not start) names a refused parameter or an inconsistent set.
+    """
+    preset = make_effects(preset_name, seed)
+    values = declare_parameters(node, effect_param_specs(preset, preset_name, names)).values
+    return with_parameter_values(preset, {name: values[name] for name in names})
 
 
 def build_robot(mass: float | None = None, inertia: Sequence[float] | None = None) -> SpaceRobotModel:
@@ -238,7 +274,7 @@ class SatelliteNode(Node):
         p = self.params
         self.dt_ns = round(1e9 / p["rate"])
         self.lockstep = p["mode"] == "lockstep"
-        self.effects = make_effects(p["effects"], p["effects_seed"])
+        self.effects = declare_effects(self, p["effects"], p["effects_seed"], SATELLITE_FIELDS)
         self.effects.delay_steps("wrench_delay", self.dt_ns * 1e-9)  # refuse a delay off the grid now
         self.robot = build_robot(p["mass"], p["inertia"])
         quat = np.asarray(p["initial_orientation"], dtype=float)
@@ -281,15 +317,7 @@ class SatelliteNode(Node):
 
     # ------------------------------------------------------------------ callbacks (never raise)
     def _set_covariance(self) -> None:
-        e = self.effects
-        pc = [0.0] * 36
-        tc = [0.0] * 36
-        for i, s in enumerate([e.base_position_noise] * 3 + [e.base_attitude_noise] * 3):
-            pc[7 * i] = s * s
-        for i, s in enumerate([e.base_linear_velocity_noise] * 3 + [e.base_angular_velocity_noise] * 3):
-            tc[7 * i] = s * s
-        self._pose_cov = np.array(pc)
-        self._twist_cov = np.array(tc)
+        self._pose_cov, self._twist_cov = self.effects.odometry_covariances()
 
     def _set_plant_time(self, t_ns: int) -> None:
         """Lockstep with ``use_sim_time``: the ROS time from the plant instead of ``/clock``.

@@ -72,9 +72,6 @@ def node_command(node: str) -> list[str]:
 
 def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: Path) -> dict[str, dict[str, Any]]:
     """Per-node parameter overrides for ``scenario`` (what goes into the per-run params files)."""
-    if scenario.effects_name not in ("ideal", "facility"):
-        raise ValueError(f"{scenario.source}: effects: the node suite takes the presets 'ideal' or 'facility'; a "
-                         "custom effects mapping runs only with --mode offline")
     lockstep = mode == "lockstep"
     contacts = scenario.contacts
 
@@ -99,6 +96,14 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
                      "use_sim_time": False, "start_delay": 1.0, "min_state_subscribers": 2 if lockstep else 3},
         "contact_node": {"use_sim_time": lockstep},
     }
+    # the effects: a preset by name; a scenario's own mapping as each effect's parameter on the node applying it
+    from satellite_sim.effects import ARM_FIELDS, SATELLITE_FIELDS, parameter_value
+
+    for node, names in (("arm_node", ARM_FIELDS), ("satellite_node", SATELLITE_FIELDS)):
+        params[node]["effects_seed"] = int(scenario.effects.seed)
+        if scenario.effects_name not in ("ideal", "facility"):
+            params[node]["effects"] = "ideal"
+            params[node].update({name: parameter_value(scenario.effects, name) for name in names})
     if lockstep:
         # a run of the suite is meant to be the deterministic one, so a load spike must not become a miss (seen
         # with two busy processes on this 2-core machine: the controller's answer later than the default 0.5 s,

@@ -169,7 +169,7 @@ class ParamSpec:
     allowed lengths of an array; ``choices`` the allowed values of a string; ``check`` is a further
     validator returning a reason string (refused) or ``None`` (accepted); ``read_only`` parameters can only be
     set at start-up (``--ros-args -p`` or a params file); ``empty_type``: the ``ParameterType`` of an empty
-    array default (a double array if not given).
+    array default (a double array if not given); ``allow_inf``: ``+inf`` is a value (no limit).
     """
 
     name: str
@@ -183,6 +183,8 @@ class ParamSpec:
     check: Checker | None = None
     unit: str = ""
     empty_type: int | None = None
+    allow_inf: bool = False
+    """Accept ``+inf`` (a limit that is off); NaN and ``-inf`` are still refused."""
 
     @property
     def ptype(self) -> int:
@@ -241,8 +243,8 @@ class ParamSpec:
             return f"{self.name} must have {' or '.join(map(str, self.lengths))} values, got {len(items)}"
         if numeric:
             for x in items:
-                if not math.isfinite(float(x)):
-                    return f"{self.name} must be finite, got {x}"
+                if not math.isfinite(float(x)) and not (self.allow_inf and float(x) == math.inf):
+                    return f"{self.name} must be finite{' or .inf' if self.allow_inf else ''}, got {x}"
                 if self.lo is not None and x < self.lo:
                     return f"{self.name} must be >= {self.lo}, got {x}"
                 if self.hi is not None and x > self.hi:

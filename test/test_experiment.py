@@ -16,6 +16,7 @@ independent rosbags reader), so an estimator that told the controller a wrong Co
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -28,6 +29,7 @@ import pytest
 from msgcompare import read_with_rosbags
 
 from satellite_sim.bag import bag_info, read_messages
+from satellite_sim.effects import FacilityEffects
 from satellite_sim.experiment import summarize_bag
 from satellite_sim.scenario import load_scenario
 from space_robot_control.model import SpaceRobotModel
@@ -199,6 +201,52 @@ def test_experiment_lockstep_end_to_end(tmp_path):
             log = (out / "logs" / strategy / f"{node}.log").read_text()
             assert "_timeout" not in log, log[-2000:]
         assert (out / "params" / strategy / "controller_node.yaml").is_file()
+
+
+def _decoded(bag: Path, topic: str) -> dict[int, np.ndarray]:
+    def flat(m: Any) -> list[float]:
+        if topic == "/satellite/odom":
+            p, o, tw = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist
+            return [p.x, p.y, p.z, o.x, o.y, o.z, o.w, *m.pose.covariance, tw.linear.x, tw.linear.y, tw.linear.z,
+                    tw.angular.x, tw.angular.y, tw.angular.z, *m.twist.covariance]
+        if topic == "/satellite/wrench_cmd":
+            f, t = m.wrench.force, m.wrench.torque
+            return [f.x, f.y, f.z, t.x, t.y, t.z]
+        return [*m.position, *m.velocity, *m.effort]
+
+    return {t: np.array(flat(m)) for _, _, t, m in read_messages(bag, [topic])}
+
+
+def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path):
+    """A scenario's own effects mapping runs on the node suite too (each effect a node parameter), and the offline
+    mode gives the same run: every joint state, command and odometry of the lockstep bag (covariances included)
+    to rounding (measured 2e-13), the facility's noise streams and delays included."""
+    from satellite_sim.experiment import run_offline
+    from satellite_sim.suite import run_suite
+
+    scenario_file = tmp_path / "custom.yaml"
+    scenario_file.write_text(
+        "duration: 0.6\ncontacts:\n  - {start: 0.2, duration: 0.2, force: [-30.0, 0.0, 0.0]}\n"
+        "effects: {base: facility, joint_position_noise: 0.0, base_torque_limit: 5.0, torque_delay: 0.002, "
+        "seed: 3}\n")
+    scenario = load_scenario(scenario_file)
+    assert scenario.effects_name == "custom"
+    offline = run_offline(scenario, "com_control", tmp_path / "offline")
+    suite = run_suite(scenario, "com_control", tmp_path / "lockstep" / "bag")
+    params = (tmp_path / "lockstep" / "params" / "com_control" / "arm_node.yaml").read_text()
+    assert "torque_delay: 0.002" in params and "effects: ideal" in params
+    for topic in ("/arm/joint_states", "/arm/effort_cmd", "/satellite/odom", "/satellite/wrench_cmd"):
+        a, b = _decoded(offline, topic), _decoded(suite, topic)
+        assert len(a) >= 150 and set(a) <= set(b), topic  # the suite runs on a few steps after the duration
+        worst = max(float(np.max(np.abs(a[t] - b[t]))) for t in a)
+        assert worst <= 1e-11, (topic, worst)
+    odom = _decoded(offline, "/satellite/odom")[0]
+    assert odom[7] == pytest.approx(1e-8)  # the facility's base position noise, 1e-4 m, as its variance
+    # the effects acted: the ideal run of the same contacts is another
+    ideal = run_offline(dataclasses.replace(scenario, effects=FacilityEffects(), effects_name="ideal"),
+                        "com_control", tmp_path / "ideal")
+    a, b = _decoded(offline, "/arm/joint_states"), _decoded(ideal, "/arm/joint_states")
+    assert max(float(np.max(np.abs(a[t][:7] - b[t][:7]))) for t in a) > 1e-4
 
 
 def test_summary_ignores_what_the_run_recorded_after_its_duration(tmp_path):

@@ -201,14 +201,15 @@ class Client:
 T_END_MS = 1200  # simulated ms per lockstep run (1.2 s: 1200 joint states, 300 odometry messages)
 
 
-def lockstep_run(ros) -> tuple[dict[int, bytes], dict[int, bytes], Client, list[str]]:
+def lockstep_run(ros, arm_args: tuple[str, ...] = (), satellite_args: tuple[str, ...] = ()
+                 ) -> tuple[dict[int, bytes], dict[int, bytes], Client, list[str]]:
     node, ex = ros
     client = Client(node)
     procs = [
         start("contact_node", "contact.yaml", "-p", "use_sim_time:=true", *CONTACT_ARGS),
-        start("satellite_node", "satellite.yaml", "-p", "lockstep_timeout:=5.0"),
+        start("satellite_node", "satellite.yaml", "-p", "lockstep_timeout:=5.0", *satellite_args),
         start("arm_node", "arm.yaml", "-p", "wait_for:=[satellite, controller, contact]", "-p",
-              "lockstep_timeout:=5.0"),
+              "lockstep_timeout:=5.0", *arm_args),
     ]
     try:
         ok = spin(ex, 90.0, until=lambda: (T_END_MS * MS in client.js and T_END_MS * MS in client.odom))
@@ -236,13 +237,13 @@ def lockstep_runs(ros):
     return first, second
 
 
-def offline_reference():
+def offline_reference(effects=None):
     from satellite_sim.contact_node import ContactSchedule
     from satellite_sim.plant import SplitPlant
     from space_robot_control.model import SpaceRobotModel
 
     robot = SpaceRobotModel.default()
-    plant = SplitPlant(robot, robot.configuration(np.array(HOME)))
+    plant = SplitPlant(robot, robot.configuration(np.array(HOME)), effects=effects)
     sched = ContactSchedule.from_arrays([0.1], [0.05], [40.0], [-10.0], [5.0], [0.0], [0.0], [1.0])
     js, od = {}, {}
     for k in range(T_END_MS + 1):
@@ -276,9 +277,8 @@ def test_lockstep_counts_and_grid(lockstep_runs):
     assert o.header.frame_id == "world" and o.child_frame_id == "base_link"
 
 
-def test_lockstep_matches_offline_split_plant(lockstep_runs):
-    (_, _, client, errs), _ = lockstep_runs
-    ref_js, ref_od = offline_reference()
+def _worst_difference(client: Client, ref_js, ref_od) -> float:
+    """Largest difference between the run's joint states and odometry and the offline plant's."""
     worst = 0.0
     for t, (p, v, e) in ref_js.items():
         m = client.js[t]
@@ -291,10 +291,40 @@ def test_lockstep_matches_offline_split_plant(lockstep_runs):
                         pose.orientation.z, pose.orientation.w, twist.linear.x, twist.linear.y, twist.linear.z,
                         twist.angular.x, twist.angular.y, twist.angular.z])
         worst = max(worst, float(np.max(np.abs(got - np.concatenate([p, q, tw])))))
+    return worst
+
+
+def test_lockstep_matches_offline_split_plant(lockstep_runs):
+    (_, _, client, errs), _ = lockstep_runs
+    ref_js, ref_od = offline_reference()
+    worst = _worst_difference(client, ref_js, ref_od)
     # the nodes run the same objects on the same inputs in the same order: agreement to rounding (1e-12)
     assert worst <= 1e-12, (worst, errs)
     # and the run did move: the base is pushed and the contact acted
     assert np.linalg.norm(np.array(ref_od[T_END_MS * MS][2])) > 1e-3
+
+
+def test_each_facility_effect_is_a_node_parameter(ros):
+    """The effects preset, with single effects changed by their own parameters on the node that applies them,
+    gives exactly the offline plant with the same FacilityEffects (noise streams included)."""
+    from satellite_sim.effects import FacilityEffects
+
+    arm_args = ("-p", "effects:=facility", "-p", "joint_position_noise:=0.0", "-p", "torque_delay:=0.002",
+                "-p", "friction_viscous:=[3.0, 3.0, 1.0, 1.0, 0.5, 0.5, 0.5]", "-p", "effects_seed:=7")
+    sat_args = ("-p", "effects:=ideal", "-p", "base_torque_limit:=0.05", "-p", "wrench_delay:=0.008",
+                "-p", "base_position_noise:=1e-4", "-p", "effects_seed:=7")
+    _, _, client, errs = lockstep_run(ros, arm_args, sat_args)
+    facility = FacilityEffects.facility(seed=7)
+    effects = facility.with_changes(  # the arm's fields from the facility preset, the satellite's from the ideal
+        joint_position_noise=0.0, torque_delay=0.002, friction_viscous=[3.0, 3.0, 1.0, 1.0, 0.5, 0.5, 0.5],
+        base_force_limit=None, base_torque_limit=0.05, wrench_delay=0.008, base_position_noise=1e-4,
+        base_attitude_noise=0.0, base_linear_velocity_noise=0.0, base_angular_velocity_noise=0.0)
+    ref_js, ref_od = offline_reference(effects)
+    assert _worst_difference(client, ref_js, ref_od) <= 1e-12, errs
+    # and they acted: the run is not the ideal one
+    ideal_js, _ = offline_reference()
+    t = 100 * MS
+    assert np.max(np.abs(np.array(client.js[t].position) - ideal_js[t][0])) > 1e-4
 
 
 def test_lockstep_is_byte_identical_on_a_second_run(lockstep_runs):

@@ -6,6 +6,7 @@ Also the facility effects (friction, saturation, noise, delay) and the coupling 
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 
 import numpy as np
@@ -246,6 +247,26 @@ def test_effects_cannot_change_after_validation(robot, home):
     copy = eff.with_changes(seed=3)
     assert copy.seed == 3 and copy.torque_limit is not eff.torque_limit
     np.testing.assert_array_equal(copy.torque_limit, eff.torque_limit)
+
+
+def test_effects_as_node_parameters_round_trip():
+    """Each field is a parameter of exactly one node (the seed is both nodes' effects_seed); a limit that is off
+    is .inf; the round trip through parameter values gives the same effects."""
+    from satellite_sim.effects import ARM_FIELDS, FIELD_HELP, SATELLITE_FIELDS, parameter_value, with_parameter_values
+
+    names = [f.name for f in dataclasses.fields(FacilityEffects)]
+    assert sorted([*ARM_FIELDS, *SATELLITE_FIELDS, "seed"]) == sorted(names)
+    assert set(FIELD_HELP) == {*ARM_FIELDS, *SATELLITE_FIELDS}
+    ideal, facility = FacilityEffects(), FacilityEffects.facility()
+    assert parameter_value(ideal, "torque_limit") == [math.inf] * 7
+    assert parameter_value(ideal, "base_force_limit") == math.inf
+    for preset in (ideal, facility):
+        back = with_parameter_values(ideal, {n: parameter_value(preset, n) for n in (*ARM_FIELDS, *SATELLITE_FIELDS)})
+        for n in names[:-1]:
+            want, got = getattr(preset, n), getattr(back, n)
+            assert (want is None and got is None) or np.array_equal(want, got), n
+    with pytest.raises(ValueError, match=re.escape("torque_limit: either every value .inf")):
+        with_parameter_values(ideal, {"torque_limit": [math.inf] + [10.0] * 6})
 
 
 def test_effects_default_off_and_facility_preset():
