@@ -9,6 +9,7 @@
       - /satellite/odom
       - /arm/joint_states
       - /satellite/wrench_cmd
+      - /satellite/wrench_applied
       - /arm/effort_cmd
       - /controller/target_pose
       - /controller/target

@@ -71,6 +71,7 @@ def _cmd_model(args: argparse.Namespace) -> int:
 
 NOMINAL_RATES: dict[str, float | None] = {
     "/arm/joint_states": 1000.0, "/satellite/odom": 250.0, "/arm/effort_cmd": 1000.0, "/satellite/wrench_cmd": 250.0,
+    "/satellite/wrench_applied": 250.0,
     # not periodic by design: contacts come in bursts, diagnostics from several nodes, latched topics once
     "/contact/wrench": None, "/diagnostics": None, "/controller/target": None, "/controller/target_pose": None,
     "/sim/contact_schedule": None, "/sim/satellite_config": None,

@@ -361,8 +361,14 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
                 write("/contact/wrench", contact_cdr.pack_array(sec, nsec, contact), t_ns)
             in_contact = active
             if k == n_steps:
+                if tick:  # the last tick's applied wrench too, as the satellite node publishes it (the plant ends)
+                    plant.satellite.command(base_wrench)
+                    write("/satellite/wrench_applied", wrench_cdr.pack_array(sec, nsec, plant.satellite.base_wrench),
+                          t_ns)
                 break
             plant.step(out.tau, base_wrench, contact)
+            if tick:  # the wrench the satellite applies over [t, t + 4 ms): after its delay and saturation
+                write("/satellite/wrench_applied", wrench_cdr.pack_array(sec, nsec, plant.satellite.base_wrench), t_ns)
             if k % 10 == 0:
                 bar.update(t)
                 if stop is not None and stop():
@@ -376,6 +382,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
 # ---------------------------------------------------------------------------------------------------------- summary
 SUMMARY_TOPICS = ["/controller/com", "/controller/angular_momentum", "/controller/linear_momentum",
                   "/controller/manipulability", "/controller/ee_pose", "/controller/target", "/satellite/wrench_cmd",
+                  "/satellite/wrench_applied",
                   "/contact/wrench"]
 
 
@@ -389,7 +396,8 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     Contact ``i`` spans ``[start_i, end_i)``; its *window* runs from ``start_i`` to the next contact's start (or
     the end of the scenario's ``duration``: what a bag holds after it is not read). "Before" is the last sample
     before ``start_i``; "settled" is the last sample of the window; the end-effector error and the angular
-    momentum are taken there too. Base impulses integrate the recorded ``/satellite/wrench_cmd`` (zero-order
+    momentum are taken there too. Base impulses integrate the recorded ``/satellite/wrench_applied`` (the wrench the
+    satellite applied; ``/satellite/wrench_cmd``, the command, in a bag without it: ``base_wrench_from``) (zero-order
     hold) over the window. ``settle_s``: the first this-many seconds of the run are skipped for nothing; the
     value is recorded for the reader.
     """
@@ -424,7 +432,10 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     man_t, man = run["/controller/manipulability"].t, run["/controller/manipulability"].y[:, 0]
     ee_t, ee = run["/controller/ee_pose"].t, run["/controller/ee_pose"].y[:, :3]
     target = run["/controller/target"].y[-1, :3] if len(run["/controller/target"].t) else ee[0]
-    w_t, w = run["/satellite/wrench_cmd"].t, run["/satellite/wrench_cmd"].y
+    # the base impulse spent: of the wrench the satellite applied (after its delay and saturation), else (a bag
+    # without it: of another recorder, or older) of the commanded one
+    wrench_topic = "/satellite/wrench_applied" if len(run["/satellite/wrench_applied"].t) else "/satellite/wrench_cmd"
+    w_t, w = run[wrench_topic].t, run[wrench_topic].y
     if len(com_t) == 0:
         raise ValueError(f"{bag}: no /controller/com messages: not a run of this project's controller?")
     t0 = min(starts)
@@ -487,6 +498,7 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
         "ee_error_final_m": float(np.linalg.norm(ee[-1] - target)),
         "base_force_impulse_before_first_contact_Ns": fb0,
         "base_torque_impulse_before_first_contact_Nms": tb0,
+        "base_wrench_from": wrench_topic,
         "base_force_impulse_total_Ns": base_impulse(0.0, math.inf)[0],
         "base_torque_impulse_total_Nms": base_impulse(0.0, math.inf)[1],
         "contacts": contacts,

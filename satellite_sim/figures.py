@@ -5,7 +5,8 @@ out_dir)`` draws, for the runs side by side (normally ``momentum_dumping`` and `
 
 * ``fig3_5_workspace.png``: contact force, CoM position, manipulability (the paper's Fig. 3 and Fig. 5);
 * ``fig4_6_ee_momentum.png``: end-effector position error, linear and angular momentum (Fig. 4 and Fig. 6);
-* ``fig7_base_wrench.png``: base forces and torques commanded to the thrusters (Fig. 7);
+* ``fig7_base_wrench.png``: base forces and torques the thrusters applied (Fig. 7; the command dashed where the
+  facility's delay or saturation made it differ);
 * ``fig8_base_attitude.png``: base attitude as roll, pitch, yaw (Fig. 8);
 * ``workspace.png``: in the spirit of Figs. 1-2, the distance from the system CoM to the target against the
   radius of the maximum reachable workspace (a sphere about the CoM), over time, and a top view of the CoM
@@ -14,8 +15,9 @@ out_dir)`` draws, for the runs side by side (normally ``momentum_dumping`` and `
 Topics used (DESIGN.md): ``/contact/wrench``, ``/controller/com``, ``/controller/manipulability``,
 ``/controller/ee_pose``, ``/controller/target_pose`` (optional; without it the target is the first recorded
 end-effector pose, which is the controller's default), ``/controller/linear_momentum``,
-``/controller/angular_momentum``, ``/satellite/wrench_cmd``, ``/satellite/odom``. Times are the message log
-times (header stamps, simulated seconds in lockstep), relative to the bag's first message.
+``/controller/angular_momentum``, ``/satellite/wrench_cmd``, ``/satellite/wrench_applied`` (optional),
+``/satellite/odom``. Times are the message log times (header stamps, simulated seconds in lockstep), relative to
+the bag's first message.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ TOPICS = {
     "h_t": "/controller/linear_momentum",
     "h_r": "/controller/angular_momentum",
     "wrench_cmd": "/satellite/wrench_cmd",
+    "wrench_applied": "/satellite/wrench_applied",
     "odom": "/satellite/odom",
 }
 
@@ -85,6 +88,7 @@ LAYOUTS: dict[str, tuple[int, int | None]] = {
     "/controller/angular_momentum": (3, 0),
     "/controller/com_velocity": (3, 0),
     "/satellite/wrench_cmd": (6, 0),
+    "/satellite/wrench_applied": (6, 0),
     "/satellite/odom": (7, 1),
 }
 """CDR layouts of the recorded topics: ``(doubles read, strings skipped after the header's frame_id)`` of a
@@ -323,11 +327,21 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
     # Fig. 7
     fig, axes = grid(2)
     for c, run in enumerate(runs):
-        w = run.get("wrench_cmd", 6)
-        lines(axes[0, c], Series(w.t, w.y[:, :3]), tuple(f"f_b,{a}" for a in comp), steps=True)
-        axes[0, c].set_title(f"{run.name}: base commands (paper Fig. 7)")
+        # what the base got (the command after the satellite's delay and saturation); a bag without it: the command
+        cmd, applied = run.get("wrench_cmd", 6), run.get("wrench_applied", 6)
+        w = applied if len(applied.t) else cmd
+        # the command too, dashed, where the facility's delay or saturation made the two differ
+        differs = bool(len(applied.t) and len(cmd.t) and np.max(np.abs(cmd.at(applied.t) - applied.y)) > 1e-9)
+        for row, (cols, sym) in enumerate(((slice(0, 3), "f_b"), (slice(3, 6), "tau_b"))):
+            ax = axes[row, c]
+            if differs:
+                for i in range(3):
+                    ax.plot(cmd.t, cmd.y[:, cols][:, i], color="0.6", ls="--", lw=0.8, drawstyle="steps-post",
+                            label="commanded" if i == 0 else None)
+            lines(ax, Series(w.t, w.y[:, cols]), tuple(f"{sym},{a}" for a in comp), steps=True)
+        what = "applied" if len(applied.t) else "commanded"
+        axes[0, c].set_title(f"{run.name}: base wrench {what} (paper Fig. 7)")
         axes[0, c].set_ylabel("base force [N] (base_link)")
-        lines(axes[1, c], Series(w.t, w.y[:, 3:]), tuple(f"tau_b,{a}" for a in comp), steps=True)
         axes[1, c].set_ylabel("base torque [N m] (base_link)")
         axes[1, c].set_xlabel("time [s]")
     save(fig, "fig7_base_wrench.png")

@@ -72,7 +72,7 @@ from satellite_sim.effects import (
     with_parameter_values,
 )
 from satellite_sim.plant import ArmPart, ArmToSatellite, SatellitePart
-from space_robot_control.cdr import odometry_cdr, serialize_float64_multiarray
+from space_robot_control.cdr import StampedCdr, odometry_cdr, serialize_float64_multiarray
 from space_robot_control.model import SpaceRobotModel
 from space_robot_control.ros_util import (
     QOS_COUPLING,
@@ -96,6 +96,7 @@ from space_robot_control.ros_util import (
 
 ODOM_TOPIC = "/satellite/odom"
 WRENCH_CMD_TOPIC = "/satellite/wrench_cmd"
+WRENCH_APPLIED_TOPIC = "/satellite/wrench_applied"
 ARM_TO_SAT_TOPIC = "/sim/arm_to_satellite"
 SAT_TO_ARM_TOPIC = "/sim/satellite_to_arm"
 SAT_CONFIG_TOPIC = "/sim/satellite_config"
@@ -289,6 +290,8 @@ class SatelliteNode(Node):
         self._sample_source: dict[int, int] = {}
 
         self.odom_pub = self.create_publisher(Odometry, ODOM_TOPIC, QOS_PUB)
+        self.applied_pub = self.create_publisher(WrenchStamped, WRENCH_APPLIED_TOPIC, QOS_PUB)
+        self._applied_cdr = StampedCdr("base_link", 6)
         self.s2a_pub = self.create_publisher(Float64MultiArray, SAT_TO_ARM_TOPIC, QOS_COUPLING)
         self.config_pub = self.create_publisher(Float64MultiArray, SAT_CONFIG_TOPIC, QOS_LATCHED)
         self.create_subscription(WrenchStamped, WRENCH_CMD_TOPIC, self._on_wrench, QOS_SUB)
@@ -450,6 +453,10 @@ class SatelliteNode(Node):
         m = self.part.command(wrench)
         if send:
             self.s2a_pub.publish(serialize_float64_multiarray(m.to_array()))
+        # the wrench the base gets over [t, t + dt): the command after delay and saturation
+        t_ns = self.stamp_base_ns + self._t_ns()
+        self.applied_pub.publish(self._applied_cdr.pack_array(
+            t_ns // 1_000_000_000, t_ns % 1_000_000_000, self.part.base_wrench))
         self.diag.tick()
 
     def _lockstep_command(self) -> np.ndarray | None:

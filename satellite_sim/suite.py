@@ -213,8 +213,11 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     params["recorder_node"]["custom_data"] = [
         f"{k}={v}" for k, v in run_custom_data(scenario, strategy, mode, gains).items()]
     domain = domain_id if domain_id is not None else random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
+    from space_robot_control.ros_util import PARENT_ENV
+
+    # the nodes end with this process even if it is killed outright (ros_util.die_with_parent)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
+               PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
     env.pop("ROS_LOCALHOST_ONLY", None)
     children: dict[str, _Child] = {}
     reaper = DdsShmReaper().snapshot()  # a node that had to be killed leaves its Fast DDS files: removed at the end

@@ -7,6 +7,7 @@ TOPIC_TYPES: dict[str, str] = {
     "/satellite/odom": "nav_msgs/msg/Odometry",
     "/arm/joint_states": "sensor_msgs/msg/JointState",
     "/satellite/wrench_cmd": "geometry_msgs/msg/WrenchStamped",
+    "/satellite/wrench_applied": "geometry_msgs/msg/WrenchStamped",
     "/arm/effort_cmd": "sensor_msgs/msg/JointState",
     "/controller/target_pose": "geometry_msgs/msg/PoseStamped",
     "/controller/target": "geometry_msgs/msg/PoseStamped",
@@ -20,4 +21,5 @@ TOPIC_TYPES: dict[str, str] = {
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 """Topic -> type of every topic of DESIGN.md (plus ``/controller/target``, the controller's active target,
-latched). The ``/sim/`` coupling topics are internal to the simulator and not listed."""
+latched, and ``/satellite/wrench_applied``, the base wrench the satellite applies: the command after its delay
+and saturation). The ``/sim/`` coupling topics are internal to the simulator and not listed."""

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import signal
 import sys
 import threading
@@ -104,6 +105,7 @@ TOPIC_QOS: dict[str, tuple[QoSProfile, QoSProfile]] = {
     "/satellite/odom": (QOS_PUB, QOS_SUB),
     "/arm/joint_states": (QOS_PUB, QOS_SUB),
     "/satellite/wrench_cmd": (QOS_PUB, QOS_SUB),
+    "/satellite/wrench_applied": (QOS_PUB, QOS_SUB),
     "/arm/effort_cmd": (QOS_PUB, QOS_SUB),
     "/contact/wrench": (QOS_PUB, QOS_SUB),
     "/controller/target_pose": (QOS_PUB, QOS_SUB),
@@ -972,6 +974,30 @@ class StepGuard:
                 deferred()
 
 
+PARENT_ENV = "SPACE_ROBOT_DIE_WITH_PARENT"
+"""Set by a runner (:mod:`satellite_sim.suite`) to its pid in its nodes' environment: see :func:`die_with_parent`."""
+
+
+def die_with_parent() -> None:
+    """SIGTERM this process when its parent dies, if :data:`PARENT_ENV` names the parent (Linux).
+
+    A runner killed outright (SIGKILL, the OOM killer) cannot stop its nodes; without this they went on forever
+    (a lockstep arm has no end of its own: two orphaned suites were seen running 14 minutes later, at full CPU, and
+    one's recorder took the traffic of a new suite that drew the same ROS domain). SIGTERM stops a node as Ctrl-C
+    does: the recorder finalises its bag. ``prctl(PR_SET_PDEATHSIG)``, then a check that the parent is still the
+    one named (it may have died before the call). Nodes started by hand do not have the variable.
+    """
+    want = os.environ.get(PARENT_ENV, "")
+    if not want.isdigit() or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != int(want):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def init_ros(args: list[str], who: str) -> bool:
     """``rclpy.init`` for a node's process (rclpy's signal handlers off); False if it cannot start.
 
@@ -980,6 +1006,7 @@ def init_ros(args: list[str], who: str) -> bool:
     """
     from rclpy.signals import SignalHandlerOptions
 
+    die_with_parent()
     for flag, value in itertools.pairwise(args):
         if flag == "--params-file" and not Path(value).is_file():
             print(f"{who}: cannot start: params file {value}: no such file", file=sys.stderr, flush=True)

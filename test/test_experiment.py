@@ -209,7 +209,7 @@ def _decoded(bag: Path, topic: str) -> dict[int, np.ndarray]:
             p, o, tw = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist
             return [p.x, p.y, p.z, o.x, o.y, o.z, o.w, *m.pose.covariance, tw.linear.x, tw.linear.y, tw.linear.z,
                     tw.angular.x, tw.angular.y, tw.angular.z, *m.twist.covariance]
-        if topic == "/satellite/wrench_cmd":
+        if topic in ("/satellite/wrench_cmd", "/satellite/wrench_applied"):
             f, t = m.wrench.force, m.wrench.torque
             return [f.x, f.y, f.z, t.x, t.y, t.z]
         return [*m.position, *m.velocity, *m.effort]
@@ -235,11 +235,22 @@ def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path):
     suite = run_suite(scenario, "com_control", tmp_path / "lockstep" / "bag")
     params = (tmp_path / "lockstep" / "params" / "com_control" / "arm_node.yaml").read_text()
     assert "torque_delay: 0.002" in params and "effects: ideal" in params
-    for topic in ("/arm/joint_states", "/arm/effort_cmd", "/satellite/odom", "/satellite/wrench_cmd"):
+    for topic in ("/arm/joint_states", "/arm/effort_cmd", "/satellite/odom", "/satellite/wrench_cmd",
+                  "/satellite/wrench_applied"):
         a, b = _decoded(offline, topic), _decoded(suite, topic)
         assert len(a) >= 150 and set(a) <= set(b), topic  # the suite runs on a few steps after the duration
         worst = max(float(np.max(np.abs(a[t] - b[t]))) for t in a)
         assert worst <= 1e-11, (topic, worst)
+    # the base got the command of one satellite step before (the facility's 4 ms delay), clipped to 100 N and to
+    # this scenario's 5 N m per axis; the summary's base impulse is of that
+    cmd, applied = _decoded(offline, "/satellite/wrench_cmd"), _decoded(offline, "/satellite/wrench_applied")
+    limits = np.array([100.0] * 3 + [5.0] * 3)
+    for t, w in applied.items():
+        want = np.clip(cmd[t - 4_000_000], -limits, limits) if t >= 4_000_000 else np.zeros(6)
+        np.testing.assert_array_equal(w, want)
+    assert max(float(np.max(np.abs(w[3:]))) for w in cmd.values()) > 5.0  # the limit did act
+    summary = summarize_bag(suite, scenario)
+    assert summary["base_wrench_from"] == "/satellite/wrench_applied"
     odom = _decoded(offline, "/satellite/odom")[0]
     assert odom[7] == pytest.approx(1e-8)  # the facility's base position noise, 1e-4 m, as its variance
     # the effects acted: the ideal run of the same contacts is another

@@ -132,3 +132,45 @@ def test_ctrl_c_finalises_both_lockstep_bags_and_ends_every_node(tmp_path):
     assert (out / "summary.json").exists()
     time.sleep(1.0)
     assert _processes_mentioning(str(out)) == [], "node processes left behind"
+
+
+RUNNER = """
+import sys
+from satellite_sim.scenario import load_scenario
+from satellite_sim.suite import run_suite
+run_suite(load_scenario(sys.argv[1]), "com_control", sys.argv[2])
+"""
+
+
+def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
+    """SIGKILL of the runner alone (not its process group): its nodes get SIGTERM from the kernel
+    (ros_util.die_with_parent) and stop as on Ctrl-C, the recorder finalising its bag. Before, they ran on."""
+    out = tmp_path / "run"
+    bag = out / "bag"
+    proc = subprocess.Popen([sys.executable, "-c", RUNNER, str(QUICK), str(bag)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        mcap = bag / "bag_0.mcap"
+        while time.monotonic() < deadline and proc.poll() is None:
+            if mcap.exists() and mcap.stat().st_size > 200_000:  # the simulation runs
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None and mcap.exists(), proc.stderr.read() if proc.poll() is not None else "no bag"
+        nodes = [pid for pid in _processes_mentioning(str(out)) if pid != proc.pid]
+        assert len(nodes) == 5, nodes  # the five node processes (their params files are under out)
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 60
+        while _processes_mentioning(str(out)) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert _processes_mentioning(str(out)) == [], "node processes left behind"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in _processes_mentioning(str(out)):
+            os.kill(pid, signal.SIGKILL)
+    info = bag_info(bag)
+    assert info["complete"] and info["source"] == "metadata.yaml"
+    assert info["topics"]["/arm/joint_states"]["count"] > 100
