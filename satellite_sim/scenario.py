@@ -260,6 +260,10 @@ def _effects(value: Any, err: Any) -> tuple[FacilityEffects, str]:
         changes[key] = v
     try:
         effects = presets[base_name].with_changes(**changes)
+        # the delays on the grid of the part that applies them (1 ms arm, 4 ms satellite), checked here so that
+        # the error names the file and the key (the plant would refuse them when it is built)
+        effects.delay_steps("torque_delay", 1e-3)
+        effects.delay_steps("wrench_delay", 4e-3)
     except (TypeError, ValueError) as exc:
         key = next((k for k in changes if k in str(exc)), next(iter(changes), "effects"))
         raise err(f"effects.{key}", str(exc)) from exc

@@ -111,6 +111,8 @@ def test_scenario_is_frozen():
     (lambda d: d.update(effects={"wrench_delay": -0.1}), r"effects\.wrench_delay: .*wrench_delay"),
     (lambda d: d.update(effects={"friction_static": True}), r"effects\.friction_static: must be a number"),
     (lambda d: d.update(effects={"friction_static": [1.0, 2.0]}), r"effects\.friction_static: .*friction_static"),
+    (lambda d: d.update(effects={"wrench_delay": 0.002}), r"effects\.wrench_delay: .*multiple of the step 0\.004"),
+    (lambda d: d.update(effects={"torque_delay": 0.0015}), r"effects\.torque_delay: .*not a whole multiple"),
 ])
 def test_validation_errors_name_key_and_problem(mutate, match):
     d = base()
