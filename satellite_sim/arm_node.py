@@ -3,7 +3,9 @@
 Publishes ``/arm/joint_states`` (sensor_msgs/JointState: ``name``, measured ``position`` and ``velocity``,
 ``effort`` = the torque applied over the step that ends at the stamp, after delay and saturation) every step;
 takes ``/arm/effort_cmd`` (JointState with ``name`` and ``effort``, stamped), the contact (see below) and the
-satellite's coupling messages (the ``/sim/`` topics are listed in :mod:`satellite_sim.satellite_node`).
+satellite's coupling messages (the ``/sim/`` topics are listed in :mod:`satellite_sim.satellite_node`). Each
+facility effect the arm applies is a read-only parameter (:data:`satellite_sim.effects.ARM_FIELDS`), defaulting to
+the ``effects`` preset's value.
 
 Lockstep (DESIGN.md protocol; this node is the clock master and publishes ``/clock`` after every step): at step
 ``t`` (1 ms grid)

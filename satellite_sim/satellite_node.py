@@ -1,8 +1,12 @@
 """Satellite node: the facility's satellite computer, a thin ROS adapter around :class:`SatellitePart` (250 Hz).
 
 Publishes ``/satellite/odom`` (nav_msgs/Odometry: pose of ``base_link`` in ``world``, twist ``[v_b; w_b]`` in
-``base_link`` = ``child_frame_id``) every satellite step; takes ``/satellite/wrench_cmd`` (geometry_msgs/
-WrenchStamped, ``[f_b; tau_b]`` at the base origin, ``base_link`` axes) and the arm node's coupling messages.
+``base_link`` = ``child_frame_id``) every satellite step, and ``/satellite/wrench_applied`` (geometry_msgs/
+WrenchStamped, ``base_link``, stamped ``t``: the wrench the base gets over ``[t, t + dt)``, the command after the
+facility's delay and saturation); takes ``/satellite/wrench_cmd`` (geometry_msgs/WrenchStamped, ``[f_b; tau_b]``
+at the base origin, ``base_link`` axes) and the arm node's coupling messages. Each facility effect the satellite
+applies is a read-only parameter (:data:`satellite_sim.effects.SATELLITE_FIELDS`), defaulting to the ``effects``
+preset's value.
 It never samples ``/contact/wrench`` itself: the arm node applies the contact at 1 kHz and reports the exact
 impulse in every ``/sim/arm_to_satellite`` message (see :mod:`satellite_sim.plant`, "Who applies each input").
 
