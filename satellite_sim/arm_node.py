@@ -132,7 +132,7 @@ class ArmNode(Node):
         p = self.params
         self.lockstep = p["mode"] == "lockstep"
         self.dt_ns = round(1e9 / p["rate"])
-        self.effects = declare_effects(self, p["effects"], p["effects_seed"], ARM_FIELDS)
+        self.effects, effects_text = declare_effects(self, p["effects"], p["effects_seed"], ARM_FIELDS)
         self.effects.delay_steps("torque_delay", self.dt_ns * 1e-9)
         source = p["contact_source"]
         self.contact_from_schedule = source == "schedule" or (source == "auto" and self.lockstep)
@@ -176,7 +176,7 @@ class ArmNode(Node):
         self._a2s_batch: list[np.ndarray] = []  # lockstep: the samples since the last satellite tick
         self._was_timed_out = False
         self.stamp_base_ns = 0
-        self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, effects {p['effects']}, contact from "
+        self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, effects {effects_text}, contact from "
                                f"{'schedule' if self.contact_from_schedule else 'topic'}")
         warn_time_source(self, self.lockstep, clock_master=True)
 

@@ -163,14 +163,17 @@ def effect_param_specs(preset: FacilityEffects, preset_name: str, names: Sequenc
     return specs
 
 
-def declare_effects(node: Node, preset_name: str, seed: int, names: Sequence[str]) -> FacilityEffects:
+def declare_effects(node: Node, preset_name: str, seed: int, names: Sequence[str]) -> tuple[FacilityEffects, str]:
     """The node's facility effects: the preset, with the effect parameters ``names`` declared on ``node``.
 
-    ``ValueError`` (the node does not start) names a refused parameter or an inconsistent set.
+    Also a text for the start-up log: the preset's name and the effects set apart from it. ``ValueError`` (the
+    node does not start) names a refused parameter or an inconsistent set.
     """
     preset = make_effects(preset_name, seed)
     values = declare_parameters(node, effect_param_specs(preset, preset_name, names)).values
-    return with_parameter_values(preset, {name: values[name] for name in names})
+    changed = [name for name in names if values[name] != parameter_value(preset, name)]
+    text = preset_name + (f" ({', '.join(f'{n} {values[n]}' for n in changed)})" if changed else "")
+    return with_parameter_values(preset, {name: values[name] for name in names}), text
 
 
 def build_robot(mass: float | None = None, inertia: Sequence[float] | None = None) -> SpaceRobotModel:
@@ -279,7 +282,7 @@ class SatelliteNode(Node):
         p = self.params
         self.dt_ns = round(1e9 / p["rate"])
         self.lockstep = p["mode"] == "lockstep"
-        self.effects = declare_effects(self, p["effects"], p["effects_seed"], SATELLITE_FIELDS)
+        self.effects, effects_text = declare_effects(self, p["effects"], p["effects_seed"], SATELLITE_FIELDS)
         self.effects.delay_steps("wrench_delay", self.dt_ns * 1e-9)  # refuse a delay off the grid now
         self.robot = build_robot(p["mass"], p["inertia"])
         quat = np.asarray(p["initial_orientation"], dtype=float)
@@ -319,7 +322,7 @@ class SatelliteNode(Node):
                               inertia[1, 2]], self.initial_pose, self.initial_twist])
         self.config_pub.publish(array_msg(cfg))
         self._was_timed_out = False
-        self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, mass {p['mass']} kg, effects {p['effects']}")
+        self.get_logger().info(f"mode {p['mode']}, {p['rate']} Hz, mass {p['mass']} kg, effects {effects_text}")
         warn_time_source(self, self.lockstep)
 
     # ------------------------------------------------------------------ callbacks (never raise)
