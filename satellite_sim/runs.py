@@ -26,7 +26,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue as queue_mod
-import random
 import sys
 import time
 from dataclasses import dataclass, field
@@ -197,18 +196,17 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
 
     ctx = mp.get_context("spawn")
     reports = ctx.Queue()
-    # distinct ROS domains, so that the suites do not see each other (and a random base, as run_suite's own)
-    base = random.Random(os.getpid() ^ time.time_ns()).randint(1, 100 - len(strategies))
-    pending = list(enumerate(strategies))
+    # each suite reserves a ROS domain of its own (run_suite, space_robot_control.domains): they never see each other
+    pending = list(strategies)
     running: dict[str, Any] = {}
     board = _Board(strategies, scenario.duration) if progress else None
     interrupt_at: float | None = None
 
     def launch() -> None:
         while pending and len(running) < jobs and interrupt_at is None:
-            i, strategy = pending.pop(0)
+            strategy = pending.pop(0)
             proc = ctx.Process(target=_worker, name=f"run-{strategy}",
-                               args=(scenario, strategy, str(out / strategy), mode, base + i, reports, analyse))
+                               args=(scenario, strategy, str(out / strategy), mode, None, reports, analyse))
             proc.start()
             running[strategy] = proc
 

@@ -18,7 +18,6 @@ behind.
 from __future__ import annotations
 
 import os
-import random
 import shutil
 import signal
 import subprocess
@@ -212,7 +211,11 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     gains = configured_controller_gains(params["controller_node"])
     params["recorder_node"]["custom_data"] = [
         f"{k}={v}" for k, v in run_custom_data(scenario, strategy, mode, gains).items()]
-    domain = domain_id if domain_id is not None else random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
+    # a domain no other run of the project holds (space_robot_control.domains), held until the end of the run
+    from space_robot_control.domains import reserve_domain
+
+    reservation = reserve_domain(None if domain_id is None else [domain_id])
+    domain = reservation.domain
     from space_robot_control.ros_util import PARENT_ENV
 
     # the nodes end with this process even if it is killed outright (ros_util.die_with_parent)
@@ -346,6 +349,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
         node.destroy_node()
         rclpy.shutdown(context=context)
         reaper.reap()
+        reservation.release()
         bar.done()
     if error is not None:
         raise error

@@ -1,8 +1,8 @@
 """Test-session isolation for ROS traffic and shared fixtures.
 
-Every pytest session gets its own ``ROS_DOMAIN_ID`` (derived from the process id, so two sessions on one
-machine do not hear each other) and each test module a domain of its own within it, discovery is limited to
-this host, and rclpy checks message field types
+Every pytest session gets its own ``ROS_DOMAIN_ID`` and each test module a domain of its own, each reserved
+(:mod:`space_robot_control.domains`: no other test session or run of the project on the machine gets it while it
+is in use), discovery is limited to this host, and rclpy checks message field types
 (``ROS_PYTHON_CHECK_FIELDS=1``); Fast DDS loads the project's profile (``config/fastdds.xml``), as the nodes do.
 These are set before any test imports rclpy; child processes started by tests inherit them.
 """
@@ -14,8 +14,18 @@ import os
 import numpy as np
 import pytest
 
-# Domain ids 1..101 are safe for Fast DDS on Linux (port ranges); avoid 0, the default of other programs.
-SESSION_DOMAIN = 1 + os.getpid() % 100
+from space_robot_control.domains import reserve_domain  # (no rclpy import: the variables below come first)
+
+
+def _from(first: int) -> list[int]:
+    """Domain ids 1..100 (safe for Fast DDS on Linux; not 0, the default of other programs) from ``first`` on."""
+    return [1 + (first - 1 + k) % 100 for k in range(100)]
+
+
+# the session's domain, and each module's below, reserved: a run of the project in another process (a second test
+# session, a main job) never gets one of them (space_robot_control.domains)
+_SESSION_RESERVATION = reserve_domain(_from(1 + os.getpid() % 100))
+SESSION_DOMAIN = _SESSION_RESERVATION.domain
 os.environ["ROS_DOMAIN_ID"] = str(SESSION_DOMAIN)
 _module_count = [0]
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -72,9 +82,9 @@ def ros_domain():
     latched topic it left) cannot reach the nodes of the next one.
     """
     _module_count[0] += 1
-    domain = 1 + (SESSION_DOMAIN - 1 + _module_count[0]) % 100
-    os.environ["ROS_DOMAIN_ID"] = str(domain)
-    yield domain
+    with reserve_domain(_from(1 + (SESSION_DOMAIN - 1 + _module_count[0]) % 100)) as reservation:
+        os.environ["ROS_DOMAIN_ID"] = str(reservation.domain)
+        yield reservation.domain
     os.environ["ROS_DOMAIN_ID"] = str(SESSION_DOMAIN)
 
 
