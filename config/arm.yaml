@@ -14,8 +14,9 @@
     effects_seed: 0
     # Each effect the arm applies is a parameter of its own, its default the preset's (so not set here: a value
     # here would override the preset): friction_static, friction_viscous (7 values, N m, N m s/rad),
-    # friction_stiffness, friction_damping, torque_limit (7 values, N m; .inf: none), joint_position_noise (rad),
-    # joint_velocity_noise (rad/s), torque_delay (s). E.g. -p effects:=facility -p joint_position_noise:=0.0
+    # friction_stiffness, friction_damping (7 values, N m s/rad), torque_limit (7 values, N m; .inf: none),
+    # joint_position_noise (rad), joint_velocity_noise (rad/s), torque_delay (s).
+    # E.g. -p effects:=facility -p joint_position_noise:=0.0
     wait_for: [satellite, controller]   # start-up: satellite, controller, contact
     min_state_subscribers: 0    # start-up: also wait for this many matched /arm/joint_states readers
     startup_timeout: 10.0

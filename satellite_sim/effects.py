@@ -23,13 +23,12 @@ mrad), so an external torque below ``tau_s`` that builds up gradually is held wi
 would creep and let a compliant controller's steady error decay). Beyond it the joint *slips* at the Coulomb level
 ``tau_s``. The bristle oscillator ``sqrt(sigma0 / I)`` with the smallest joint inertia (armature 0.1 kg m^2) is
 316 rad/s for ``sigma0 = 1e4`` N m/rad, ``0.3/dt`` at 1 ms, well inside RK4's stability region
-(``|lambda dt| < 2.78``); ``sigma1`` = 44 N m s/rad is 0.7 of critical damping for that inertia
-(``2 * 0.7 * sqrt(sigma0 * 0.1)``), 0.6-0.7 on joints 5-7 at the home pose, but only 0.17-0.25 on joints 1-4,
-whose effective inertia there is 0.8-1.8 kg m^2 (an audit's measurement). So a torque *step* close to ``tau_s``
-overshoots the bristle's deflection and slips a little: a step to 0.8 ``tau_s`` by up to 0.24 mrad, to 0.95
-``tau_s`` by up to 2 mrad on joints 1-4; a 1 s ramp to 0.95 ``tau_s`` not at all. (A larger ``sigma1`` would
-damp the big joints, at the price of a stiffer bristle on the small ones: ``sigma1 / I`` must stay well inside
-RK4's region at 1 ms.)
+(``|lambda dt| < 2.78``). ``sigma1`` is per joint, 0.7 of critical damping for each joint's effective inertia
+at the home pose (:data:`BRISTLE_DAMPING`, 45-190 N m s/rad). It was one value for all, 44 N m s/rad, critical
+for the smallest inertia only: 0.17-0.25 of critical on joints 1-4, whose effective inertia is 0.8-1.8 kg m^2
+(an audit's measurement), so a torque *step* close to ``tau_s`` overshot the bristle's deflection and slipped,
+by up to 2 mrad for a step to 0.95 ``tau_s``. Now no joint slips more than 4 urad beyond its pre-sliding
+deflection under such a step (``test_split_plant.py``).
 """
 
 from __future__ import annotations
@@ -40,7 +39,11 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 N_JOINTS = 7
-_JOINT_FIELDS = ("friction_static", "friction_viscous")
+BRISTLE_DAMPING = (180.0, 190.0, 130.0, 125.0, 50.0, 45.0, 45.0)
+"""Bristle damping ``sigma1`` per joint (N m s/rad): ``2 * 0.7 * sqrt(sigma0 I_i)`` with ``I_i`` the joint's
+effective inertia at the home pose, base free (the diagonal of ``M_m*``: 1.64, 1.82, 0.86, 0.81, 0.13, 0.11,
+0.10 kg m^2), for ``sigma0 = 1e4`` N m/rad."""
+_JOINT_FIELDS = ("friction_static", "friction_viscous", "friction_damping")
 
 # KUKA LWR 4+ torque limits (N m), docs/FACTS.md (CentroEPiaggio kuka_lwr.urdf.xacro); also robot.effort_limit.
 LWR_TORQUE_LIMITS = (176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0)
@@ -104,8 +107,9 @@ class FacilityEffects:
     """Viscous friction ``b`` per joint (N m s/rad)."""
     friction_stiffness: float = 1.0e4
     """Bristle stiffness ``sigma0`` (N m/rad); only matters when ``friction_static`` > 0."""
-    friction_damping: float = 44.0
-    """Bristle damping ``sigma1`` (N m s/rad); only matters when ``friction_static`` > 0."""
+    friction_damping: np.ndarray | float | tuple[float, ...] = BRISTLE_DAMPING
+    """Bristle damping ``sigma1`` per joint (N m s/rad); only matters when ``friction_static`` > 0. The default,
+    :data:`BRISTLE_DAMPING`, is 0.7 of critical for each joint of this arm (module docstring)."""
     torque_limit: np.ndarray | float | None = None
     """Joint torque saturation (N m, per joint), ``None`` = off (0: that joint applies no torque). The facility
     uses the LWR limits."""
@@ -291,7 +295,7 @@ FIELD_HELP: dict[str, tuple[str, str]] = {
     "friction_static": ("static (Coulomb) friction tau_s per joint; 0 turns stiction off", "N m"),
     "friction_viscous": ("viscous friction b per joint", "N m s/rad"),
     "friction_stiffness": ("bristle stiffness sigma0 of the stiction model", "N m/rad"),
-    "friction_damping": ("bristle damping sigma1 of the stiction model", "N m s/rad"),
+    "friction_damping": ("bristle damping sigma1 of the stiction model, per joint", "N m s/rad"),
     "torque_limit": ("joint torque saturation per joint; .inf: none", "N m"),
     "joint_position_noise": ("std of the noise on the measured joint positions", "rad"),
     "joint_velocity_noise": ("std of the noise on the measured joint velocities", "rad/s"),

@@ -286,7 +286,7 @@ class ArmPart:
         self._friction = self.effects.has_friction
         self._stiction = bool(np.any(self.effects.friction_static > 0.0))
         self._neg_b = -self.effects.friction_viscous
-        self._sigma1 = float(self.effects.friction_damping)
+        self._sigma1 = self.effects.friction_damping  # per joint
         # linear part of the friction torque on [qdot; z]: -b qdot - sigma0 z
         sigma0 = float(self.effects.friction_stiffness)
         self._friction_lin = np.hstack((np.diag(self._neg_b), -sigma0 * np.eye(robot.n)))

@@ -156,6 +156,25 @@ def test_friction_produces_a_steady_error_in_a_held_pose(robot, home):
     assert free[-1] < 1e-3
 
 
+def test_stiction_holds_a_torque_step_below_the_static_level(robot, home):
+    """A torque step to 0.95 tau_s on any one joint, held 1 s: the joint moves by its bristle deflection
+    (pre-sliding, at most tau_s / sigma0) and does not slip. With one bristle damping for all joints (44 N m s/rad,
+    0.17-0.25 of critical on joints 1-4) it slipped by 1.7, 2.0, 0.5 and 0.7 mrad beyond it (an audit's case)."""
+    fac = FacilityEffects.facility()
+    zmax = fac.friction_static / fac.friction_stiffness
+    for j in range(7):
+        sp = SplitPlant(robot, robot.configuration(home), effects=FacilityEffects(
+            friction_static=fac.friction_static, friction_viscous=fac.friction_viscous))
+        tau = np.zeros(7)
+        tau[j] = 0.95 * fac.friction_static[j]
+        q0 = sp.joint_state.position.copy()
+        worst = 0.0
+        for _ in range(1000):
+            sp.step(tau)
+            worst = max(worst, float(np.max(np.abs(sp.joint_state.position - q0) - zmax)))
+        assert worst < 1e-5, (j, worst)  # measured 3.5e-6 rad on joint 1, 0 on the others
+
+
 def test_torque_and_base_wrench_saturation(robot, home):
     eff = FacilityEffects(torque_limit=robot.effort_limit, base_force_limit=100.0, base_torque_limit=20.0)
     sp = SplitPlant(robot, robot.configuration(home), effects=eff)
@@ -403,12 +422,15 @@ FROZEN = {
     ],
 }
 
+# the frozen runs were made with one bristle damping for all joints, 44 N m s/rad (the default then): the same here,
+# so that the comparison is of the algorithm (the per-joint default is tested in test_stiction_holds_...)
 FROZEN_CASES = {
     "ideal": (FacilityEffects(), 0.0),
     "latency_1ms": (FacilityEffects(), 1.0),
-    "facility": (FacilityEffects.facility(), 0.0),
+    "facility": (FacilityEffects.facility().with_changes(friction_damping=44.0), 0.0),
     "friction_latency_2ms": (FacilityEffects(friction_static=FacilityEffects.facility().friction_static,
-                                             friction_viscous=FacilityEffects.facility().friction_viscous), 2.0),
+                                             friction_viscous=FacilityEffects.facility().friction_viscous,
+                                             friction_damping=44.0), 2.0),
 }
 
 
