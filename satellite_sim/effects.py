@@ -58,7 +58,9 @@ def _as_joint_vector(value: object, name: str) -> np.ndarray:
 
     ``ValueError`` naming ``name`` if it is not numbers, NaN, negative or misshaped.
     """
-    if isinstance(value, bool) or (isinstance(value, np.ndarray) and value.dtype == bool):
+    items = value.tolist() if isinstance(value, np.ndarray) else value
+    if isinstance(items, bool | np.bool_) or (isinstance(items, list | tuple)
+                                                and any(isinstance(x, bool | np.bool_) for x in items)):
         raise ValueError(f"{name} must be numbers, got {value!r}")
     try:
         a = np.array(value, dtype=float)  # a copy: the caller's array cannot change it afterwards
@@ -79,7 +81,7 @@ def _as_joint_vector(value: object, name: str) -> np.ndarray:
 def _as_scalar(value: object, name: str, allow_none: bool = False) -> float | None:
     if value is None and allow_none:
         return None
-    if isinstance(value, bool):
+    if isinstance(value, bool | np.bool_):
         raise ValueError(f"{name} must be a number, got {value!r}")
     try:
         x = float(value)  # type: ignore[arg-type]
@@ -135,6 +137,12 @@ class FacilityEffects:
     """Transport delay of base wrench commands (s), a multiple of the satellite step, at most :data:`MAX_DELAY`."""
     seed: int = 0
     """Seed of the noise generators (one stream per part, so each node is deterministic on its own)."""
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """Unpickled or deep-copied (a scenario sent to a worker process): validated and read-only again."""
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
+        self.__post_init__()
 
     def __post_init__(self) -> None:
         """Validate and normalise: a negative or NaN value raises ``ValueError`` naming the field."""

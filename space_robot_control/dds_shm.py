@@ -13,7 +13,10 @@ purpose), none after a main job stopped with Ctrl-C.
 block, every Fast DDS file that did not exist at its start, is not locked (its owner is dead: a live owner holds
 the lock, so taking it fails) and is older than ``min_age`` seconds (a participant being created has its files
 unlocked for a moment). The test (``fastdds shm clean``'s, the Fast DDS tool) is the same; the reaper only
-looks at files that appeared during its block, so it never touches what other users' processes left.
+looks at files that appeared during its block (and skips one it may not remove), so what was there before it is
+never touched. Not removed: a port left without any lock file (52 kB: its reader ended normally while a killed
+writer still counted as its user). A live writer may map it too, and Fast DDS caches opened ports by number, so a
+later reader given that number could miss that writer's samples.
 Used by the suite runner, the test session and the benches. No rclpy import.
 """
 
@@ -63,9 +66,10 @@ def _owner_alive(lock_path: Path) -> bool:
 
 
 def _remove(path: Path) -> bool:
+    """Remove one file; False if it is gone already or cannot be removed (another user's, in sticky /dev/shm)."""
     try:
         path.unlink()
-    except FileNotFoundError:
+    except OSError:
         return False
     return True
 
@@ -77,7 +81,7 @@ def remove_zombie_dds_files(since: frozenset[str] | None = None, directory: Path
     Only files not in ``since`` (a :func:`dds_shm_files` snapshot; ``None``: every file of ``directory``), whose
     lock file no live process holds and is at least ``min_age`` s old. A segment is ``fastrtps_<16 hex>`` with
     its lock ``_el``; a port ``fastrtps_port<N>``, its locks ``_el`` / ``_sl`` and ``sem.fastrtps_port<N>_mutex``
-    (the layout ``fastdds shm clean`` knows).
+    (the layout ``fastdds shm clean`` knows). A file that cannot be removed (another user's) is skipped.
     """
     if not sys.platform.startswith("linux"):
         return []

@@ -64,12 +64,29 @@ def test_only_unlocked_old_new_files_are_removed(tmp_path: Path) -> None:
         "fastrtps_00000000000000cc", "fastrtps_00000000000000cc_el"]
 
 
+def test_a_file_that_cannot_be_removed_is_skipped(tmp_path: Path) -> None:
+    """A file the reaper may not remove (another user's; here a directory in its place) is skipped, and the others
+    are still handled and reported (an audit found the first such file ended the whole clean-up). A port without
+    lock files is left alone (see the module docstring)."""
+    before = dds_shm_files(tmp_path)
+    (tmp_path / "fastrtps_00000000000000ee").mkdir()  # cannot be unlinked as a file
+    _fake(tmp_path, "fastrtps_00000000000000ee_el", 10.0)
+    _segment(tmp_path, "00000000000000ff")
+    for f in ("fastrtps_port7500", "sem.fastrtps_port7500_mutex"):
+        _fake(tmp_path, f, 10.0)
+    removed = remove_zombie_dds_files(before, tmp_path, min_age=2.0)
+    assert removed == ["fastrtps_00000000000000ee_el", "fastrtps_00000000000000ff", "fastrtps_00000000000000ff_el"]
+    assert set(os.listdir(tmp_path)) == {"fastrtps_00000000000000ee", "fastrtps_port7500",
+                                         "sem.fastrtps_port7500_mutex"}
+
+
 @pytest.mark.skipif(not SHM_DIR.is_dir(), reason="no /dev/shm")
 def test_a_killed_participant_leaves_files_the_reaper_removes(ros) -> None:
     """A real rclpy process, SIGKILLed: its Fast DDS segment stays in /dev/shm, unlocked, until the reaper runs;
     this process's own (live) participant is untouched."""
     mine = {n for n in dds_shm_files() if n.endswith("_el")}  # the test process's participant is among them
-    with DdsShmReaper(min_age=0.0) as reaper:
+    # min_age 1 s, not 0: another test session on the machine may be creating a participant (unlocked for a moment)
+    with DdsShmReaper(min_age=1.0) as reaper:
         before = dds_shm_files()
         proc = subprocess.Popen([sys.executable, "-c", PARTICIPANT], stdout=subprocess.PIPE, text=True,
                                 env=dict(os.environ))
@@ -82,6 +99,7 @@ def test_a_killed_participant_leaves_files_the_reaper_removes(ros) -> None:
             files = segments | {n[:-3] for n in segments}
             assert not set(reaper.reap()) & files, "the reaper removed the files of a live participant"
         finally:
+            time.sleep(1.2)  # older than min_age
             proc.kill()
             proc.wait()
         left = dds_shm_files()

@@ -5,8 +5,10 @@ Also the facility effects (friction, saturation, noise, delay) and the coupling 
 
 from __future__ import annotations
 
+import copy as copy_module
 import dataclasses
 import math
+import pickle
 import re
 
 import numpy as np
@@ -242,7 +244,9 @@ def test_effects_validation_names_the_field(field, value):
 @pytest.mark.parametrize(("kw", "named"), [({"friction_static": ["a"] * 7}, "friction_static must be a number"),
                                            ({"joint_velocity_noise": True}, "joint_velocity_noise must be a number"),
                                            ({"seed": True}, "seed must be a non-negative integer"),
-                                           ({"wrench_delay": 2.0}, "wrench_delay must be <= 1.0 s")])
+                                           ({"wrench_delay": 2.0}, "wrench_delay must be <= 1.0 s"),
+                                           ({"torque_limit": [True, False, 1, 1, 1, 1, 1]}, "torque_limit must be"),
+                                           ({"base_force_limit": np.True_}, "base_force_limit must be a number")])
 def test_effects_refuse_what_is_not_a_value(kw, named):
     with pytest.raises(ValueError, match=re.escape(named)):
         FacilityEffects(**kw)
@@ -266,6 +270,10 @@ def test_effects_cannot_change_after_validation(robot, home):
     copy = eff.with_changes(seed=3)
     assert copy.seed == 3 and copy.torque_limit is not eff.torque_limit
     np.testing.assert_array_equal(copy.torque_limit, eff.torque_limit)
+    # read-only still after a trip through pickle (a scenario sent to a worker process) or a deep copy
+    for back in (pickle.loads(pickle.dumps(eff)), copy_module.deepcopy(eff)):
+        np.testing.assert_array_equal(back.torque_limit, eff.torque_limit)
+        assert not back.torque_limit.flags.writeable and not back.friction_static.flags.writeable
 
 
 def test_effects_as_node_parameters_round_trip():
