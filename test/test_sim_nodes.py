@@ -596,6 +596,13 @@ def test_bad_commands_are_dropped_counted_and_replaced_by_zero(ros):
         ("arm_node", "arm.yaml", ("-p", "initial_joint_positions:=[0.0, 2.5, 0.0, 0.0, 0.0, 0.0, 0.0]"),
          "joint limits"),
         ("arm_node", "arm.yaml", ("-p", "lockstep_timeout:=.inf"), "lockstep_timeout"),
+        # the facility effects, each a parameter
+        ("arm_node", "arm.yaml", ("-p", "torque_limit:=[1.0, 2.0]"), "torque_limit must have 7 values"),
+        ("arm_node", "arm.yaml", ("-p", "torque_delay:=0.0015"), "not a whole multiple"),
+        ("arm_node", "arm.yaml", ("-p", "torque_limit:=[.inf, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"), "every value .inf"),
+        ("arm_node", "arm.yaml", ("-p", "friction_viscous:=[-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]"), ">= 0.0"),
+        ("satellite_node", "satellite.yaml", ("-p", "base_force_limit:=-.inf"), "finite or .inf"),
+        ("satellite_node", "satellite.yaml", ("-p", "wrench_delay:=2.0"), "out of range Min: 0.0, Max: 1.0"),
     ],
 )
 def test_bad_parameters_refused_at_start_up(module, config, args, needle):
