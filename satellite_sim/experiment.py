@@ -360,15 +360,14 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             if active or in_contact:  # while a contact lasts, and one zero wrench when it ends
                 write("/contact/wrench", contact_cdr.pack_array(sec, nsec, contact), t_ns)
             in_contact = active
-            if k == n_steps:
-                if tick:  # the last tick's applied wrench too, as the satellite node publishes it (the plant ends)
-                    plant.satellite.command(base_wrench)
-                    write("/satellite/wrench_applied", wrench_cdr.pack_array(sec, nsec, plant.satellite.base_wrench),
-                          t_ns)
-                break
-            plant.step(out.tau, base_wrench, contact)
+            if k < n_steps:
+                plant.step(out.tau, base_wrench, contact)
+            elif tick:  # the plant ends here; the satellite still takes the last tick's command, as the node does
+                plant.satellite.command(base_wrench)
             if tick:  # the wrench the satellite applies over [t, t + 4 ms): after its delay and saturation
                 write("/satellite/wrench_applied", wrench_cdr.pack_array(sec, nsec, plant.satellite.base_wrench), t_ns)
+            if k == n_steps:
+                break
             if k % 10 == 0:
                 bar.update(t)
                 if stop is not None and stop():
@@ -381,9 +380,18 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
 
 # ---------------------------------------------------------------------------------------------------------- summary
 SUMMARY_TOPICS = ["/controller/com", "/controller/angular_momentum", "/controller/linear_momentum",
-                  "/controller/manipulability", "/controller/ee_pose", "/controller/target", "/satellite/wrench_cmd",
-                  "/satellite/wrench_applied",
-                  "/contact/wrench"]
+                  "/controller/manipulability", "/controller/ee_pose", "/controller/target", "/contact/wrench"]
+"""What the summary reads, besides the base wrench of :func:`_summary_wrench_topic`."""
+
+
+def _summary_wrench_topic(info: dict[str, Any]) -> str:
+    """The base wrench topic the summary integrates, given a bag's :func:`~satellite_sim.bag.bag_info`.
+
+    The wrench the satellite applied (after its delay and saturation), else (a bag without it: of another
+    recorder, or older) the command.
+    """
+    applied = "/satellite/wrench_applied"
+    return applied if info["topics"].get(applied, {}).get("count", 0) > 0 else "/satellite/wrench_cmd"
 
 
 def _window(t: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -406,9 +414,11 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
 
     # the controller's d_c (the momentum-dumping displacement J / d_c): the bag's own record of the gains it ran
     # with, else (a bag of another recorder) the default
-    recorded_d_c = _positive_float(bag_info(bag)["custom_data"].get("controller.d_c"))
+    info = bag_info(bag)
+    recorded_d_c = _positive_float(info["custom_data"].get("controller.d_c"))
     d_c = recorded_d_c if recorded_d_c is not None else ControllerGains().d_c
-    run = read_series(bag, SUMMARY_TOPICS)
+    wrench_topic = _summary_wrench_topic(info)  # one of the two, read once
+    run = read_series(bag, [*SUMMARY_TOPICS, wrench_topic])
     man_series, com_series = run["/controller/manipulability"], run["/controller/com"]
     if len(man_series.t) == len(com_series.t):
         # std_msgs/Float64 has no stamp: its log time is the recorder's time of receipt, which may trail its step
@@ -432,9 +442,6 @@ def summarize_bag(bag: str | os.PathLike[str], scenario: Scenario, settle_s: flo
     man_t, man = run["/controller/manipulability"].t, run["/controller/manipulability"].y[:, 0]
     ee_t, ee = run["/controller/ee_pose"].t, run["/controller/ee_pose"].y[:, :3]
     target = run["/controller/target"].y[-1, :3] if len(run["/controller/target"].t) else ee[0]
-    # the base impulse spent: of the wrench the satellite applied (after its delay and saturation), else (a bag
-    # without it: of another recorder, or older) of the commanded one
-    wrench_topic = "/satellite/wrench_applied" if len(run["/satellite/wrench_applied"].t) else "/satellite/wrench_cmd"
     w_t, w = run[wrench_topic].t, run[wrench_topic].y
     if len(com_t) == 0:
         raise ValueError(f"{bag}: no /controller/com messages: not a run of this project's controller?")

@@ -276,7 +276,8 @@ def draw_figures(runs: list[RunData], out_dir: str | os.PathLike[str], radius: f
 
     def save(fig: object, name: str) -> None:
         path = out / name
-        fig.savefig(path, dpi=110)  # the layout: constrained (it makes room for the legends beside the axes)  # type: ignore[attr-defined]
+        # the layout: constrained (grid() asks for it: it makes room for the legends beside the axes)
+        fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
         plt.close(fig)  # type: ignore[arg-type]
         paths.append(path)
 

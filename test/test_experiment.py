@@ -251,6 +251,12 @@ def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path):
     assert max(float(np.max(np.abs(w[3:]))) for w in cmd.values()) > 5.0  # the limit did act
     summary = summarize_bag(suite, scenario)
     assert summary["base_wrench_from"] == "/satellite/wrench_applied"
+    # a bag without the applied wrench (older, or another recorder's): the summary integrates the command
+    copy_bag(offline, tmp_path / "no_applied",
+             lambda topic, t: None if topic == "/satellite/wrench_applied" else t).close()
+    older = summarize_bag(tmp_path / "no_applied", scenario)
+    assert older["base_wrench_from"] == "/satellite/wrench_cmd"
+    assert older["base_torque_impulse_total_Nms"] > summary["base_torque_impulse_total_Nms"]  # the clipped part
     odom = _decoded(offline, "/satellite/odom")[0]
     assert odom[7] == pytest.approx(1e-8)  # the facility's base position noise, 1e-4 m, as its variance
     # the effects acted: the ideal run of the same contacts is another
