@@ -21,6 +21,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=["space_robot_control", "satellite_sim"],
+    # the native split plant's C++ source, compiled on first use (satellite_sim/native.py)
+    package_data={"satellite_sim": ["native/*.cpp"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -32,6 +34,7 @@ setup(
         "ros-jazzy-common-interfaces==5.3.6",
         "ros-jazzy-rmw-fastrtps-cpp",
         "pin",
+        "cmeel-eigen>=3.4,<3.5",  # Eigen's headers, for compiling the native split plant against pin's libpinocchio
         "numpy",
         "mcap",
         "mcap-ros2-support",
@@ -42,7 +45,7 @@ setup(
         "test": ["pytest", "rosbags", "ruff", "colcon-core", "colcon-ros", "colcon-python-setup-py",
                  "ros-ament-package", "mujoco==3.3.7"],
     },
-    zip_safe=True,
+    zip_safe=False,  # the C++ source is compiled from the installed file
     maintainer="space_robot_control team",
     maintainer_email="team@space-robot-control.invalid",
     description="Space-robot facility emulator and workspace-fixation controller (ROS 2 Jazzy).",

@@ -32,11 +32,13 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
 import satellite_sim.plant as current_plant
+from satellite_sim import native
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.reference import ReferencePlant
 from space_robot_control.model import SpaceRobotModel
@@ -74,10 +76,10 @@ def _pd(t: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
     return KP * (HOME + AMP * np.sin(OMEGA * t) - q) + KD * (AMP * OMEGA * np.cos(OMEGA * t) - qd)
 
 
-def run_split(plant: ModuleType, robot: SpaceRobotModel, seconds: float,
+def run_split(plant_class: Callable[..., Any], robot: SpaceRobotModel, seconds: float,
               effects: FacilityEffects | None = None) -> tuple[float, float]:
-    """(wall time of the whole loop, wall time inside ``SplitPlant.step``) in s."""
-    sp = plant.SplitPlant(robot, start(robot), effects=effects)
+    """(wall time of the whole loop, wall time inside ``step``) in s, of a ``SplitPlant`` or ``NativeSplitPlant``."""
+    sp = plant_class(robot, start(robot), effects=effects)
     wb = np.zeros(6)
     inside = 0.0
     clock = time.perf_counter
@@ -190,11 +192,38 @@ def floor(robot: SpaceRobotModel, seconds: float) -> dict[str, float]:
     return {"4 aba": t_aba / seconds * 1e3, "all indispensable calls": t_all / seconds * 1e3}
 
 
+def run_native_core(robot: SpaceRobotModel, seconds: float) -> tuple[float, float]:
+    """(wall, wall) of the native core's C++ step alone, called back to back through ctypes.
+
+    With a constant torque: what the native plant costs without its Python wrapper (no input checks, no noise,
+    no measurement objects).
+    """
+    sp = native.NativeSplitPlant(robot, start(robot))
+    sp._tau_in[:] = _pd(0.0, sp.joint_state.position, sp.joint_state.velocity)
+    step, handle = sp._step_fn, sp._handle
+    clock = time.perf_counter
+    t0 = clock()
+    for _ in range(round(seconds * 1000)):
+        step(handle, 1)
+    wall = clock() - t0
+    return wall, wall
+
+
+def native_call_times(robot: SpaceRobotModel, repeat: int) -> dict[str, float]:
+    """Best of ``repeat`` of :meth:`NativeSplitPlant.time_calls` (us per call), at the bench's start state."""
+    sp = native.NativeSplitPlant(robot, start(robot))
+    best: dict[str, float] = {}
+    for _ in range(repeat):
+        for k, v in sp.time_calls().items():
+            best[k] = min(v, best.get(k, v))
+    return best
+
+
 def profile(plant: ModuleType, robot: SpaceRobotModel, seconds: float, top: int = 16) -> str:
     """A cProfile summary of a split plant run (controller included): top functions by own time."""
     prof = cProfile.Profile()
     prof.enable()
-    run_split(plant, robot, seconds)
+    run_split(plant.SplitPlant, robot, seconds)
     prof.disable()
     out = io.StringIO()
     pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(top)
@@ -215,13 +244,21 @@ def main() -> None:
     plants = {"current": current_plant}
     if args.compare:
         plants["compared"] = load_plant(args.compare)
-    for p in plants.values():
-        run_split(p, robot, 0.2)  # warm up
+    classes: dict[str, Callable[..., Any]] = {label: p.SplitPlant for label, p in plants.items()}
+    ok, why = native.available()
+    if ok:
+        classes["native"] = native.NativeSplitPlant
+    else:
+        print(f"native split plant unavailable: {why}")
+    for cls in classes.values():
+        run_split(cls, robot, 0.2)  # warm up
     runs: list[tuple[str, Callable[[], tuple[float, float]]]] = []
-    for label, p in plants.items():
-        runs.append((f"[{label}] split plant (ideal)", lambda p=p: run_split(p, robot, s)))
+    for label, cls in classes.items():
+        runs.append((f"[{label}] split plant (ideal)", lambda c=cls: run_split(c, robot, s)))
         runs.append((f"[{label}] split plant (facility)",
-                     lambda p=p: run_split(p, robot, s, FacilityEffects.facility())))
+                     lambda c=cls: run_split(c, robot, s, FacilityEffects.facility())))
+    if ok:
+        runs.append(("[native] sp_step alone (no Python)", lambda: run_native_core(robot, s)))
     runs.append(("reference plant (RK4, 1 ms)", lambda: run_reference(robot, s)))
     best: dict[str, tuple[float, float]] = {}
     for _ in range(args.repeat):  # interleaved, so that a load spike hits all alike
@@ -252,6 +289,13 @@ def main() -> None:
     print(f"\nfloor: Pinocchio calls alone, back to back (best of {args.repeat})")
     for name, us in best_floor.items():
         print(f"  {name:38s} {us:6.1f} us per simulated ms = at most {1e3 / us:5.1f} x real time")
+    if ok:
+        calls = native_call_times(robot, args.repeat)
+        per_ms = 4 * calls["aba"] + 1.25 * calls["crba"] + 5 * calls["integrate"] + 2 * calls["exp6"]
+        print("  the same calls from C++ (the native core's, sp_time_calls; best of "
+              f"{args.repeat}): " + ", ".join(f"{k} {v:.2f} us" for k, v in calls.items()))
+        print(f"  {'C++: 4 aba + 1.25 crba + 5 integrate + 2 exp6':38s} {per_ms:6.1f} us per simulated ms = at most "
+              f"{1e3 / per_ms:5.1f} x real time")
     if not args.no_profile:
         for label, p in plants.items():
             print(f"\n[{label}] cProfile of the split plant run (ideal, {min(s, 2.0):g} s), top functions by own time:")

@@ -14,12 +14,15 @@ Subcommands:
 * ``space-robot plot BAG [BAG ...] [--out DIR]``: the paper's figures from bags alone (satellite_sim.figures).
 * ``space-robot reindex BAG``: finish a bag whose writer was killed (summary, indexes, ``metadata.yaml``) from
   the messages that are readable.
+* ``space-robot build-native [--verbose]``: compile the native split plant (:mod:`satellite_sim.native`) into
+  its cache and print its path; the offline runs do it on first use.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -182,6 +185,31 @@ def _default_scenario() -> str:
     return str(find_config_file("scenarios/repeated_impulses.yaml"))
 
 
+def _prepare_native_plant() -> bool:
+    """Build the native split plant ahead of an offline run (once per machine), saying so; False if unavailable."""
+    from satellite_sim import native
+
+    if os.environ.get("SPACE_ROBOT_NATIVE", "1") != "0" and not native.library_path().is_file():
+        print("compiling the native split plant (once; 1-4 minutes)...", flush=True)
+    ok, why = native.available()
+    if not ok:
+        print(f"native split plant unavailable ({why.splitlines()[0]}): the Python one runs", flush=True)
+    return ok
+
+
+def _cmd_build_native(args: argparse.Namespace) -> int:
+    from satellite_sim import native
+
+    try:
+        path = native.build(verbose=args.verbose)
+        native.load()
+    except (native.NativeUnavailableError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(path)
+    return 0
+
+
 def _cmd_experiment(args: argparse.Namespace) -> int:
     import datetime
     from pathlib import Path
@@ -209,6 +237,8 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     except ValueError as exc:  # before anything is written
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.mode == "offline":
+        _prepare_native_plant()
     out.mkdir(parents=True, exist_ok=True)
     print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
           f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)
@@ -272,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bags", nargs="+", help="bag folders, one per strategy (drawn side by side)")
     p.add_argument("--out", help="output folder (default: the folder that holds the first bag)")
     p.set_defaults(func=_cmd_plot)
+    p = sub.add_parser("build-native", help="compile the native split plant into its cache (else done on first use)")
+    p.add_argument("--verbose", action="store_true", help="print the compile command")
+    p.set_defaults(func=_cmd_build_native)
     return parser
 
 

@@ -3,7 +3,8 @@
 Two ways to run the same scenario, writing the same bag layout (rosbag2 folder, MCAP, the topics of DESIGN.md):
 
 * :func:`run_offline`: no ROS. The split plant (:class:`satellite_sim.plant.SplitPlant`, the objects the
-  satellite and arm nodes run), the base-state estimator and the controller core (the objects the controller
+  satellite and arm nodes run, or its C++ twin :class:`satellite_sim.native.NativeSplitPlant`, the same
+  arithmetic to rounding), the base-state estimator and the controller core (the objects the controller
   node runs) stepped in one Python loop; the messages the nodes would publish are encoded with the nodes' own
   CDR packers (:mod:`space_robot_control.cdr`, so the bytes are those the nodes publish) and written by
   :class:`satellite_sim.bag.BagWriter`.
@@ -30,7 +31,7 @@ import numpy as np
 
 from satellite_sim.bag import BagWriter, Finding, read_messages
 from satellite_sim.effects import FacilityEffects
-from satellite_sim.plant import SplitPlant
+from satellite_sim.native import NativeSplitPlant, make_split_plant
 from satellite_sim.runs import SimRate, eta_text
 from satellite_sim.scenario import Scenario
 from satellite_sim.topics import TOPIC_TYPES
@@ -279,7 +280,8 @@ def _stamp(t_ns: int) -> tuple[int, int]:
 
 def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str],
                 robot: SpaceRobotModel | None = None, gains: ControllerGains | None = None,
-                progress: bool | ProgressSink = False, stop: Callable[[], bool] | None = None) -> Path:
+                progress: bool | ProgressSink = False, stop: Callable[[], bool] | None = None,
+                plant_backend: str = "auto") -> Path:
     """Run ``scenario`` under ``strategy`` without ROS and record the bag into ``bag_dir``; return its path.
 
     The same objects as the node suite, in the same order per 1 ms step: the arm's joint state stamped t (and
@@ -287,14 +289,16 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     (and at the ticks the base wrench, held by the satellite over its step), the contact wrench of the scenario
     acts on the end effector over ``[t, t + 1 ms)``. ``stop()`` is polled every simulated 10 ms: when it returns
     True the run ends early and the bag is still finalised (Ctrl-C does the same). ``progress``: draw a bar, or
-    a :data:`ProgressSink` to report the simulated time to.
+    a :data:`ProgressSink` to report the simulated time to. ``plant_backend``: the split plant's
+    (:func:`satellite_sim.native.make_split_plant`: ``"auto"`` is the native one where it can be had, else the
+    Python one; the two agree to rounding, ``test/test_native_plant.py``); the bag's ``run.plant`` says which ran.
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
     robot = robot or SpaceRobotModel.default()
     q0 = initial_configuration(robot, scenario)
-    plant = SplitPlant(robot, q0, np.zeros(robot.nv), effects=effects_from_scenario(scenario), arm_dt=ARM_DT,
-                       satellite_dt=SATELLITE_DT)
+    plant = make_split_plant(robot, q0, np.zeros(robot.nv), effects=effects_from_scenario(scenario), arm_dt=ARM_DT,
+                             satellite_dt=SATELLITE_DT, backend=plant_backend)
     controller = WorkspaceFixationController(robot, gains=gains, strategy=strategy)
     estimator = BaseStateEstimator(robot)
     names = robot.joint_names
@@ -312,7 +316,9 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     ratio = round(SATELLITE_DT / ARM_DT)
     bar = make_progress(strategy, scenario.duration, progress)
     path = Path(bag_dir)
-    writer = BagWriter(path, custom_data=run_custom_data(scenario, strategy, "offline", controller.gains))
+    custom = run_custom_data(scenario, strategy, "offline", controller.gains)
+    custom["run.plant"] = "native" if isinstance(plant, NativeSplitPlant) else "python"
+    writer = BagWriter(path, custom_data=custom)
     for name in RECORDED_TOPICS:
         writer.add_topic(name, TOPIC_TYPES[name])
     write = writer.write
@@ -363,9 +369,9 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             if k < n_steps:
                 plant.step(out.tau, base_wrench, contact)
             elif tick:  # the plant ends here; the satellite still takes the last tick's command, as the node does
-                plant.satellite.command(base_wrench)
+                plant.command_base(base_wrench)
             if tick:  # the wrench the satellite applies over [t, t + 4 ms): after its delay and saturation
-                write("/satellite/wrench_applied", wrench_cdr.pack_array(sec, nsec, plant.satellite.base_wrench), t_ns)
+                write("/satellite/wrench_applied", wrench_cdr.pack_array(sec, nsec, plant.base_wrench), t_ns)
             if k == n_steps:
                 break
             if k % 10 == 0:

@@ -931,6 +931,25 @@ class SplitPlant:
         """True velocity (copy)."""
         return self.arm.v
 
+    @property
+    def momentum(self) -> np.ndarray:
+        """Total momentum ``H = [P; L_O]`` (world axes, about the world origin) at the last tick; a copy."""
+        return self.satellite.momentum
+
+    @property
+    def friction_state(self) -> np.ndarray:
+        """Bristle deflections ``z`` of the stiction model (rad); a copy."""
+        return self.arm.friction_state
+
+    @property
+    def base_wrench(self) -> np.ndarray:
+        """The base wrench the satellite applies from its last tick (after delay and saturation); a copy."""
+        return self.satellite.base_wrench
+
+    def command_base(self, base_wrench: np.ndarray | None = None) -> None:
+        """The satellite's command at a tick after which no step follows (the end of a run)."""
+        self.satellite.command(base_wrench)
+
     def step(
         self,
         tau: np.ndarray | None = None,

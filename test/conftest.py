@@ -62,6 +62,34 @@ def robot():
     return SpaceRobotModel.default()
 
 
+@pytest.fixture(scope="session")
+def native_built() -> None:
+    """The native split plant, compiled (once per machine: 1-4 minutes; then from its cache).
+
+    Skips only where there is no ``g++`` (the plant cannot be built there); a failed compile fails the test.
+    """
+    import shutil
+
+    from satellite_sim import native
+
+    if shutil.which("g++") is None:
+        pytest.skip("no g++: the native split plant cannot be built here")
+    native.load()
+
+
+@pytest.fixture(params=["python", "native"])
+def split_plant(request):
+    """The split plant class under test: the Python reference, then its C++ twin (no message latency)."""
+    if request.param == "native":
+        request.getfixturevalue("native_built")
+        from satellite_sim.native import NativeSplitPlant
+
+        return NativeSplitPlant
+    from satellite_sim.plant import SplitPlant
+
+    return SplitPlant
+
+
 @pytest.fixture()
 def rng() -> np.random.Generator:
     """A seeded generator, so a failing random test can be reproduced."""

@@ -53,11 +53,11 @@ def _start(robot, home):
     return robot.configuration(home, np.array([0.1, 0.2, 0.3]), quat)
 
 
-def _run_against_reference(robot, home, latency_ms: float = 0.0) -> dict[str, float]:
+def _run_against_reference(robot, home, latency_ms: float = 0.0, plant=SplitPlant) -> dict[str, float]:
     """10 s: sinusoidal PD joint motion, base damping from the satellite's odometry, 20 N s ee impulse at 2 s."""
     q0 = _start(robot, home)
     ref = ReferencePlant(robot, 1e-3, q0)
-    sp = SplitPlant(robot, q0, latency_ms=latency_ms)
+    sp = plant(robot, q0, latency_ms=latency_ms) if latency_ms else plant(robot, q0)
     geo = _Geometry(robot)
     err = {"ee": 0.0, "com": 0.0, "att": 0.0}
     wb_ref = wb_sp = np.zeros(6)
@@ -81,8 +81,8 @@ def _run_against_reference(robot, home, latency_ms: float = 0.0) -> dict[str, fl
     return err
 
 
-def test_split_matches_reference(robot, home):
-    err = _run_against_reference(robot, home)
+def test_split_matches_reference(robot, home, split_plant):
+    err = _run_against_reference(robot, home, plant=split_plant)
     assert err["com_travel"] > 0.1  # the impulse really moved the system (~0.4 m)
     # Measured: ee 3.0e-5 mm, CoM 1.3e-5 mm, attitude 2e-5 mrad. Spec: 0.05 mm, 0.005 mm, 0.02 mrad.
     assert err["ee"] < 0.05e-3
@@ -100,9 +100,9 @@ def test_split_with_one_ms_message_latency(robot, home):
     assert err["att"] < 0.02e-3
 
 
-def test_free_floating_com_drift(robot, home):
+def test_free_floating_com_drift(robot, home, split_plant):
     q0 = _start(robot, home)
-    sp = SplitPlant(robot, q0)
+    sp = split_plant(robot, q0)
     geo = _Geometry(robot)
     c0 = geo(q0)[1]
     drift = 0.0
@@ -112,28 +112,28 @@ def test_free_floating_com_drift(robot, home):
             drift = max(drift, float(np.linalg.norm(geo(sp.q)[1] - c0)))
     assert drift <= 0.001e-3  # measured 2e-6 mm
     # Momentum is the satellite's by construction: it stays exactly zero with no external wrench.
-    assert np.all(sp.satellite.momentum == 0.0)
+    assert np.all(sp.momentum == 0.0)
 
 
-def test_contact_impulse_enters_the_momentum_exactly(robot, home):
-    sp = SplitPlant(robot, _start(robot, home))
+def test_contact_impulse_enters_the_momentum_exactly(robot, home, split_plant):
+    sp = split_plant(robot, _start(robot, home))
     for _ in range(500):
         sp.step(np.zeros(7), None, PUSH)
     sp.step(np.zeros(7))
     while not sp.satellite_tick:
         sp.step(np.zeros(7))
-    np.testing.assert_allclose(sp.satellite.momentum[:3], [20.0, 0.0, 0.0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sp.momentum[:3], [20.0, 0.0, 0.0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(sp.true_state().momentum[:3], [20.0, 0.0, 0.0], rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------------- effects
-def _hold_pose_error(robot, home, effects: FacilityEffects) -> list[float]:
+def _hold_pose_error(robot, home, effects: FacilityEffects, plant=SplitPlant) -> list[float]:
     """Cartesian spring k = 1000 N/m (J^T k e) holding the ee 4 cm from its start; error (m) every 0.5 s."""
     model, data, fid = robot.model, robot.model.createData(), robot.ee_frame_id
     q0 = robot.configuration(home)
     pin.framesForwardKinematics(model, data, q0)
     target = data.oMf[fid].translation + np.array([0.03, -0.02, 0.02])
-    sp = SplitPlant(robot, q0, effects=effects)
+    sp = plant(robot, q0, effects=effects)
     errs = []
     for k in range(4000):
         q, v = sp.q, sp.v
@@ -146,11 +146,11 @@ def _hold_pose_error(robot, home, effects: FacilityEffects) -> list[float]:
     return errs
 
 
-def test_friction_produces_a_steady_error_in_a_held_pose(robot, home):
+def test_friction_produces_a_steady_error_in_a_held_pose(robot, home, split_plant):
     fac = FacilityEffects.facility()
     stuck = _hold_pose_error(robot, home, FacilityEffects(friction_static=fac.friction_static,
-                                                          friction_viscous=fac.friction_viscous))
-    free = _hold_pose_error(robot, home, FacilityEffects())
+                                                          friction_viscous=fac.friction_viscous), split_plant)
+    free = _hold_pose_error(robot, home, FacilityEffects(), split_plant)
     # Stiction holds the arm: the error stops changing (measured 8.1 mm, the paper's order of 1.5 cm).
     assert stuck[-1] > 3e-3
     assert max(stuck[-4:]) - min(stuck[-4:]) < 1e-6
@@ -158,14 +158,14 @@ def test_friction_produces_a_steady_error_in_a_held_pose(robot, home):
     assert free[-1] < 1e-3
 
 
-def test_stiction_holds_a_torque_step_below_the_static_level(robot, home):
+def test_stiction_holds_a_torque_step_below_the_static_level(robot, home, split_plant):
     """A torque step to 0.95 tau_s on any one joint, held 1 s: the joint moves by its bristle deflection
     (pre-sliding, at most tau_s / sigma0) and does not slip. With one bristle damping for all joints (44 N m s/rad,
     0.17-0.25 of critical on joints 1-4) it slipped by 1.7, 2.0, 0.5 and 0.7 mrad beyond it (an audit's case)."""
     fac = FacilityEffects.facility()
     zmax = fac.friction_static / fac.friction_stiffness
     for j in range(7):
-        sp = SplitPlant(robot, robot.configuration(home), effects=FacilityEffects(
+        sp = split_plant(robot, robot.configuration(home), effects=FacilityEffects(
             friction_static=fac.friction_static, friction_viscous=fac.friction_viscous))
         tau = np.zeros(7)
         tau[j] = 0.95 * fac.friction_static[j]
@@ -177,28 +177,28 @@ def test_stiction_holds_a_torque_step_below_the_static_level(robot, home):
         assert worst < 1e-5, (j, worst)  # measured 3.5e-6 rad on joint 1, 0 on the others
 
 
-def test_torque_and_base_wrench_saturation(robot, home):
+def test_torque_and_base_wrench_saturation(robot, home, split_plant):
     eff = FacilityEffects(torque_limit=robot.effort_limit, base_force_limit=100.0, base_torque_limit=20.0)
-    sp = SplitPlant(robot, robot.configuration(home), effects=eff)
-    h0 = sp.satellite.momentum
+    sp = split_plant(robot, robot.configuration(home), effects=eff)
+    h0 = sp.momentum
     tau = np.array([500.0, -500.0, 50.0, 0.0, 0.0, -100.0, 10.0])
     sp.step(tau, base_wrench=np.array([1000.0, -5.0, 0.0, 0.0, 0.0, -300.0]))
     np.testing.assert_array_equal(sp.joint_state.effort, [176.0, -176.0, 50.0, 0.0, 0.0, -38.0, 10.0])
-    np.testing.assert_array_equal(sp.satellite.base_wrench, [100.0, -5.0, 0.0, 0.0, 0.0, -20.0])
+    np.testing.assert_array_equal(sp.base_wrench, [100.0, -5.0, 0.0, 0.0, 0.0, -20.0])
     for _ in range(3):
         sp.step(tau)
     # The linear momentum grew by the clipped force over the 4 ms step: the force is fixed in base_link and the
     # base turns a little (the 500 N m torques spin it), which changes the direction, not the magnitude (to ~1e-8).
-    dp = sp.satellite.momentum[:3] - h0[:3]
+    dp = sp.momentum[:3] - h0[:3]
     assert np.linalg.norm(dp) == pytest.approx(np.hypot(100.0, 5.0) * 4e-3, rel=1e-6)  # unclipped: 4.0 N s
 
 
-def test_noise_only_on_measurements_and_reproducible(robot, home):
+def test_noise_only_on_measurements_and_reproducible(robot, home, split_plant):
     noisy = FacilityEffects(joint_position_noise=1e-3, joint_velocity_noise=1e-2, base_position_noise=1e-3,
                             base_attitude_noise=1e-3, base_linear_velocity_noise=1e-3,
                             base_angular_velocity_noise=1e-3, seed=7)
     q0 = robot.configuration(home)
-    plants = [SplitPlant(robot, q0, effects=e) for e in (FacilityEffects(), noisy, noisy,
+    plants = [split_plant(robot, q0, effects=e) for e in (FacilityEffects(), noisy, noisy,
                                                           noisy.with_changes(seed=8))]
     meas = [[] for _ in plants]
     for k in range(200):
@@ -219,19 +219,19 @@ def test_noise_only_on_measurements_and_reproducible(robot, home):
     assert 0.5e-3 < np.std(d[::4, 14:17]) < 1.5e-3  # base position (50 odometry samples x 3)
 
 
-def test_command_delay_shifts_by_whole_steps(robot, home):
+def test_command_delay_shifts_by_whole_steps(robot, home, split_plant):
     eff = FacilityEffects(torque_delay=3e-3, wrench_delay=8e-3)
-    sp = SplitPlant(robot, robot.configuration(home), effects=eff)
+    sp = split_plant(robot, robot.configuration(home), effects=eff)
     efforts, wrenches = [], []
     for k in range(12):
         sp.step(np.full(7, float(k + 1)), base_wrench=np.full(6, float(k + 1)))
         efforts.append(sp.joint_state.effort[0])
         if k % 4 == 0:
-            wrenches.append(sp.satellite.base_wrench[0])
+            wrenches.append(sp.base_wrench[0])
     assert efforts == [0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]  # 3 arm steps late
     assert wrenches == [0.0, 0.0, 1.0]  # commands at t = 0, 4, 8 ms; two satellite steps late
     with pytest.raises(ValueError, match="torque_delay"):
-        SplitPlant(robot, effects=FacilityEffects(torque_delay=1.5e-3))
+        split_plant(robot, effects=FacilityEffects(torque_delay=1.5e-3))
 
 
 @pytest.mark.parametrize("field", ["joint_position_noise", "friction_static", "torque_delay", "base_force_limit"])
@@ -357,8 +357,8 @@ def test_a_message_older_than_the_arms_history_gives_its_wrench_only(robot, home
     assert np.linalg.norm(q[:3] - recent.base_position) > 1e-6
 
 
-def test_bad_input_raises_and_changes_nothing(robot, home):
-    sp = SplitPlant(robot, robot.configuration(home))
+def test_bad_input_raises_and_changes_nothing(robot, home, split_plant):
+    sp = split_plant(robot, robot.configuration(home))
     sp.step(np.ones(7))
     q, t = sp.q, sp.t
     with pytest.raises(ValueError, match="tau"):
@@ -367,8 +367,9 @@ def test_bad_input_raises_and_changes_nothing(robot, home):
         sp.step(np.ones(7), contact_wrench=np.array([np.inf, 0, 0, 0, 0, 0]))
     with pytest.raises(ValueError, match="base_wrench"):
         sp.step(np.ones(7), base_wrench=np.full(6, np.nan))
-    with pytest.raises(ValueError, match="latency_ms"):
-        SplitPlant(robot, latency_ms=-1.0)
+    if split_plant is SplitPlant:
+        with pytest.raises(ValueError, match="latency_ms"):
+            SplitPlant(robot, latency_ms=-1.0)
     np.testing.assert_array_equal(sp.q, q)
     assert sp.t == t
 
@@ -442,14 +443,15 @@ FROZEN_CASES = {
 }
 
 
-def _frozen_scenario(robot, home, effects: FacilityEffects, latency_ms: float) -> np.ndarray:
+def _frozen_scenario(robot, home, effects: FacilityEffects, latency_ms: float, plant=SplitPlant) -> np.ndarray:
     """1 s: 3-D pose, base twist, PD joint motion, damping + bias base wrench, two contact pushes (with torque)."""
     quat = pin.Quaternion(pin.rpy.rpyToMatrix(0.3, -0.2, 0.5)).coeffs()
     q0 = robot.configuration(home, np.array([0.1, 0.2, 0.3]), quat)
     v0 = np.zeros(robot.nv)
     v0[:6] = [0.01, -0.02, 0.005, 0.02, -0.01, 0.03]
     push = np.array([40.0, 5.0, -3.0, 0.5, -0.2, 0.3])
-    sp = SplitPlant(robot, q0, v0, effects=effects, latency_ms=latency_ms)
+    sp = plant(robot, q0, v0, effects=effects, latency_ms=latency_ms) if latency_ms else plant(robot, q0, v0,
+                                                                                              effects=effects)
     wb = np.zeros(6)
     for k in range(1000):
         t = k * 1e-3
@@ -458,8 +460,8 @@ def _frozen_scenario(robot, home, effects: FacilityEffects, latency_ms: float) -
             wb = np.concatenate([-50.0 * tw[:3], -20.0 * tw[3:]]) + np.array([1.0, 2.0, 0.0, 0.1, 0.0, 0.0])
         js = sp.joint_state
         sp.step(_pd(home, t, js.position, js.velocity), wb, push if (0.3 <= t < 0.6 or 0.9 <= t < 0.95) else None)
-    return np.concatenate([sp.q, sp.v, sp.satellite.momentum, sp.odometry.twist, sp.joint_state.position,
-                           sp.arm.friction_state])
+    return np.concatenate([sp.q, sp.v, sp.momentum, sp.odometry.twist, sp.joint_state.position,
+                           sp.friction_state])
 
 
 @pytest.mark.parametrize("case", list(FROZEN_CASES))
@@ -467,6 +469,16 @@ def test_optimised_plant_matches_the_frozen_trajectory(robot, home, case):
     got = _frozen_scenario(robot, home, *FROZEN_CASES[case])
     # Measured: <= 4e-15 (rounding of the reordered products; momentum ~20 N s). 1e-12 leaves room for another
     # BLAS/CPU, and is far below any change of the algorithm (a different integration rule moves q by >1e-9).
+    np.testing.assert_allclose(got, FROZEN[case], rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", [c for c, (_, latency) in FROZEN_CASES.items() if latency == 0.0])
+def test_native_plant_matches_the_frozen_trajectory(robot, home, case, native_built):
+    from satellite_sim.native import NativeSplitPlant
+
+    got = _frozen_scenario(robot, home, *FROZEN_CASES[case], plant=NativeSplitPlant)
+    # The C++ twin of the same algorithm (satellite_sim/native/split_core.cpp), with Eigen's products in place of
+    # numpy's: measured 7e-15 (ideal), 4e-15 (facility).
     np.testing.assert_allclose(got, FROZEN[case], rtol=0.0, atol=1e-12)
 
 

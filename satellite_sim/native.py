@@ -1,0 +1,431 @@
+"""The native split plant: :class:`satellite_sim.plant.SplitPlant` with its step in C++, for fast offline runs.
+
+:class:`NativeSplitPlant` has the interface of :class:`~satellite_sim.plant.SplitPlant` (``step``,
+``joint_state``, ``odometry``, ``true_state``, ``q``, ``v``, ``t``, ``satellite_tick``, ``command_base``,
+``base_wrench``) and follows its arithmetic operation for operation (``satellite_sim/native/split_core.cpp``
+names the Python method each function follows; ``test/test_native_plant.py`` checks the trajectories agree).
+It covers the offline plant with no message latency, which is what :func:`satellite_sim.experiment.run_offline`,
+sweeps and ``bench/plant.py`` run; a latency (and the nodes, which run the two parts in two processes) use the
+Python parts. The measurement noise is drawn here, in Python, from the same generators and in the same order
+as the Python parts draw it.
+
+The C++ is compiled against the Pinocchio that ``pin`` installed (its headers and ``libpinocchio_default``;
+the Eigen headers come from ``cmeel-eigen``) the first time it is needed, with the machine's ``g++``, and kept in
+a cache keyed by the source, the flags and the Pinocchio version: ``$SPACE_ROBOT_NATIVE_CACHE``, else
+``$XDG_CACHE_HOME/space_robot_control/native``, else ``~/.cache/space_robot_control/native``. The compile
+takes 1-4 minutes on this 2-core machine (``space-robot build-native`` does it ahead). Concurrent first uses
+wait for one compile (a file lock). :func:`make_split_plant` with ``backend="auto"`` falls back to the Python
+plant, saying why once, when there is no compiler or the compile fails; ``SPACE_ROBOT_NATIVE=0`` turns the native
+plant off.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import fcntl
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from satellite_sim.effects import FacilityEffects
+from satellite_sim.plant import BaseOdometry, JointStateMeasurement, SplitPlant, _check_vec, initial_momentum
+from space_robot_control.model import SpaceRobotModel, SpaceRobotState
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
+INTERFACE_VERSION = 1
+"""Of the C interface (``sp_version()``)."""
+DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
+           "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
+"""The compile definitions ``libpinocchio_default`` was built with (its CMake config's
+``INTERFACE_COMPILE_DEFINITIONS``): the Boost variant of the joint models must have the library's layout."""
+CXXFLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-w")
+"""No ``-march=native``: Eigen's alignment must match the library's (built for baseline x86-64)."""
+_JOINT_TYPES = {"JointModelFreeFlyer": 0, "JointModelRX": 1, "JointModelRY": 2, "JointModelRZ": 3,
+                "JointModelRevoluteUnaligned": 4}
+
+
+class NativeUnavailableError(RuntimeError):
+    """The native plant cannot be had here (no compiler, a compile error, a model it does not cover)."""
+
+
+# ---------------------------------------------------------------------------------------------------------- build
+def pinocchio_prefix() -> Path:
+    """The install prefix of the ``pin`` wheel (``.../site-packages/cmeel.prefix``): its headers and libraries."""
+    return Path(pin.__file__).resolve().parents[4]
+
+
+def cache_dir() -> Path:
+    """Where compiled cores are kept (see the module docstring)."""
+    env = os.environ.get("SPACE_ROBOT_NATIVE_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "space_robot_control" / "native"
+
+
+def compile_command(out: Path) -> list[str]:
+    """The ``g++`` command that builds the core into ``out``."""
+    prefix = pinocchio_prefix()
+    inc, lib = prefix / "include", prefix / "lib"
+    return ["g++", *CXXFLAGS, *(f"-D{d}" for d in DEFINES), f"-I{inc}", f"-I{inc / 'eigen3'}", str(SOURCE),
+            "-o", str(out), f"-L{lib}", "-lpinocchio_default", f"-Wl,-rpath,{lib}"]
+
+
+def library_path() -> Path:
+    """The cached library for this source, these flags and this Pinocchio (it may not exist yet)."""
+    key = hashlib.sha256()
+    key.update(SOURCE.read_bytes())
+    key.update(repr((compile_command(Path("out")), pin.__version__, sys.platform)).encode())
+    return cache_dir() / f"split_core-{key.hexdigest()[:16]}.so"
+
+
+def build(verbose: bool = False) -> Path:
+    """Compile the core if it is not in the cache; return the library's path. ``NativeUnavailableError`` on failure.
+
+    The compile goes to a temporary file renamed into place, under a file lock: a concurrent process waits for
+    it and then finds the library.
+    """
+    path = library_path()
+    if path.is_file():
+        return path
+    if shutil.which("g++") is None:
+        raise NativeUnavailableError("no g++ on PATH")
+    inc = pinocchio_prefix() / "include"
+    for needed in (inc / "pinocchio" / "algorithm" / "aba.hpp", inc / "eigen3" / "Eigen" / "Core"):
+        if not needed.is_file():
+            raise NativeUnavailableError(f"header not found: {needed} (is cmeel-eigen installed?)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():  # another process built it while this one waited
+            return path
+        fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=path.parent)
+        os.close(fd)
+        try:
+            cmd = compile_command(Path(tmp))
+            if verbose:
+                print(" ".join(cmd), file=sys.stderr)
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                tail = "\n".join(proc.stderr.strip().splitlines()[-20:])
+                raise NativeUnavailableError(f"g++ failed ({proc.returncode}):\n{tail}")
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return path
+
+
+_LIB: ctypes.CDLL | None = None
+
+
+def load() -> ctypes.CDLL:
+    """The core's library, built if needed (``NativeUnavailableError`` if it cannot be)."""
+    global _LIB
+    if _LIB is None:
+        lib = ctypes.CDLL(str(build()))
+        lib.sp_version.restype = ctypes.c_int
+        if lib.sp_version() != INTERFACE_VERSION:
+            raise NativeUnavailableError(f"interface version {lib.sp_version()}, expected {INTERFACE_VERSION}")
+        lib.sp_error.restype = ctypes.c_char_p
+        lib.sp_create.restype = ctypes.c_void_p
+        lib.sp_create.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        lib.sp_step.restype = ctypes.c_int
+        lib.sp_step.argtypes = [ctypes.c_void_p, ctypes.c_int]
+        lib.sp_command.restype = None
+        lib.sp_command.argtypes = [ctypes.c_void_p, ctypes.c_int]
+        lib.sp_destroy.restype = None
+        lib.sp_destroy.argtypes = [ctypes.c_void_p]
+        lib.sp_time_calls.restype = None
+        lib.sp_time_calls.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+        _LIB = lib
+    return _LIB
+
+
+def available() -> tuple[bool, str]:
+    """``(True, library path)`` if the native plant can be used (building it if needed), else ``(False, why)``."""
+    if os.environ.get("SPACE_ROBOT_NATIVE", "1") == "0":
+        return False, "SPACE_ROBOT_NATIVE=0"
+    try:
+        load()
+    except (NativeUnavailableError, OSError) as exc:
+        return False, str(exc)
+    return True, str(library_path())
+
+
+# ---------------------------------------------------------------------------------------------------------- model
+def _model_arrays(robot: SpaceRobotModel) -> tuple[list[int], list[float]]:
+    """The joints, inertias, armature and ee frame of ``robot.model`` in ``sp_create``'s layout (no other data)."""
+    model = robot.model
+    if np.any(model.gravity.vector != 0.0):
+        raise NativeUnavailableError("the native plant assumes zero gravity")
+    ints: list[int] = []
+    reals: list[float] = []
+    for i in range(1, model.njoints):
+        joint = model.joints[i]
+        kind = _JOINT_TYPES.get(joint.shortname())
+        if kind is None:
+            raise NativeUnavailableError(f"joint {model.names[i]}: type {joint.shortname()} not covered")
+        ints += [int(model.parents[i]), kind]
+        inertia = model.inertias[i]
+        axis = np.asarray(joint.extract().axis) if kind == 4 else np.zeros(3)
+        reals += [*pin.SE3ToXYZQUAT(model.jointPlacements[i]), float(inertia.mass), *inertia.lever,
+                  *np.asarray(inertia.inertia).ravel(), *axis]
+    frame = model.frames[robot.ee_frame_id]
+    reals += [*model.armature, *pin.SE3ToXYZQUAT(frame.placement)]
+    return [model.njoints, model.nq, model.nv, 0, int(frame.parentJoint)] + [0] * 5 + ints, reals
+
+
+# ---------------------------------------------------------------------------------------------------------- plant
+class NativeSplitPlant:
+    """:class:`~satellite_sim.plant.SplitPlant` (no message latency) with its step in C++; the same interface.
+
+    Build it with :func:`make_split_plant`. ``NativeUnavailableError`` if the core cannot be built or does not cover
+    the model.
+    """
+
+    def __init__(
+        self,
+        robot: SpaceRobotModel,
+        q0: np.ndarray | None = None,
+        v0: np.ndarray | None = None,
+        effects: FacilityEffects | None = None,
+        arm_dt: float = 1e-3,
+        satellite_dt: float = 4e-3,
+    ) -> None:
+        """Start from the full state ``(q0, v0)`` (default: neutral, rest), as :class:`SplitPlant` does."""
+        lib = load()
+        ratio = satellite_dt / arm_dt if arm_dt > 0 else float("nan")
+        if not (np.isfinite(arm_dt) and arm_dt > 0 and np.isfinite(ratio) and abs(ratio - round(ratio)) < 1e-9
+                and ratio >= 1):
+            raise ValueError(f"satellite dt {satellite_dt} s must be a whole multiple of the arm dt {arm_dt} s")
+        q0 = robot.neutral() if q0 is None else robot.check_configuration(q0)
+        v0 = np.zeros(robot.nv) if v0 is None else robot.check_velocity(v0)
+        self.robot = robot
+        self.effects = e = effects if effects is not None else FacilityEffects()
+        self.ratio = round(ratio)
+        self.arm_dt = float(arm_dt)
+        self.satellite_dt = float(satellite_dt)
+        n, nq, nv = robot.n, robot.nq, robot.nv
+        ints, reals = _model_arrays(robot)
+        ints[3] = self.ratio
+        ints[5] = e.delay_steps("torque_delay", self.arm_dt)
+        ints[6] = e.delay_steps("wrench_delay", self.satellite_dt)
+        ints[7] = int(e.torque_limit is not None)
+        ints[8] = int(e.has_friction)
+        ints[9] = int(bool(np.any(e.friction_static > 0.0)))
+        lim = np.repeat([np.inf if e.base_force_limit is None else e.base_force_limit,
+                         np.inf if e.base_torque_limit is None else e.base_torque_limit], 3)
+        tau_max = e.torque_limit if e.torque_limit is not None else np.full(n, np.inf)
+        reals = [float(arm_dt), *reals, *tau_max, *(-lim), *lim, *(-e.friction_viscous), *e.friction_damping,
+                 float(e.friction_stiffness), *(e.friction_static / e.friction_stiffness),
+                 *initial_momentum(robot, q0, v0)]
+        sizes = {"q": nq, "v": nv, "z": n, "tau_in": n, "wb_in": 6, "w_in": 6, "tau_applied": n, "impulse": 6,
+                 "pose": 7, "h": 6, "twist": 6, "wb": 6}  # BufferLayout of split_core.cpp, in its order
+        self._buf = np.zeros(sum(sizes.values()))
+        views: dict[str, np.ndarray] = {}
+        i = 0
+        for name, size in sizes.items():
+            views[name] = self._buf[i : i + size]
+            i += size
+        self._views = views
+        views["q"][:] = q0
+        views["v"][:] = v0
+        self._ints = np.array(ints, dtype=np.intc)
+        self._reals = np.array(reals, dtype=np.float64)
+        handle = lib.sp_create(self._ints.ctypes.data, self._reals.ctypes.data, self._buf.ctypes.data)
+        if not handle:
+            raise NativeUnavailableError(f"sp_create: {lib.sp_error().decode()}")
+        self._handle = handle
+        self._lib = lib
+        self._step_fn = lib.sp_step
+        self._tau_in, self._wb_in, self._w_in = views["tau_in"], views["wb_in"], views["w_in"]
+        self.steps = 0
+        # measurement noise: the Python parts' generators, drawn in their order (ArmPart._draw_noise, ...)
+        self._joint_noise = e.has_joint_noise
+        self._arm_rng = e.rng(0)
+        self._noise_p = np.zeros(n)
+        self._noise_v = np.zeros(n)
+        self._draw_joint_noise()
+        self._base_noise = e.has_base_noise
+        self._sat_rng = e.rng(1)
+        self._odom_std = np.repeat([e.base_position_noise, e.base_attitude_noise, e.base_linear_velocity_noise,
+                                    e.base_angular_velocity_noise], 3)
+        self._odom_noise = np.zeros(12)
+        self._draw_base_noise()
+        self.odometry: BaseOdometry = self._odometry(0.0)
+        """Latest measured base state (``/satellite/odom``), updated every satellite step."""
+
+    def __copy__(self) -> NativeSplitPlant:
+        raise TypeError("a NativeSplitPlant cannot be copied (its state lives in the C++ core); make another")
+
+    def __deepcopy__(self, memo: dict[int, object]) -> NativeSplitPlant:
+        raise TypeError("a NativeSplitPlant cannot be copied (its state lives in the C++ core); make another")
+
+    def __reduce__(self) -> tuple[object, ...]:
+        raise TypeError("a NativeSplitPlant cannot be pickled (its state lives in the C++ core)")
+
+    def time_calls(self, reps: int = 2000) -> dict[str, float]:
+        """Mean wall time (us) of one call of each Pinocchio function the native step makes (``bench/plant.py``)."""
+        out = np.zeros(5)
+        self._lib.sp_time_calls(self._handle, int(reps), out.ctypes.data)
+        return dict(zip(("aba", "crba", "computeFrameJacobian", "integrate", "exp6"), out.tolist(), strict=True))
+
+    def __del__(self) -> None:
+        handle = getattr(self, "_handle", None)
+        if handle:
+            self._lib.sp_destroy(handle)
+            self._handle = None
+
+    # ------------------------------------------------------------------ noise (as ArmPart / SatellitePart)
+    def _draw_joint_noise(self) -> None:
+        e = self.effects
+        if e.joint_position_noise > 0.0:
+            self._noise_p = self._arm_rng.normal(0.0, e.joint_position_noise, self.robot.n)
+        if e.joint_velocity_noise > 0.0:
+            self._noise_v = self._arm_rng.normal(0.0, e.joint_velocity_noise, self.robot.n)
+
+    def _draw_base_noise(self) -> None:
+        if self._base_noise:
+            self._odom_noise = self._sat_rng.normal(0.0, 1.0, 12) * self._odom_std
+
+    def _odometry(self, t: float) -> BaseOdometry:
+        """SatellitePart.odometry."""
+        views, nz = self._views, self._odom_noise
+        pose = views["pose"]
+        quat = pose[3:7]
+        if self.effects.base_attitude_noise > 0.0:
+            quat = (pin.Quaternion(quat) * pin.Quaternion(pin.exp3(nz[3:6]))).coeffs().copy()
+        else:
+            quat = quat.copy()
+        return BaseOdometry(t, pose[:3] + nz[:3], quat, views["twist"] + nz[6:])
+
+    # ------------------------------------------------------------------ SplitPlant's interface
+    @property
+    def t(self) -> float:
+        """Simulated time (s)."""
+        return self.steps * self.arm_dt
+
+    @property
+    def satellite_tick(self) -> bool:
+        """True if the next :meth:`step` latches ``base_wrench`` (``t`` is a multiple of the satellite step)."""
+        return self.steps % self.ratio == 0
+
+    @property
+    def joint_state(self) -> JointStateMeasurement:
+        """Latest measured joint state (``/arm/joint_states``), 1 kHz."""
+        views = self._views
+        return JointStateMeasurement(self.t, views["q"][7:] + self._noise_p, views["v"][6:] + self._noise_v,
+                                     views["tau_applied"].copy())
+
+    def true_state(self) -> SpaceRobotState:
+        """The true state at ``t`` (the arm's; its base equals the satellite's at each tick)."""
+        return self.robot.state(self.q, self.v, check=False)
+
+    @property
+    def q(self) -> np.ndarray:
+        """True configuration (copy)."""
+        return self._views["q"].copy()
+
+    @property
+    def v(self) -> np.ndarray:
+        """True velocity (copy)."""
+        return self._views["v"].copy()
+
+    @property
+    def friction_state(self) -> np.ndarray:
+        """Bristle deflections ``z`` of the stiction model (rad); a copy."""
+        return self._views["z"].copy()
+
+    @property
+    def momentum(self) -> np.ndarray:
+        """Total momentum ``H = [P; L_O]`` (world axes, about the world origin) at the last tick; a copy."""
+        return self._views["h"].copy()
+
+    @property
+    def base_wrench(self) -> np.ndarray:
+        """The base wrench the satellite applies from its last tick (after delay and saturation); a copy."""
+        return self._views["wb"].copy()
+
+    def command_base(self, base_wrench: np.ndarray | None = None) -> None:
+        """The satellite's command at a tick after which no step follows (the end of a run)."""
+        w = _check_vec(base_wrench, 6, "base_wrench")
+        if w is not None:
+            self._wb_in[:] = w
+        self._lib.sp_command(self._handle, int(w is not None))
+
+    def step(
+        self,
+        tau: np.ndarray | None = None,
+        base_wrench: np.ndarray | None = None,
+        contact_wrench: np.ndarray | None = None,
+    ) -> None:
+        """:meth:`SplitPlant.step`: one arm step (1 ms). Bad input raises ``ValueError`` and changes nothing."""
+        tau = _check_vec(tau, self.robot.n, "tau")
+        contact_wrench = _check_vec(contact_wrench, 6, "contact_wrench")
+        base_wrench = _check_vec(base_wrench, 6, "base_wrench")
+        flags = 0
+        if tau is not None:
+            self._tau_in[:] = tau
+            flags = 1
+        if base_wrench is not None and self.steps % self.ratio == 0:
+            self._wb_in[:] = base_wrench
+            flags |= 2
+        if contact_wrench is not None:
+            self._w_in[:] = contact_wrench
+            flags |= 4
+        advanced = self._step_fn(self._handle, flags)
+        self.steps += 1
+        if self._joint_noise:
+            self._draw_joint_noise()
+        if advanced:
+            self._draw_base_noise()
+            self.odometry = self._odometry(self.t)
+
+
+_FALLBACK_SAID: set[str] = set()
+
+
+def make_split_plant(
+    robot: SpaceRobotModel,
+    q0: np.ndarray | None = None,
+    v0: np.ndarray | None = None,
+    effects: FacilityEffects | None = None,
+    arm_dt: float = 1e-3,
+    satellite_dt: float = 4e-3,
+    latency_ms: float = 0.0,
+    backend: str = "auto",
+) -> SplitPlant | NativeSplitPlant:
+    """The offline split plant of ``backend``.
+
+    ``"native"``: :class:`NativeSplitPlant` (:class:`NativeUnavailableError` if it cannot be had); ``"python"``:
+    :class:`SplitPlant`; ``"auto"``: native if it can be had and there is no message latency, else Python (saying
+    why, once, in the log).
+    """
+    if backend not in ("auto", "native", "python"):
+        raise ValueError(f"backend must be 'auto', 'native' or 'python', got {backend!r}")
+    if backend == "native" or (backend == "auto" and latency_ms == 0.0):
+        if latency_ms != 0.0:
+            raise NativeUnavailableError("the native plant has no message latency; use backend='python'")
+        ok, why = available() if backend == "auto" else (True, "")
+        if ok:
+            try:
+                return NativeSplitPlant(robot, q0, v0, effects, arm_dt, satellite_dt)
+            except NativeUnavailableError as exc:
+                if backend == "native":
+                    raise
+                why = str(exc)
+        if why not in _FALLBACK_SAID:
+            _FALLBACK_SAID.add(why)
+            log.warning("native split plant unavailable (%s): using the Python one", why.splitlines()[0])
+    return SplitPlant(robot, q0, v0, effects, arm_dt, satellite_dt, latency_ms)

@@ -1,0 +1,506 @@
+// The native core of the offline split plant: satellite_sim/plant.py's SplitPlant.step with no message latency,
+// the same arithmetic in C++ against Pinocchio (the libpinocchio wheel that `pin` installs).
+//
+// What it is: ArmPart._step (the 13-DoF RK4 with pinocchio::aba in the WORLD convention; the three variants:
+// free, contact wrench J^T w at ee_link, joint friction with or without the bristle state z), ArmPart.receive
+// (re-anchoring: base pose := the satellite's, base twist rebuilt from its momentum), SatellitePart._command
+// (delay FIFO, saturation), SatellitePart.receive and SatellitePart.advance (Heun's trapezoid on SE(3) x R^6 per
+// 1 ms joint sample, the base twist rebuilt from the momentum at both ends). The Python classes are the
+// reference, and their docstrings the documentation: every function here names the one it follows, and
+// test/test_native_plant.py checks that the two give the same trajectory. The measurement noise is not here:
+// it touches only what is published, and satellite_sim/native.py draws it from the same generators as Python.
+//
+// Frames and units as in plant.py: base twist [v_b; w_b] in base_link; momentum H = [P; L_O] with world axes
+// about the world origin (N s, N m s); base wrench [f_b; tau_b] in base_link at the base origin; contact wrench
+// at the ee_link origin with world axes.
+//
+// Interface: plain C (loaded with ctypes). Python owns one float64 buffer that holds the state it reads and the
+// inputs it writes (the layout is BufferLayout below, mirrored by satellite_sim/native.py); the calls take no
+// other arrays, so that a step costs one ctypes call.
+
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <exception>
+#include <string>
+#include <vector>
+
+#include "pinocchio/multibody.hpp"
+#include "pinocchio/spatial.hpp"
+#include "pinocchio/algorithm/aba.hpp"
+#include "pinocchio/algorithm/crba.hpp"
+#include "pinocchio/algorithm/frames.hpp"
+#include "pinocchio/algorithm/joint-configuration.hpp"
+
+namespace pin = pinocchio;
+
+namespace {
+
+using VecX = Eigen::VectorXd;
+using Vec3 = Eigen::Vector3d;
+using Vec6 = Eigen::Matrix<double, 6, 1>;
+using Vec7 = Eigen::Matrix<double, 7, 1>;
+using Mat6 = Eigen::Matrix<double, 6, 6>;
+using Mat6X = Eigen::Matrix<double, 6, Eigen::Dynamic>;
+using Map = Eigen::Map<Eigen::VectorXd>;
+// What libpinocchio_default instantiates aba and crba for: calls with these argument types use the library's
+// code (the one Python calls) and are not compiled again here (that took most of the compile time)
+using CRef = Eigen::Ref<const Eigen::VectorXd>;
+
+constexpr int kVersion = 1;  // of this interface; satellite_sim/native.py checks it
+constexpr double kRk4[4] = {1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0};
+
+std::string g_error;  // the last error, for sp_error()
+
+// pin.XYZQUATToSE3: [p; x y z w] (as its binding: the quaternion's matrix, not normalised)
+pin::SE3 se3_from_pose(const double* p) {
+  const Eigen::Map<const Eigen::Quaterniond> quat(p + 3);
+  return pin::SE3(quat.matrix(), Vec3(p[0], p[1], p[2]));
+}
+
+// plant._normalised_pose: pin.SE3ToXYZQUAT with the quaternion re-normalised
+void normalised_pose(const pin::SE3& g, double* out) {
+  const Eigen::Quaterniond quat(g.rotation());  // as the binding of pin.SE3ToXYZQUAT does it
+  const Vec3& p = g.translation();
+  const double x = quat.x(), y = quat.y(), z = quat.z(), w = quat.w();
+  const double s = std::sqrt(x * x + y * y + z * z + w * w);
+  out[0] = p[0]; out[1] = p[1]; out[2] = p[2];
+  out[3] = x / s; out[4] = y / s; out[5] = z / s; out[6] = w / s;
+}
+
+struct Core {
+  // ------------------------------------------------------------------ model
+  pin::Model model;
+  pin::Data arm_data, sat_data;
+  int nq = 0, nv = 0, n = 0, ratio = 0;
+  double adt = 0.0;
+  pin::FrameIndex fid = 0;
+
+  // ------------------------------------------------------------------ the Python-owned buffer (BufferLayout)
+  Map q{nullptr, 0}, v{nullptr, 0}, z{nullptr, 0};   // arm: true state, bristle deflections
+  Map tau_in{nullptr, 0}, wb_in{nullptr, 0}, w_in{nullptr, 0};  // inputs of the next call
+  Map tau_applied{nullptr, 0};                        // arm: torque applied over the last step
+  Map impulse{nullptr, 0};                            // arm: contact impulse of the last step
+  Map pose{nullptr, 0}, h{nullptr, 0}, twist{nullptr, 0}, wb{nullptr, 0};  // satellite: at its tick; applied wrench
+
+  // ------------------------------------------------------------------ arm
+  long arm_steps = 0;
+  VecX gen, fbuf, qs, k[4], x[4];
+  Mat6X jac;
+  Eigen::Matrix<double, 4, 3> ee;
+  std::vector<VecX> tau_fifo;
+  std::size_t tau_head = 0;
+  bool clip = false, friction = false, stiction = false;
+  VecX tau_max, neg_b, sigma1, zmax;
+  double sigma0 = 0.0;
+
+  // ------------------------------------------------------------------ satellite
+  long sat_steps = 0;
+  double pose_f[7] = {0, 0, 0, 0, 0, 0, 1};
+  Vec6 h_f = Vec6::Zero();
+  std::vector<Vec6> wb_fifo;
+  std::size_t wb_head = 0;
+  Vec6 wb_min, wb_max;
+  bool wb_nonzero = false;
+  pin::Force fw;
+  // the joint samples of the current period: index s = j - (first sample of the period), 0..ratio
+  std::vector<VecX> sample_q, sample_qd;
+  std::vector<Vec6> sample_imp;
+  std::vector<char> sample_has_imp;
+  std::vector<Mat6> block_inv;  // SatellitePart._mass_blocks: M_b^-1 ...
+  std::vector<Vec6> block_c;    // ... and M_b^-1 M_bm qdot
+  std::vector<char> block_ok;
+  VecX qbuf;
+
+  // ================================================================== arm (ArmPart)
+  // ArmPart.receive with no lag: base pose := the satellite's, twist from its momentum and the own joint state
+  void arm_receive() {
+    const pin::SE3 g_s = se3_from_pose(pose_f);
+    const Eigen::MatrixXd& M = pin::crba(model, arm_data, CRef(q), pin::Convention::LOCAL);
+    const Mat6 mb_inv = arm_data.Ycrb[1].inverse();
+    normalised_pose(g_s, q.data());
+    const Vec6 hb = g_s.toActionMatrix().transpose() * h_f;
+    v.head<6>() = mb_inv * (hb - M.topRightCorner(6, n) * v.tail(n));
+    gen.head<6>() = wb;
+  }
+
+  // ArmPart._step on the inputs in the buffer
+  void arm_step(bool has_tau, bool has_w) {
+    if (has_w && !w_in.any()) has_w = false;
+    VecX tau = has_tau ? VecX(tau_in) : VecX::Zero(n);
+    if (!tau_fifo.empty()) {  // the deque: append the new command, pop the oldest
+      tau.swap(tau_fifo[tau_head]);
+      tau_head = (tau_head + 1) % tau_fifo.size();
+    }
+    if (clip) tau = tau.cwiseMax(-tau_max).cwiseMin(tau_max);
+    tau_applied = tau;
+    gen.tail(n) = tau;
+    if (!friction) {
+      if (has_w) rk4_contact(); else rk4();
+    } else {
+      rk4_general(has_w);
+    }
+    ++arm_steps;
+  }
+
+  const VecX& aba(const CRef& qq, const CRef& vv, const CRef& f) {
+    return pin::aba(model, arm_data, qq, vv, f, pin::Convention::WORLD);
+  }
+
+  // J^T w of the contact at qq into fbuf (fbuf = gen + J^T w); the ee_link position into ee.row(stage)
+  void contact_force(const VecX& qq, int stage) {
+    pin::computeFrameJacobian(model, arm_data, qq, fid, pin::LOCAL_WORLD_ALIGNED, jac);
+    fbuf.noalias() = gen + jac.transpose() * w_in;
+    ee.row(stage) = arm_data.oMf[fid].translation().transpose();
+  }
+
+  // ArmPart._rk4
+  void rk4() {
+    const double dt = adt, h2 = 0.5 * adt;
+    const VecX q0 = q, v0 = v;
+    k[0] = aba(q0, v0, gen);
+    x[1] = v0 + h2 * k[0];
+    pin::integrate(model, q0, (h2 * v0).eval(), qs);
+    k[1] = aba(qs, x[1], gen);
+    x[2] = v0 + h2 * k[1];
+    pin::integrate(model, q0, (h2 * x[1]).eval(), qs);
+    k[2] = aba(qs, x[2], gen);
+    x[3] = v0 + dt * k[2];
+    pin::integrate(model, q0, (dt * x[2]).eval(), qs);
+    k[3] = aba(qs, x[3], gen);
+    finish(q0, v0);
+    impulse.setZero();
+  }
+
+  void finish(const VecX& q0, const VecX& v0) {
+    const double dt = adt;
+    const VecX dq = (kRk4[0] * dt) * v0 + (kRk4[1] * dt) * x[1] + (kRk4[2] * dt) * x[2] + (kRk4[3] * dt) * x[3];
+    pin::integrate(model, q0, dq, qs);
+    q = qs;
+    v = v0 + (kRk4[0] * dt) * k[0] + (kRk4[1] * dt) * k[1] + (kRk4[2] * dt) * k[2] + (kRk4[3] * dt) * k[3];
+  }
+
+  // the contact impulse of a step about the world origin: [f; pbar x f + tau] dt, pbar the RK4 mean of ee
+  void contact_impulse() {
+    const Vec3 pbar = kRk4[0] * ee.row(0) + kRk4[1] * ee.row(1) + kRk4[2] * ee.row(2) + kRk4[3] * ee.row(3);
+    impulse = w_in * adt;
+    const Vec3 f = impulse.head<3>();
+    impulse.tail<3>() += pbar.cross(f);
+  }
+
+  // ArmPart._rk4_contact
+  void rk4_contact() {
+    const double dt = adt, h2 = 0.5 * adt;
+    const VecX q0 = q, v0 = v;
+    contact_force(q0, 0);
+    k[0] = aba(q0, v0, fbuf);
+    x[1] = v0 + h2 * k[0];
+    pin::integrate(model, q0, (h2 * v0).eval(), qs);
+    contact_force(qs, 1);
+    k[1] = aba(qs, x[1], fbuf);
+    x[2] = v0 + h2 * k[1];
+    pin::integrate(model, q0, (h2 * x[1]).eval(), qs);
+    contact_force(qs, 2);
+    k[2] = aba(qs, x[2], fbuf);
+    x[3] = v0 + dt * k[2];
+    pin::integrate(model, q0, (dt * x[2]).eval(), qs);
+    contact_force(qs, 3);
+    k[3] = aba(qs, x[3], fbuf);
+    finish(q0, v0);
+    contact_impulse();
+  }
+
+  // ArmPart._rk4_general, the stage derivative `acc`: of [v; z] with stiction, else of v
+  VecX acc(const VecX& qq, const VecX& xs, bool has_w, int stage) {
+    if (has_w) contact_force(qq, stage); else fbuf = gen;
+    if (stiction) {
+      const auto zs = xs.tail(n);
+      const auto qd = xs.segment(6, n);
+      VecX zd(n);
+      for (int i = 0; i < n; ++i)
+        zd[i] = (std::abs(zs[i]) >= zmax[i] && zs[i] * qd[i] >= 0.0) ? 0.0 : qd[i];  // saturated: z' = 0
+      fbuf.tail(n) = (fbuf.tail(n) + (neg_b.cwiseProduct(qd) - sigma0 * zs)) - sigma1.cwiseProduct(zd);
+      VecX out(nv + n);
+      out.head(nv) = aba(qq, xs.head(nv), fbuf);
+      out.tail(n) = zd;
+      return out;
+    }
+    fbuf.tail(n) += neg_b.cwiseProduct(xs.tail(n));
+    return aba(qq, xs, fbuf);
+  }
+
+  // ArmPart._rk4_general
+  void rk4_general(bool has_w) {
+    const double dt = adt, h2 = 0.5 * adt;
+    const VecX q0 = q;
+    VecX x0(stiction ? nv + n : nv);
+    x0.head(nv) = v;
+    if (stiction) x0.tail(n) = z;
+    k[0] = acc(q0, x0, has_w, 0);
+    x[1] = x0 + h2 * k[0];
+    pin::integrate(model, q0, (h2 * x0.head(nv)).eval(), qs);
+    k[1] = acc(qs, x[1], has_w, 1);
+    x[2] = x0 + h2 * k[1];
+    pin::integrate(model, q0, (h2 * x[1].head(nv)).eval(), qs);
+    k[2] = acc(qs, x[2], has_w, 2);
+    x[3] = x0 + dt * k[2];
+    pin::integrate(model, q0, (dt * x[2].head(nv)).eval(), qs);
+    k[3] = acc(qs, x[3], has_w, 3);
+    const VecX dq = (kRk4[0] * dt) * x0.head(nv) + (kRk4[1] * dt) * x[1].head(nv) +
+                    (kRk4[2] * dt) * x[2].head(nv) + (kRk4[3] * dt) * x[3].head(nv);
+    pin::integrate(model, q0, dq, qs);
+    q = qs;
+    const VecX x_new = x0 + (kRk4[0] * dt) * k[0] + (kRk4[1] * dt) * k[1] + (kRk4[2] * dt) * k[2] +
+                       (kRk4[3] * dt) * k[3];
+    v = x_new.head(nv);
+    if (stiction) z = x_new.tail(n).cwiseMax(-zmax).cwiseMin(zmax);
+    if (has_w) contact_impulse(); else impulse.setZero();
+  }
+
+  // ================================================================== satellite (SatellitePart)
+  // SatellitePart._command on the wrench in the buffer (or zero)
+  void sat_command(bool has_wb) {
+    Vec6 cmd = has_wb ? Vec6(wb_in) : Vec6::Zero();
+    if (!wb_fifo.empty()) {
+      cmd.swap(wb_fifo[wb_head]);
+      wb_head = (wb_head + 1) % wb_fifo.size();
+    }
+    wb = cmd.cwiseMax(wb_min).cwiseMin(wb_max);
+    wb_nonzero = wb.any();
+    fw = pin::Force(Vec6(wb));
+  }
+
+  // SatellitePart.receive of the arm's new sample (its index in the period: s)
+  void sat_receive(int s) {
+    sample_q[s] = q.tail(n);
+    sample_qd[s] = v.tail(nv - 6);
+    sample_has_imp[s] = impulse.any();
+    if (sample_has_imp[s]) sample_imp[s] = impulse;
+    block_ok[s] = 0;
+  }
+
+  // SatellitePart._mass_blocks
+  void mass_blocks(int s) {
+    if (block_ok[s]) return;
+    qbuf.tail(n) = sample_q[s];
+    const Eigen::MatrixXd& M = pin::crba(model, sat_data, CRef(qbuf), pin::Convention::LOCAL);
+    block_inv[s] = sat_data.Ycrb[1].inverse();
+    block_c[s] = block_inv[s] * (M.topRightCorner(6, n) * sample_qd[s]);
+    block_ok[s] = 1;
+  }
+
+  // SatellitePart._twist_at
+  Vec6 twist_at(int s, const pin::SE3& g, const Vec6& hh) {
+    mass_blocks(s);
+    return block_inv[s] * (g.toActionMatrix().transpose() * hh) - block_c[s];
+  }
+
+  // SatellitePart._interval
+  void interval(int s, pin::SE3& g, Vec6& hh) {
+    const double step = adt;
+    const Vec6 k_a = twist_at(s, g, hh);
+    const pin::SE3 g_p = g * pin::exp6(pin::Motion(Vec6(step * k_a)));
+    Vec6 w_a, h_p = hh;
+    if (wb_nonzero) {
+      w_a = g.act(fw).toVector();
+      h_p = hh + step * w_a;
+    }
+    const bool has_imp = sample_has_imp[s + 1];
+    if (has_imp) h_p = h_p + sample_imp[s + 1];
+    const Vec6 k_p = twist_at(s + 1, g_p, h_p);
+    const pin::SE3 g_new = g * pin::exp6(pin::Motion(Vec6((0.5 * step) * (k_a + k_p))));
+    if (wb_nonzero) hh = hh + (0.5 * step) * (w_a + g_p.act(fw).toVector());
+    if (has_imp) hh = hh + sample_imp[s + 1];
+    g = g_new;
+  }
+
+  // SatellitePart.advance with every sample of the step received
+  void sat_advance() {
+    pin::SE3 g = se3_from_pose(pose_f);
+    Vec6 hh = h_f;
+    for (int s = 0; s < ratio; ++s) interval(s, g, hh);
+    normalised_pose(g, pose_f);
+    h_f = hh;
+    for (int i = 0; i < 7; ++i) pose[i] = pose_f[i];
+    h = hh;
+    twist = twist_at(ratio, g, hh);
+    ++sat_steps;
+    // the tick's sample (and its mass blocks) starts the next period
+    sample_q[0] = sample_q[ratio];
+    sample_qd[0] = sample_qd[ratio];
+    block_inv[0] = block_inv[ratio];
+    block_c[0] = block_c[ratio];
+    block_ok[0] = block_ok[ratio];
+    for (int s = 1; s <= ratio; ++s) block_ok[s] = 0;
+  }
+
+  // ================================================================== SplitPlant.step (latency 0)
+  int step(int flags) {
+    const bool has_tau = flags & 1, has_wb = flags & 2, has_w = flags & 4;
+    if (arm_steps % ratio == 0) {
+      sat_command(has_wb);
+      arm_receive();
+    }
+    arm_step(has_tau, has_w);
+    const int s = static_cast<int>(arm_steps - sat_steps * ratio);
+    sat_receive(s);
+    if (s == ratio) {
+      sat_advance();
+      return 1;
+    }
+    return 0;
+  }
+};
+
+// BufferLayout: offsets into the Python-owned buffer (satellite_sim/native.py mirrors it)
+void bind_buffer(Core& c, double* b) {
+  const int nq = c.nq, nv = c.nv, n = c.n;
+  auto take = [&b](Map& m, int size) {
+    new (&m) Map(b, size);
+    b += size;
+  };
+  take(c.q, nq);
+  take(c.v, nv);
+  take(c.z, n);
+  take(c.tau_in, n);
+  take(c.wb_in, 6);
+  take(c.w_in, 6);
+  take(c.tau_applied, n);
+  take(c.impulse, 6);
+  take(c.pose, 7);
+  take(c.h, 6);
+  take(c.twist, 6);
+  take(c.wb, 6);
+}
+
+}  // namespace
+
+extern "C" {
+
+int sp_version() { return kVersion; }
+
+const char* sp_error() { return g_error.c_str(); }
+
+// Make a core. ints: [njoints, nq, nv, ratio, ee_parent_joint, torque_delay_steps, wrench_delay_steps, clip,
+// friction, stiction, then per joint 1..njoints-1: parent, type (0 free flyer, 1 RX, 2 RY, 3 RZ, 4 revolute
+// about `axis`)]. reals: [arm_dt, then per joint 1..njoints-1: placement (p, quat x y z w), mass, lever (3),
+// rotational inertia about the CoM (3x3 row-major), axis (3); armature (nv); ee placement (7); tau_max (n);
+// wb_min (6); wb_max (6); neg_b (n); sigma1 (n); sigma0; zmax (n); initial momentum (6)]. The buffer holds the
+// initial q, v (and z = 0) on entry and the applied wrench 0. Returns nullptr on an error (sp_error() says).
+void* sp_create(const int* ints, const double* reals, double* buffer) {
+  try {
+    auto* c = new Core();
+    const int njoints = ints[0];
+    c->ratio = ints[3];
+    c->adt = reals[0];
+    const double* r = reals + 1;
+    const int* ji = ints + 10;
+    for (int i = 1; i < njoints; ++i, ji += 2, r += 7 + 1 + 3 + 9 + 3) {
+      const int parent = ji[0], type = ji[1];
+      const pin::SE3 placement = se3_from_pose(r);
+      pin::JointModel jm;
+      switch (type) {
+        case 0: jm = pin::JointModelFreeFlyer(); break;
+        case 1: jm = pin::JointModelRX(); break;
+        case 2: jm = pin::JointModelRY(); break;
+        case 3: jm = pin::JointModelRZ(); break;
+        case 4: jm = pin::JointModelRevoluteUnaligned(Vec3(r[20], r[21], r[22])); break;
+        default: throw std::runtime_error("joint " + std::to_string(i) + ": unsupported type " + std::to_string(type));
+      }
+      const pin::JointIndex id = c->model.addJoint(parent, jm, placement, "joint_" + std::to_string(i));
+      Eigen::Matrix3d inertia;
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) inertia(a, b) = r[11 + 3 * a + b];
+      c->model.inertias[id] = pin::Inertia(r[7], Vec3(r[8], r[9], r[10]), inertia);
+    }
+    c->nq = c->model.nq;
+    c->nv = c->model.nv;
+    c->n = c->nv - 6;
+    if (c->nq != ints[1] || c->nv != ints[2]) throw std::runtime_error("model size differs from the Python model's");
+    const int nv = c->nv, n = c->n;
+    c->model.gravity.setZero();
+    c->model.armature = Eigen::Map<const VecX>(r, nv);
+    r += nv;
+    c->fid = c->model.addFrame(pin::Frame("ee_link", ints[4], se3_from_pose(r), pin::OP_FRAME));
+    r += 7;
+    c->tau_max = Eigen::Map<const VecX>(r, n); r += n;
+    c->wb_min = Eigen::Map<const Vec6>(r); r += 6;
+    c->wb_max = Eigen::Map<const Vec6>(r); r += 6;
+    c->neg_b = Eigen::Map<const VecX>(r, n); r += n;
+    c->sigma1 = Eigen::Map<const VecX>(r, n); r += n;
+    c->sigma0 = *r++;
+    c->zmax = Eigen::Map<const VecX>(r, n); r += n;
+    c->h_f = Eigen::Map<const Vec6>(r); r += 6;
+    c->clip = ints[7] != 0;
+    c->friction = ints[8] != 0;
+    c->stiction = ints[9] != 0;
+    c->tau_fifo.assign(ints[5], VecX::Zero(n));
+    c->wb_fifo.assign(ints[6], Vec6::Zero());
+
+    c->arm_data = pin::Data(c->model);
+    c->sat_data = pin::Data(c->model);
+    bind_buffer(*c, buffer);
+    c->gen = VecX::Zero(nv);
+    c->fbuf = VecX::Zero(nv);
+    c->qs = VecX::Zero(c->nq);
+    c->jac = Mat6X::Zero(6, nv);
+    c->ee.setZero();
+    c->qbuf = pin::neutral(c->model);
+    for (int i = 0; i < 7; ++i) c->pose_f[i] = c->q[i];
+    const int ns = c->ratio + 1;
+    c->sample_q.assign(ns, VecX::Zero(n));
+    c->sample_qd.assign(ns, VecX::Zero(n));
+    c->sample_imp.assign(ns, Vec6::Zero());
+    c->sample_has_imp.assign(ns, 0);
+    c->block_inv.assign(ns, Mat6::Zero());
+    c->block_c.assign(ns, Vec6::Zero());
+    c->block_ok.assign(ns, 0);
+    c->sample_q[0] = c->q.tail(n);
+    c->sample_qd[0] = c->v.tail(n);
+    for (int i = 0; i < 7; ++i) c->pose[i] = c->pose_f[i];
+    c->h = c->h_f;
+    c->twist = c->v.head<6>();
+    c->wb.setZero();
+    c->fw = pin::Force::Zero();
+    return c;
+  } catch (const std::exception& e) {
+    g_error = e.what();
+    return nullptr;
+  }
+}
+
+// One arm step (1 ms) of SplitPlant.step; flags: 1 tau_in holds a torque (else none), 2 wb_in a base wrench,
+// 4 w_in a contact wrench. Returns 1 if the satellite advanced (a new tick: pose, h, twist updated), else 0.
+int sp_step(void* core, int flags) { return static_cast<Core*>(core)->step(flags); }
+
+// SatellitePart.command at a tick with no arm step after it (the end of a run): the wrench applied from there.
+void sp_command(void* core, int has_wb) { static_cast<Core*>(core)->sat_command(has_wb != 0); }
+
+void sp_destroy(void* core) { delete static_cast<Core*>(core); }
+
+// For bench/plant.py: the mean wall time (us) of one call of each Pinocchio function the step makes, at the
+// core's present state, over `reps` calls each: out = [aba, crba, computeFrameJacobian, integrate, exp6].
+// Changes only scratch data (the next step recomputes everything it reads).
+void sp_time_calls(void* core, int reps, double* out) {
+  auto& c = *static_cast<Core*>(core);
+  using clock = std::chrono::steady_clock;
+  const VecX q = c.q, v = c.v, f = VecX::Constant(c.nv, 0.1), dv = 1e-3 * c.v;
+  const Vec6 tw = 1e-3 * c.v.head<6>();
+  double sink = 0.0;
+  auto time = [&](auto&& fn) {
+    const auto t0 = clock::now();
+    for (int i = 0; i < reps; ++i) fn();
+    return std::chrono::duration<double, std::micro>(clock::now() - t0).count() / reps;
+  };
+  out[0] = time([&] { sink += c.aba(q, v, f)[0]; });
+  out[1] = time([&] { sink += pin::crba(c.model, c.sat_data, CRef(q), pin::Convention::LOCAL)(0, 0); });
+  out[2] = time([&] {
+    pin::computeFrameJacobian(c.model, c.arm_data, q, c.fid, pin::LOCAL_WORLD_ALIGNED, c.jac);
+    sink += c.jac(0, 0);
+  });
+  out[3] = time([&] { pin::integrate(c.model, q, dv, c.qs); sink += c.qs[0]; });
+  out[4] = time([&] { sink += pin::exp6(pin::Motion(tw)).translation()[0]; });
+  if (sink == 1234.5678) out[0] += 0.0;  // keeps the calls from being optimised away
+}
+
+}  // extern "C"

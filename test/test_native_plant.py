@@ -1,0 +1,129 @@
+"""The native split plant (satellite_sim/native.py, native/split_core.cpp) against the Python one it mirrors.
+
+The physics tests of test_split_plant.py run on both (its ``split_plant`` fixture); here: the two trajectories
+side by side under every effect, the choice of backend, and the build's failure modes.
+"""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from satellite_sim import native
+from satellite_sim.effects import FacilityEffects
+from satellite_sim.native import NativeSplitPlant, NativeUnavailableError, make_split_plant
+from satellite_sim.plant import SplitPlant
+
+KP = np.array([300.0, 300.0, 200.0, 200.0, 100.0, 50.0, 50.0])
+AMP = 0.5 * np.array([0.6, 0.5, 0.6, 0.5, 0.7, 0.6, 0.8])
+OMEGA = np.array([1.3, 1.7, 2.1, 2.9, 3.3, 4.1, 5.0])
+PUSH = np.array([40.0, 5.0, -3.0, 0.5, -0.2, 0.3])  # N, N m at the ee, world axes
+
+
+def _observed(sp) -> np.ndarray:
+    js, od = sp.joint_state, sp.odometry
+    return np.concatenate([sp.q, sp.v, js.position, js.velocity, js.effort, od.position, od.quaternion, od.twist,
+                           sp.momentum, sp.base_wrench, sp.friction_state])
+
+
+def _side_by_side(robot, home, effects: FacilityEffects, seconds: float) -> tuple[float, float]:
+    """(largest difference of everything observable, largest value of it) over ``seconds``: PD joint motion from
+    the measured joint state, base damping + bias from the measured odometry, pushes with torque."""
+    quat = pin.Quaternion(pin.rpy.rpyToMatrix(0.3, -0.2, 0.5)).coeffs()
+    q0 = robot.configuration(home, np.array([0.1, 0.2, 0.3]), quat)
+    v0 = np.zeros(robot.nv)
+    v0[:6] = [0.01, -0.02, 0.005, 0.02, -0.01, 0.03]
+    plants = [SplitPlant(robot, q0, v0, effects=effects), NativeSplitPlant(robot, q0, v0, effects=effects)]
+    wbs = [np.zeros(6), np.zeros(6)]
+    worst = scale = 0.0
+    for k in range(round(seconds * 1000)):
+        t = k * 1e-3
+        push = PUSH if (t % 2.0) < 0.3 else None
+        for i, sp in enumerate(plants):
+            if sp.satellite_tick:
+                tw = sp.odometry.twist
+                wbs[i] = np.concatenate([-50.0 * tw[:3], -20.0 * tw[3:]]) + np.array([1.0, 2.0, 0.0, 0.1, 0.0, 0.0])
+            js = sp.joint_state
+            target = home + AMP * np.sin(OMEGA * t)
+            sp.step(KP * (target - js.position) - 0.1 * KP * js.velocity, wbs[i], push)
+        if k % 25 == 24:
+            a, b = (_observed(sp) for sp in plants)
+            worst = max(worst, float(np.max(np.abs(a - b))))
+            scale = max(scale, float(np.max(np.abs(a))))
+    return worst, scale
+
+
+@pytest.mark.parametrize("name, effects", [
+    ("ideal", FacilityEffects()),
+    ("facility", FacilityEffects.facility()),  # stiction, viscous friction, saturation, noise on everything
+    ("viscous friction, delays", FacilityEffects(friction_viscous=FacilityEffects.facility().friction_viscous,
+                                                 torque_delay=2e-3, wrench_delay=4e-3, base_force_limit=3.0)),
+])
+def test_native_plant_follows_the_python_one(robot, home, native_built, name, effects):
+    worst, scale = _side_by_side(robot, home, effects, 6.0)
+    assert scale > 10.0  # momentum of the pushes (N s): the comparison covers real motion
+    # Measured: 5e-14 to 8e-14 over 6 s, on values up to 26 (the momentum, N s): Eigen's products in place of
+    # numpy's, summed in another order. 1e-11 is far below any difference of algorithm (a rule or a term changed
+    # moves the state by > 1e-7 here).
+    assert worst < 1e-11, (name, worst)
+
+
+def test_native_plant_refuses_bad_input_and_changes_nothing(robot, home, native_built):
+    sp = NativeSplitPlant(robot, robot.configuration(home))
+    sp.step(np.ones(7), np.ones(6), PUSH)
+    before = _observed(sp)
+    for kwargs, named in (({"tau": np.ones(6)}, "tau"), ({"tau": np.array([0, 0, 0, np.nan, 0, 0, 0])}, "tau"),
+                          ({"contact_wrench": np.array([np.inf, 0, 0, 0, 0, 0])}, "contact_wrench"),
+                          ({"base_wrench": np.full(6, np.nan)}, "base_wrench")):
+        with pytest.raises(ValueError, match=named):
+            sp.step(**kwargs)
+        with pytest.raises(ValueError, match="base_wrench"):
+            sp.command_base(np.full(6, np.inf))
+    np.testing.assert_array_equal(_observed(sp), before)
+    assert sp.t == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match="whole multiple"):
+        NativeSplitPlant(robot, satellite_dt=2.5e-3)
+
+
+def test_make_split_plant_chooses_the_backend(robot, monkeypatch, native_built, caplog):
+    assert isinstance(make_split_plant(robot), NativeSplitPlant)
+    assert type(make_split_plant(robot, backend="python")) is SplitPlant
+    assert type(make_split_plant(robot, latency_ms=1.0)) is SplitPlant  # no latency in the native plant
+    with pytest.raises(NativeUnavailableError, match="latency"):
+        make_split_plant(robot, latency_ms=1.0, backend="native")
+    with pytest.raises(ValueError, match="backend"):
+        make_split_plant(robot, backend="fortran")
+    monkeypatch.setenv("SPACE_ROBOT_NATIVE", "0")
+    native._FALLBACK_SAID.clear()
+    with caplog.at_level("WARNING", logger="satellite_sim.native"):
+        assert type(make_split_plant(robot)) is SplitPlant
+    assert "SPACE_ROBOT_NATIVE=0" in caplog.text
+
+
+def test_a_failed_compile_names_the_error_and_leaves_nothing(tmp_path, monkeypatch):
+    if native.shutil.which("g++") is None:
+        pytest.skip("no g++")
+    broken = tmp_path / "split_core.cpp"
+    broken.write_text('#error "deliberately broken"\n')
+    monkeypatch.setattr(native, "SOURCE", broken)
+    monkeypatch.setenv("SPACE_ROBOT_NATIVE_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(NativeUnavailableError, match="deliberately broken"):
+        native.build()
+    assert not any(p.suffix == ".so" for p in (tmp_path / "cache").iterdir())
+    key = native.library_path()
+    broken.write_text('#error "broken otherwise"\n')
+    assert native.library_path() != key  # the cache is keyed by the source
+
+
+def test_a_model_the_core_does_not_cover_is_refused():
+    model = pin.Model()
+    ff = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
+    slide = model.addJoint(ff, pin.JointModelPX(), pin.SE3.Identity(), "slide")
+    model.appendBodyToJoint(slide, pin.Inertia.Random(), pin.SE3.Identity())
+    fid = model.addFrame(pin.Frame("ee_link", slide, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    model.gravity = pin.Motion.Zero()
+    with pytest.raises(NativeUnavailableError, match=r"slide.*JointModelPX"):
+        native._model_arrays(types.SimpleNamespace(model=model, ee_frame_id=fid))
