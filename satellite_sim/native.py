@@ -50,6 +50,8 @@ DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BO
 ``INTERFACE_COMPILE_DEFINITIONS``): the Boost variant of the joint models must have the library's layout."""
 CXXFLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-w")
 """No ``-march=native``: Eigen's alignment must match the library's (built for baseline x86-64)."""
+NOISE_BATCH = 1000
+"""Measurement noise draws made at once (each generator's stream is the same as drawn one at a time)."""
 _JOINT_TYPES = {"JointModelFreeFlyer": 0, "JointModelRX": 1, "JointModelRY": 2, "JointModelRZ": 3,
                 "JointModelRevoluteUnaligned": 4}
 
@@ -251,17 +253,27 @@ class NativeSplitPlant:
         self._step_fn = lib.sp_step
         self._tau_in, self._wb_in, self._w_in = views["tau_in"], views["wb_in"], views["w_in"]
         self.steps = 0
-        # measurement noise: the Python parts' generators, drawn in their order (ArmPart._draw_noise, ...)
+        # measurement noise: the Python parts' generators and their sequence (ArmPart._draw_noise: the positions'
+        # then the velocities' n values, each only if its noise is on; SatellitePart._draw_noise: 12 values, each
+        # scaled by its std), drawn NOISE_BATCH draws at a time: normal(0, s, k) is s * standard_normal(k), value
+        # for value, and a batch of k rows is the same stream as k draws (test_native_plant.py)
         self._joint_noise = e.has_joint_noise
         self._arm_rng = e.rng(0)
         self._noise_p = np.zeros(n)
         self._noise_v = np.zeros(n)
+        on = [(e.joint_position_noise, "p"), (e.joint_velocity_noise, "v")]
+        self._joint_parts = [which for std, which in on if std > 0.0]
+        self._joint_scale = np.concatenate([np.full(n, std) for std, _ in on if std > 0.0] or [np.zeros(0)])
+        self._joint_batch = np.zeros((0, self._joint_scale.size))
+        self._joint_row = 0
         self._draw_joint_noise()
         self._base_noise = e.has_base_noise
         self._sat_rng = e.rng(1)
         self._odom_std = np.repeat([e.base_position_noise, e.base_attitude_noise, e.base_linear_velocity_noise,
                                     e.base_angular_velocity_noise], 3)
         self._odom_noise = np.zeros(12)
+        self._base_batch = np.zeros((0, 12))
+        self._base_row = 0
         self._draw_base_noise()
         self.odometry: BaseOdometry = self._odometry(0.0)
         """Latest measured base state (``/satellite/odom``), updated every satellite step."""
@@ -289,15 +301,28 @@ class NativeSplitPlant:
 
     # ------------------------------------------------------------------ noise (as ArmPart / SatellitePart)
     def _draw_joint_noise(self) -> None:
-        e = self.effects
-        if e.joint_position_noise > 0.0:
-            self._noise_p = self._arm_rng.normal(0.0, e.joint_position_noise, self.robot.n)
-        if e.joint_velocity_noise > 0.0:
-            self._noise_v = self._arm_rng.normal(0.0, e.joint_velocity_noise, self.robot.n)
+        if not self._joint_parts:
+            return
+        if self._joint_row == len(self._joint_batch):
+            self._joint_batch = self._arm_rng.standard_normal((NOISE_BATCH, self._joint_scale.size)) * self._joint_scale
+            self._joint_row = 0
+        row = self._joint_batch[self._joint_row]
+        self._joint_row += 1
+        n = self.robot.n
+        for i, which in enumerate(self._joint_parts):
+            if which == "p":
+                self._noise_p = row[i * n : (i + 1) * n]
+            else:
+                self._noise_v = row[i * n : (i + 1) * n]
 
     def _draw_base_noise(self) -> None:
-        if self._base_noise:
-            self._odom_noise = self._sat_rng.normal(0.0, 1.0, 12) * self._odom_std
+        if not self._base_noise:
+            return
+        if self._base_row == len(self._base_batch):
+            self._base_batch = self._sat_rng.standard_normal((NOISE_BATCH, 12)) * self._odom_std
+            self._base_row = 0
+        self._odom_noise = self._base_batch[self._base_row]
+        self._base_row += 1
 
     def _odometry(self, t: float) -> BaseOdometry:
         """SatellitePart.odometry."""

@@ -61,8 +61,11 @@ def _side_by_side(robot, home, effects: FacilityEffects, seconds: float) -> tupl
     ("facility", FacilityEffects.facility()),  # stiction, viscous friction, saturation, noise on everything
     ("viscous friction, delays", FacilityEffects(friction_viscous=FacilityEffects.facility().friction_viscous,
                                                  torque_delay=2e-3, wrench_delay=4e-3, base_force_limit=3.0)),
+    ("velocity and attitude noise only", FacilityEffects(joint_velocity_noise=1e-3, base_attitude_noise=1e-4, seed=5)),
 ])
 def test_native_plant_follows_the_python_one(robot, home, native_built, name, effects):
+    """Everything observable, every 25 ms of 6 s (the noise streams: 6 of the native plant's batches of joint
+    draws and 1.5 of odometry draws, against the Python parts' one draw at a time)."""
     worst, scale = _side_by_side(robot, home, effects, 6.0)
     assert scale > 10.0  # momentum of the pushes (N s): the comparison covers real motion
     # Measured: 5e-14 to 8e-14 over 6 s, on values up to 26 (the momentum, N s): Eigen's products in place of
