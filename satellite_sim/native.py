@@ -42,7 +42,7 @@ from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
-INTERFACE_VERSION = 1
+INTERFACE_VERSION = 2
 """Of the C interface (``sp_version()``)."""
 DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
            "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
@@ -395,27 +395,39 @@ class NativeSplitPlant:
         base_wrench: np.ndarray | None = None,
         contact_wrench: np.ndarray | None = None,
     ) -> None:
-        """:meth:`SplitPlant.step`: one arm step (1 ms). Bad input raises ``ValueError`` and changes nothing."""
-        tau = _check_vec(tau, self.robot.n, "tau")
-        contact_wrench = _check_vec(contact_wrench, 6, "contact_wrench")
-        base_wrench = _check_vec(base_wrench, 6, "base_wrench")
+        """:meth:`SplitPlant.step`: one arm step (1 ms). Bad input raises ``ValueError`` and changes nothing.
+
+        The shapes are checked here, the finiteness in the core (``_check_vec``'s messages, in its order).
+        """
         flags = 0
         if tau is not None:
-            self._tau_in[:] = tau
+            self._tau_in[:] = _shaped(tau, self.robot.n, "tau")
             flags = 1
-        if base_wrench is not None and self.steps % self.ratio == 0:
-            self._wb_in[:] = base_wrench
-            flags |= 2
         if contact_wrench is not None:
-            self._w_in[:] = contact_wrench
+            self._w_in[:] = _shaped(contact_wrench, 6, "contact_wrench")
             flags |= 4
+        if base_wrench is not None:
+            self._wb_in[:] = _shaped(base_wrench, 6, "base_wrench")
+            flags |= 2
         advanced = self._step_fn(self._handle, flags)
+        if advanced < 0:
+            bad = -advanced
+            name = "tau" if bad & 1 else "contact_wrench" if bad & 4 else "base_wrench"
+            raise ValueError(f"{name} has non-finite entries")
         self.steps += 1
         if self._joint_noise:
             self._draw_joint_noise()
         if advanced:
             self._draw_base_noise()
             self.odometry = self._odometry(self.t)
+
+
+def _shaped(x: object, size: int, name: str) -> np.ndarray:
+    """``x`` as a float64 array of shape ``(size,)`` (``ValueError`` naming ``name``, as ``_check_vec``)."""
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != (size,):
+        raise ValueError(f"{name} must have shape ({size},), got {a.shape}")
+    return a
 
 
 _FALLBACK_SAID: set[str] = set()

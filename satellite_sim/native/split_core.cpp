@@ -47,7 +47,7 @@ using Map = Eigen::Map<Eigen::VectorXd>;
 // code (the one Python calls) and are not compiled again here (that took most of the compile time)
 using CRef = Eigen::Ref<const Eigen::VectorXd>;
 
-constexpr int kVersion = 1;  // of this interface; satellite_sim/native.py checks it
+constexpr int kVersion = 2;  // of this interface; satellite_sim/native.py checks it
 constexpr double kRk4[4] = {1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0};
 
 std::string g_error;  // the last error, for sp_error()
@@ -335,7 +335,17 @@ struct Core {
   }
 
   // ================================================================== SplitPlant.step (latency 0)
+  // the inputs given (flags) that have a non-finite entry, as flags (0: all finite)
+  int non_finite(int flags) const {
+    int bad = 0;
+    if ((flags & 1) && !tau_in.allFinite()) bad |= 1;
+    if ((flags & 2) && !wb_in.allFinite()) bad |= 2;
+    if ((flags & 4) && !w_in.allFinite()) bad |= 4;
+    return bad;
+  }
+
   int step(int flags) {
+    if (const int bad = non_finite(flags)) return -bad;  // refused: nothing changed
     const bool has_tau = flags & 1, has_wb = flags & 2, has_w = flags & 4;
     if (arm_steps % ratio == 0) {
       sat_command(has_wb);
@@ -469,8 +479,9 @@ void* sp_create(const int* ints, const double* reals, double* buffer) {
   }
 }
 
-// One arm step (1 ms) of SplitPlant.step; flags: 1 tau_in holds a torque (else none), 2 wb_in a base wrench,
-// 4 w_in a contact wrench. Returns 1 if the satellite advanced (a new tick: pose, h, twist updated), else 0.
+// One arm step (1 ms) of SplitPlant.step; flags: 1 tau_in holds a torque (else none), 2 wb_in a base wrench
+// (used at a tick only), 4 w_in a contact wrench. Returns 1 if the satellite advanced (a new tick: pose, h, twist
+// updated), 0 if not, and -(the flags of the inputs with a non-finite entry) if it refused them (nothing changed).
 int sp_step(void* core, int flags) { return static_cast<Core*>(core)->step(flags); }
 
 // SatellitePart.command at a tick with no arm step after it (the end of a run): the wrench applied from there.
