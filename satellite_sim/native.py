@@ -24,13 +24,17 @@ from __future__ import annotations
 import ctypes
 import fcntl
 import hashlib
+import importlib.machinery
+import importlib.util
 import logging
 import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 import tempfile
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pinocchio as pin
@@ -42,7 +46,7 @@ from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
-INTERFACE_VERSION = 2
+INTERFACE_VERSION = 3
 """Of the C interface (``sp_version()``)."""
 DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
            "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
@@ -79,15 +83,16 @@ def compile_command(out: Path) -> list[str]:
     """The ``g++`` command that builds the core into ``out``."""
     prefix = pinocchio_prefix()
     inc, lib = prefix / "include", prefix / "lib"
-    return ["g++", *CXXFLAGS, *(f"-D{d}" for d in DEFINES), f"-I{inc}", f"-I{inc / 'eigen3'}", str(SOURCE),
-            "-o", str(out), f"-L{lib}", "-lpinocchio_default", f"-Wl,-rpath,{lib}"]
+    return ["g++", *CXXFLAGS, *(f"-D{d}" for d in DEFINES), f"-I{inc}", f"-I{inc / 'eigen3'}",
+            f"-I{sysconfig.get_paths()['include']}", str(SOURCE), "-o", str(out), f"-L{lib}", "-lpinocchio_default",
+            f"-Wl,-rpath,{lib}"]
 
 
 def library_path() -> Path:
     """The cached library for this source, these flags and this Pinocchio (it may not exist yet)."""
     key = hashlib.sha256()
     key.update(SOURCE.read_bytes())
-    key.update(repr((compile_command(Path("out")), pin.__version__, sys.platform)).encode())
+    key.update(repr((compile_command(Path("out")), pin.__version__, sys.platform, sys.version)).encode())
     return cache_dir() / f"split_core-{key.hexdigest()[:16]}.so"
 
 
@@ -129,13 +134,21 @@ def build(verbose: bool = False) -> Path:
 
 
 _LIB: ctypes.CDLL | None = None
+_MODULE: ModuleType | None = None
+CONVERT = -100
+"""``split_core.step``'s answer when an input is not a float64 vector of its size (the caller converts)."""
 
 
 def load() -> ctypes.CDLL:
-    """The core's library, built if needed (``NativeUnavailableError`` if it cannot be)."""
-    global _LIB
+    """The core's library, built if needed (``NativeUnavailableError`` if it cannot be).
+
+    Loaded twice from the one file (the same object in the process): with ctypes for the C interface, and as
+    the extension module ``split_core`` for the step's fast entry point (:data:`step_function`).
+    """
+    global _LIB, _MODULE
     if _LIB is None:
-        lib = ctypes.CDLL(str(build()))
+        path = build()
+        lib = ctypes.CDLL(str(path))
         lib.sp_version.restype = ctypes.c_int
         if lib.sp_version() != INTERFACE_VERSION:
             raise NativeUnavailableError(f"interface version {lib.sp_version()}, expected {INTERFACE_VERSION}")
@@ -150,6 +163,13 @@ def load() -> ctypes.CDLL:
         lib.sp_destroy.argtypes = [ctypes.c_void_p]
         lib.sp_time_calls.restype = None
         lib.sp_time_calls.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+        loader = importlib.machinery.ExtensionFileLoader("split_core", str(path))
+        spec = importlib.util.spec_from_file_location("split_core", str(path), loader=loader)
+        if spec is None:
+            raise NativeUnavailableError(f"{path}: not loadable as a Python extension")
+        module = importlib.util.module_from_spec(spec)
+        loader.exec_module(module)
+        _MODULE = module
         _LIB = lib
     return _LIB
 
@@ -250,7 +270,9 @@ class NativeSplitPlant:
             raise NativeUnavailableError(f"sp_create: {lib.sp_error().decode()}")
         self._handle = handle
         self._lib = lib
-        self._step_fn = lib.sp_step
+        self._step_fn = lib.sp_step  # (the ctypes entry point: bench/plant.py times the core with it)
+        assert _MODULE is not None
+        self._py_step = _MODULE.step
         self._tau_in, self._wb_in, self._w_in = views["tau_in"], views["wb_in"], views["w_in"]
         self.steps = 0
         # measurement noise: the Python parts' generators and their sequence (ArmPart._draw_noise: the positions'
@@ -397,19 +419,17 @@ class NativeSplitPlant:
     ) -> None:
         """:meth:`SplitPlant.step`: one arm step (1 ms). Bad input raises ``ValueError`` and changes nothing.
 
-        The shapes are checked here, the finiteness in the core (``_check_vec``'s messages, in its order).
+        The inputs go to the core as they are when they are float64 vectors of their size; anything else is
+        converted as ``_check_vec`` would (``np.asarray``; its shape error); the core checks the finiteness.
         """
-        flags = 0
-        if tau is not None:
-            self._tau_in[:] = _shaped(tau, self.robot.n, "tau")
-            flags = 1
-        if contact_wrench is not None:
-            self._w_in[:] = _shaped(contact_wrench, 6, "contact_wrench")
-            flags |= 4
-        if base_wrench is not None:
-            self._wb_in[:] = _shaped(base_wrench, 6, "base_wrench")
-            flags |= 2
-        advanced = self._step_fn(self._handle, flags)
+        advanced = self._py_step(self._handle, tau, base_wrench, contact_wrench)
+        if advanced == CONVERT:  # not all float64 vectors of their size: as _check_vec would take them
+            tau = None if tau is None else _shaped(tau, self.robot.n, "tau")
+            contact_wrench = None if contact_wrench is None else _shaped(contact_wrench, 6, "contact_wrench")
+            base_wrench = None if base_wrench is None else _shaped(base_wrench, 6, "base_wrench")
+            advanced = self._py_step(self._handle, tau, base_wrench, contact_wrench)
+            if advanced == CONVERT:
+                raise RuntimeError("split_core.step refused converted inputs")  # (a bug, not bad input)
         if advanced < 0:
             bad = -advanced
             name = "tau" if bad & 1 else "contact_wrench" if bad & 4 else "base_wrench"
@@ -423,11 +443,11 @@ class NativeSplitPlant:
 
 
 def _shaped(x: object, size: int, name: str) -> np.ndarray:
-    """``x`` as a float64 array of shape ``(size,)`` (``ValueError`` naming ``name``, as ``_check_vec``)."""
+    """``x`` as a C-contiguous float64 array of shape ``(size,)``; ``ValueError`` naming ``name`` as _check_vec."""
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (size,):
         raise ValueError(f"{name} must have shape ({size},), got {a.shape}")
-    return a
+    return np.ascontiguousarray(a)
 
 
 _FALLBACK_SAID: set[str] = set()

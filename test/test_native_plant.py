@@ -87,6 +87,12 @@ def test_native_plant_refuses_bad_input_and_changes_nothing(robot, home, native_
             sp.command_base(np.full(6, np.inf))
     np.testing.assert_array_equal(_observed(sp), before)
     assert sp.t == pytest.approx(1e-3)
+    # what is not a float64 vector is taken as SplitPlant takes it: lists, tuples, other dtypes, strided views
+    sp.step([1, 2, 3, 4, 5, 6, 7], (1, 2, 3, 4, 5, 6), np.arange(6, dtype=np.float32))
+    np.testing.assert_array_equal(sp.joint_state.effort, [1, 2, 3, 4, 5, 6, 7])
+    sp.step(np.arange(14.0)[::2])
+    np.testing.assert_array_equal(sp.joint_state.effort, np.arange(0.0, 14.0, 2.0))
+    assert sp.t == pytest.approx(3e-3)
     with pytest.raises(ValueError, match="whole multiple"):
         NativeSplitPlant(robot, satellite_dt=2.5e-3)
 

@@ -18,6 +18,9 @@
 // inputs it writes (the layout is BufferLayout below, mirrored by satellite_sim/native.py); the calls take no
 // other arrays, so that a step costs one ctypes call.
 
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>  // first, as Python asks; only the step's fast entry point (py_step) uses it
+
 #include <chrono>
 #include <cmath>
 #include <cstring>
@@ -47,7 +50,7 @@ using Map = Eigen::Map<Eigen::VectorXd>;
 // code (the one Python calls) and are not compiled again here (that took most of the compile time)
 using CRef = Eigen::Ref<const Eigen::VectorXd>;
 
-constexpr int kVersion = 2;  // of this interface; satellite_sim/native.py checks it
+constexpr int kVersion = 3;  // of this interface; satellite_sim/native.py checks it
 constexpr double kRk4[4] = {1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0};
 
 std::string g_error;  // the last error, for sp_error()
@@ -515,3 +518,56 @@ void sp_time_calls(void* core, int reps, double* out) {
 }
 
 }  // extern "C"
+
+// ---------------------------------------------------------------------------------------------------------- Python
+// py_step(handle, tau, base_wrench, contact_wrench) -> int: sp_step with its inputs taken straight from the
+// arguments (None, or 1-D C-contiguous float64 buffers of the right length, copied into the buffer): a ctypes call
+// and three array copies cost more than the step's own Python around them. Returns sp_step's value, or
+// kConvert if an input is something else (a list, another dtype or shape): the caller converts and calls again.
+namespace {
+
+constexpr int kConvert = -100;
+
+// copy `obj` into `dst` (size values): 1 copied, 0 None, kConvert not a float64 vector of that size
+int take_input(PyObject* obj, double* dst, Py_ssize_t size) {
+  if (obj == Py_None) return 0;
+  Py_buffer view;
+  if (PyObject_GetBuffer(obj, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+    PyErr_Clear();
+    return kConvert;
+  }
+  const bool ok = view.ndim == 1 && view.itemsize == 8 && view.shape[0] == size && view.format != nullptr &&
+                  std::strcmp(view.format, "d") == 0;
+  if (ok) std::memcpy(dst, view.buf, static_cast<std::size_t>(size) * sizeof(double));
+  PyBuffer_Release(&view);
+  return ok ? 1 : kConvert;
+}
+
+PyObject* py_step(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+  if (nargs != 4) {
+    PyErr_SetString(PyExc_TypeError, "step(handle, tau, base_wrench, contact_wrench)");
+    return nullptr;
+  }
+  auto* c = static_cast<Core*>(PyLong_AsVoidPtr(args[0]));
+  if (c == nullptr) {
+    if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "null core");
+    return nullptr;
+  }
+  const int tau = take_input(args[1], c->tau_in.data(), c->n);
+  const int wb = take_input(args[2], c->wb_in.data(), 6);
+  const int w = take_input(args[3], c->w_in.data(), 6);
+  if (tau == kConvert || wb == kConvert || w == kConvert) return PyLong_FromLong(kConvert);
+  return PyLong_FromLong(c->step(tau | (wb << 1) | (w << 2)));
+}
+
+PyMethodDef kMethods[] = {
+    {"step", reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(py_step)), METH_FASTCALL,
+     "step(handle, tau, base_wrench, contact_wrench) -> int"},
+    {nullptr, nullptr, 0, nullptr}};
+
+PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "split_core", "The native split plant's step (satellite_sim/native.py).",
+                       -1, kMethods, nullptr, nullptr, nullptr, nullptr};
+
+}  // namespace
+
+PyMODINIT_FUNC PyInit_split_core() { return PyModule_Create(&kModule); }
