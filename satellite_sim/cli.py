@@ -190,7 +190,7 @@ def _prepare_native_plant() -> bool:
     from satellite_sim import native
 
     if os.environ.get("SPACE_ROBOT_NATIVE", "1") != "0" and not native.library_path().is_file():
-        print("compiling the native split plant (once; 1-4 minutes)...", flush=True)
+        print("compiling the native split plant (once; about a minute)...", flush=True)
     ok, why = native.available()
     if not ok:
         print(f"native split plant unavailable ({why.splitlines()[0]}): the Python one runs", flush=True)

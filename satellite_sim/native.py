@@ -13,10 +13,10 @@ The C++ is compiled against the Pinocchio that ``pin`` installed (its headers an
 the Eigen headers come from ``cmeel-eigen``) the first time it is needed, with the machine's ``g++``, and kept in
 a cache keyed by the source, the flags and the Pinocchio version: ``$SPACE_ROBOT_NATIVE_CACHE``, else
 ``$XDG_CACHE_HOME/space_robot_control/native``, else ``~/.cache/space_robot_control/native``. The compile
-takes 1-4 minutes on this 2-core machine (``space-robot build-native`` does it ahead). Concurrent first uses
-wait for one compile (a file lock). :func:`make_split_plant` with ``backend="auto"`` falls back to the Python
-plant, saying why once, when there is no compiler or the compile fails; ``SPACE_ROBOT_NATIVE=0`` turns the native
-plant off.
+takes about a minute of one core and 1.9 GB of memory here (``space-robot build-native`` does it ahead).
+Concurrent first uses wait for one compile (a file lock). :func:`make_split_plant` with ``backend="auto"``
+falls back to the Python plant, saying why once, when there is no compiler or the compile fails;
+``SPACE_ROBOT_NATIVE=0`` turns the native plant off.
 """
 
 from __future__ import annotations

@@ -64,7 +64,7 @@ def robot():
 
 @pytest.fixture(scope="session")
 def native_built() -> None:
-    """The native split plant, compiled (once per machine: 1-4 minutes; then from its cache).
+    """The native split plant, compiled (once per machine: about a minute; then from its cache).
 
     Skips only where there is no ``g++`` (the plant cannot be built there); a failed compile fails the test.
     """
