@@ -135,6 +135,7 @@ def build(verbose: bool = False) -> Path:
 
 _LIB: ctypes.CDLL | None = None
 _MODULE: ModuleType | None = None
+_FAILURE: str | None = None
 CONVERT = -100
 """``split_core.step``'s answer when an input is not a float64 vector of its size (the caller converts)."""
 
@@ -143,35 +144,46 @@ def load() -> ctypes.CDLL:
     """The core's library, built if needed (``NativeUnavailableError`` if it cannot be).
 
     Loaded twice from the one file (the same object in the process): with ctypes for the C interface, and as
-    the extension module ``split_core`` for the step's fast entry point (:data:`step_function`).
+    the extension module ``split_core`` for the step's fast entry point (``split_core.step``). A failure is
+    remembered: the process does not compile again.
     """
-    global _LIB, _MODULE
+    global _LIB, _MODULE, _FAILURE
+    if _FAILURE is not None:
+        raise NativeUnavailableError(_FAILURE)
     if _LIB is None:
-        path = build()
-        lib = ctypes.CDLL(str(path))
-        lib.sp_version.restype = ctypes.c_int
-        if lib.sp_version() != INTERFACE_VERSION:
-            raise NativeUnavailableError(f"interface version {lib.sp_version()}, expected {INTERFACE_VERSION}")
-        lib.sp_error.restype = ctypes.c_char_p
-        lib.sp_create.restype = ctypes.c_void_p
-        lib.sp_create.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-        lib.sp_step.restype = ctypes.c_int
-        lib.sp_step.argtypes = [ctypes.c_void_p, ctypes.c_int]
-        lib.sp_command.restype = None
-        lib.sp_command.argtypes = [ctypes.c_void_p, ctypes.c_int]
-        lib.sp_destroy.restype = None
-        lib.sp_destroy.argtypes = [ctypes.c_void_p]
-        lib.sp_time_calls.restype = None
-        lib.sp_time_calls.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
-        loader = importlib.machinery.ExtensionFileLoader("split_core", str(path))
-        spec = importlib.util.spec_from_file_location("split_core", str(path), loader=loader)
-        if spec is None:
-            raise NativeUnavailableError(f"{path}: not loadable as a Python extension")
-        module = importlib.util.module_from_spec(spec)
-        loader.exec_module(module)
-        _MODULE = module
-        _LIB = lib
+        try:
+            _LIB, _MODULE = _load()
+        except (NativeUnavailableError, OSError, ImportError) as exc:
+            _FAILURE = f"{type(exc).__name__}: {exc}" if not isinstance(exc, NativeUnavailableError) else str(exc)
+            raise NativeUnavailableError(_FAILURE) from exc
     return _LIB
+
+
+def _load() -> tuple[ctypes.CDLL, ModuleType]:
+    """Build, load and declare the C interface; load the module (see :func:`load`)."""
+    path = build()
+    lib = ctypes.CDLL(str(path))
+    lib.sp_version.restype = ctypes.c_int
+    if lib.sp_version() != INTERFACE_VERSION:
+        raise NativeUnavailableError(f"interface version {lib.sp_version()}, expected {INTERFACE_VERSION}")
+    lib.sp_error.restype = ctypes.c_char_p
+    lib.sp_create.restype = ctypes.c_void_p
+    lib.sp_create.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+    lib.sp_step.restype = ctypes.c_int
+    lib.sp_step.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    lib.sp_command.restype = None
+    lib.sp_command.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    lib.sp_destroy.restype = None
+    lib.sp_destroy.argtypes = [ctypes.c_void_p]
+    lib.sp_time_calls.restype = None
+    lib.sp_time_calls.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+    loader = importlib.machinery.ExtensionFileLoader("split_core", str(path))
+    spec = importlib.util.spec_from_file_location("split_core", str(path), loader=loader)
+    if spec is None:
+        raise NativeUnavailableError(f"{path}: not loadable as a Python extension")
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return lib, module
 
 
 def available() -> tuple[bool, str]:
@@ -180,7 +192,7 @@ def available() -> tuple[bool, str]:
         return False, "SPACE_ROBOT_NATIVE=0"
     try:
         load()
-    except (NativeUnavailableError, OSError) as exc:
+    except NativeUnavailableError as exc:
         return False, str(exc)
     return True, str(library_path())
 

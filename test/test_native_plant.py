@@ -112,19 +112,29 @@ def test_make_split_plant_chooses_the_backend(robot, monkeypatch, native_built, 
     assert "SPACE_ROBOT_NATIVE=0" in caplog.text
 
 
-def test_a_failed_compile_names_the_error_and_leaves_nothing(tmp_path, monkeypatch):
+def test_a_failed_compile_names_the_error_and_leaves_nothing(robot, tmp_path, monkeypatch):
     if native.shutil.which("g++") is None:
         pytest.skip("no g++")
     broken = tmp_path / "split_core.cpp"
-    broken.write_text('#error "deliberately broken"\n')
+    broken.write_text('#error "broken otherwise"\n')
     monkeypatch.setattr(native, "SOURCE", broken)
     monkeypatch.setenv("SPACE_ROBOT_NATIVE_CACHE", str(tmp_path / "cache"))
+    key = native.library_path()
+    broken.write_text('#error "deliberately broken"\n')
+    assert native.library_path() != key  # the cache is keyed by the source
     with pytest.raises(NativeUnavailableError, match="deliberately broken"):
         native.build()
     assert not any(p.suffix == ".so" for p in (tmp_path / "cache").iterdir())
-    key = native.library_path()
-    broken.write_text('#error "broken otherwise"\n')
-    assert native.library_path() != key  # the cache is keyed by the source
+    # in a process that has not loaded the core: "auto" says why and runs the Python plant; the failure is kept
+    monkeypatch.setattr(native, "_LIB", None)
+    monkeypatch.setattr(native, "_MODULE", None)
+    monkeypatch.setattr(native, "_FAILURE", None)
+    monkeypatch.delenv("SPACE_ROBOT_NATIVE", raising=False)
+    ok, why = native.available()
+    assert not ok and "deliberately broken" in why
+    broken.unlink()  # a second attempt would now fail otherwise (no source): the same answer shows none is made
+    assert native.available() == (False, why)
+    assert type(make_split_plant(robot)) is SplitPlant
 
 
 def test_a_model_the_core_does_not_cover_is_refused():
