@@ -29,18 +29,20 @@ def _observed(sp) -> np.ndarray:
                            sp.momentum, sp.base_wrench, sp.friction_state])
 
 
-def _side_by_side(robot, home, effects: FacilityEffects, seconds: float) -> tuple[float, float]:
+def _side_by_side(robot, home, effects: FacilityEffects, seconds: float, arm_dt: float = 1e-3,
+                  satellite_dt: float = 4e-3) -> tuple[float, float]:
     """(largest difference of everything observable, largest value of it) over ``seconds``: PD joint motion from
     the measured joint state, base damping + bias from the measured odometry, pushes with torque."""
     quat = pin.Quaternion(pin.rpy.rpyToMatrix(0.3, -0.2, 0.5)).coeffs()
     q0 = robot.configuration(home, np.array([0.1, 0.2, 0.3]), quat)
     v0 = np.zeros(robot.nv)
     v0[:6] = [0.01, -0.02, 0.005, 0.02, -0.01, 0.03]
-    plants = [SplitPlant(robot, q0, v0, effects=effects), NativeSplitPlant(robot, q0, v0, effects=effects)]
+    plants = [cls(robot, q0, v0, effects=effects, arm_dt=arm_dt, satellite_dt=satellite_dt)
+              for cls in (SplitPlant, NativeSplitPlant)]
     wbs = [np.zeros(6), np.zeros(6)]
     worst = scale = 0.0
-    for k in range(round(seconds * 1000)):
-        t = k * 1e-3
+    for k in range(round(seconds / arm_dt)):
+        t = k * arm_dt
         push = PUSH if (t % 2.0) < 0.3 else None
         for i, sp in enumerate(plants):
             if sp.satellite_tick:
@@ -72,6 +74,14 @@ def test_native_plant_follows_the_python_one(robot, home, native_built, name, ef
     # numpy's, summed in another order. 1e-11 is far below any difference of algorithm (a rule or a term changed
     # moves the state by > 1e-7 here).
     assert worst < 1e-11, (name, worst)
+
+
+@pytest.mark.parametrize("arm_dt, satellite_dt", [(0.5e-3, 2e-3), (1e-3, 5e-3), (2e-3, 2e-3)])
+def test_native_plant_follows_the_python_one_at_other_rates(robot, home, native_built, arm_dt, satellite_dt):
+    effects = FacilityEffects.facility().with_changes(torque_delay=2 * arm_dt, wrench_delay=satellite_dt)
+    worst, scale = _side_by_side(robot, home, effects, 1.0, arm_dt, satellite_dt)
+    assert scale > 10.0
+    assert worst < 1e-11, (arm_dt, satellite_dt, worst)  # measured: 2e-14 to 7e-14
 
 
 def test_native_plant_refuses_bad_input_and_changes_nothing(robot, home, native_built):
