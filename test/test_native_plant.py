@@ -84,6 +84,31 @@ def test_native_plant_follows_the_python_one_at_other_rates(robot, home, native_
     assert worst < 1e-11, (arm_dt, satellite_dt, worst)  # measured: 2e-14 to 7e-14
 
 
+def test_native_plants_in_threads_step_as_alone(robot, home, native_built):
+    """The step releases the GIL: plants in several threads (a sweep) give what each gives alone."""
+    import threading
+
+    def run(seed: int, out: list) -> None:
+        sp = NativeSplitPlant(robot, robot.configuration(home), effects=FacilityEffects.facility(seed=seed))
+        for k in range(1500):
+            js = sp.joint_state
+            sp.step(KP * (home + AMP * np.sin(OMEGA * k * 1e-3) - js.position), np.full(6, 0.1 * seed), PUSH)
+        out.append(_observed(sp))
+
+    alone: list = []
+    for seed in range(3):
+        run(seed, alone)
+    together: list[list] = [[], [], []]
+    threads = [threading.Thread(target=run, args=(seed, together[seed])) for seed in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for seed in range(3):
+        np.testing.assert_array_equal(together[seed][0], alone[seed])
+    assert not np.array_equal(alone[0], alone[1])
+
+
 def test_native_plant_refuses_bad_input_and_changes_nothing(robot, home, native_built):
     sp = NativeSplitPlant(robot, robot.configuration(home))
     sp.step(np.ones(7), np.ones(6), PUSH)

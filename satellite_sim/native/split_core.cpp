@@ -524,6 +524,8 @@ void sp_time_calls(void* core, int reps, double* out) {
 // arguments (None, or 1-D C-contiguous float64 buffers of the right length, copied into the buffer): a ctypes call
 // and three array copies cost more than the step's own Python around them. Returns sp_step's value, or
 // kConvert if an input is something else (a list, another dtype or shape): the caller converts and calls again.
+// The GIL is released during the step: plants in several threads step in parallel (one plant is not to be
+// stepped from two threads at once, as any object of the project).
 namespace {
 
 constexpr int kConvert = -100;
@@ -557,7 +559,11 @@ PyObject* py_step(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   const int wb = take_input(args[2], c->wb_in.data(), 6);
   const int w = take_input(args[3], c->w_in.data(), 6);
   if (tau == kConvert || wb == kConvert || w == kConvert) return PyLong_FromLong(kConvert);
-  return PyLong_FromLong(c->step(tau | (wb << 1) | (w << 2)));
+  int result;
+  Py_BEGIN_ALLOW_THREADS  // the step touches only this core: plants in other threads step meanwhile
+  result = c->step(tau | (wb << 1) | (w << 2));
+  Py_END_ALLOW_THREADS
+  return PyLong_FromLong(result);
 }
 
 PyMethodDef kMethods[] = {
