@@ -199,7 +199,7 @@ def test_noise_only_on_measurements_and_reproducible(robot, home, split_plant):
                             base_angular_velocity_noise=1e-3, seed=7)
     q0 = robot.configuration(home)
     plants = [split_plant(robot, q0, effects=e) for e in (FacilityEffects(), noisy, noisy,
-                                                          noisy.with_changes(seed=8))]
+                                                           noisy.with_changes(seed=8))]
     meas = [[] for _ in plants]
     for k in range(200):
         tau = 5.0 * np.sin(OMEGA * k * 1e-3)  # open loop: the measurement does not feed back
