@@ -47,7 +47,7 @@ from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
-INTERFACE_VERSION = 3
+INTERFACE_VERSION = 4
 """Of the C interface (``sp_version()``)."""
 DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
            "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
@@ -176,6 +176,11 @@ def _load() -> tuple[ctypes.CDLL, ModuleType]:
     lib.sp_command.argtypes = [ctypes.c_void_p, ctypes.c_int]
     lib.sp_destroy.restype = None
     lib.sp_destroy.argtypes = [ctypes.c_void_p]
+    lib.sp_noise.restype = None
+    lib.sp_noise.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_int,
+                             ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+    lib.sp_noise_refilled.restype = None
+    lib.sp_noise_refilled.argtypes = [ctypes.c_void_p, ctypes.c_int]
     lib.sp_time_calls.restype = None
     lib.sp_time_calls.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
     loader = importlib.machinery.ExtensionFileLoader("split_core", str(path))
@@ -266,7 +271,8 @@ class NativeSplitPlant:
                  float(e.friction_stiffness), *(e.friction_static / e.friction_stiffness),
                  *initial_momentum(robot, q0, v0)]
         sizes = {"q": nq, "v": nv, "z": n, "tau_in": n, "wb_in": 6, "w_in": 6, "tau_applied": n, "impulse": 6,
-                 "pose": 7, "h": 6, "twist": 6, "wb": 6}  # BufferLayout of split_core.cpp, in its order
+                 "pose": 7, "h": 6, "twist": 6, "wb": 6, "meas_q": n, "meas_qd": n,
+                 "odom": 13}  # BufferLayout of split_core.cpp, in its order
         self._buf = np.zeros(sum(sizes.values()))
         views: dict[str, np.ndarray] = {}
         i = 0
@@ -290,26 +296,27 @@ class NativeSplitPlant:
         self.steps = 0
         # measurement noise: the Python parts' generators and their sequence (ArmPart._draw_noise: the positions'
         # then the velocities' n values, each only if its noise is on; SatellitePart._draw_noise: 12 values, each
-        # scaled by its std), drawn NOISE_BATCH draws at a time: normal(0, s, k) is s * standard_normal(k), value
-        # for value, and a batch of k rows is the same stream as k draws (test_native_plant.py)
-        self._joint_noise = e.has_joint_noise
-        self._arm_rng = e.rng(0)
-        self._noise_p = np.zeros(n)
-        self._noise_v = np.zeros(n)
-        on = [(e.joint_position_noise, "p"), (e.joint_velocity_noise, "v")]
-        self._joint_parts = [which for std, which in on if std > 0.0]
-        self._joint_scale = np.concatenate([np.full(n, std) for std, _ in on if std > 0.0] or [np.zeros(0)])
-        self._joint_batch = np.zeros((0, self._joint_scale.size))
-        self._joint_row = 0
-        self._draw_joint_noise()
-        self._base_noise = e.has_base_noise
-        self._sat_rng = e.rng(1)
+        # scaled by its std), drawn NOISE_BATCH draws at a time into batches the core reads a row per step:
+        # normal(0, s, k) is s * standard_normal(k), value for value, and a batch of k rows is the same stream as
+        # k draws (test_native_plant.py). The core adds them to what it measures (ArmPart.measure,
+        # SatellitePart.odometry).
+        on = [std for std in (e.joint_position_noise, e.joint_velocity_noise) if std > 0.0]
+        self._joint_rng = e.rng(0)
+        self._joint_scale = np.concatenate([np.full(n, std) for std in on]) if on else np.zeros(0)
+        self._joint_batch = np.zeros((NOISE_BATCH, self._joint_scale.size))  # (never reallocated: the core reads it)
+        self._base_rng = e.rng(1)
         self._odom_std = np.repeat([e.base_position_noise, e.base_attitude_noise, e.base_linear_velocity_noise,
                                     e.base_angular_velocity_noise], 3)
-        self._odom_noise = np.zeros(12)
-        self._base_batch = np.zeros((0, 12))
-        self._base_row = 0
-        self._draw_base_noise()
+        self._base_batch = np.zeros((NOISE_BATCH, 12))
+        joint_on, base_on = bool(on), e.has_base_noise
+        if joint_on:
+            self._refill(2)
+        if base_on:
+            self._refill(4)
+        lib.sp_noise(handle, self._joint_batch.ctypes.data if joint_on else None, NOISE_BATCH,
+                     int(e.joint_position_noise > 0.0), int(e.joint_velocity_noise > 0.0),
+                     self._base_batch.ctypes.data if base_on else None, NOISE_BATCH,
+                     int(e.base_attitude_noise > 0.0))
         self.odometry: BaseOdometry = self._odometry(0.0)
         """Latest measured base state (``/satellite/odom``), updated every satellite step."""
 
@@ -335,40 +342,18 @@ class NativeSplitPlant:
             self._handle = None
 
     # ------------------------------------------------------------------ noise (as ArmPart / SatellitePart)
-    def _draw_joint_noise(self) -> None:
-        if not self._joint_parts:
-            return
-        if self._joint_row == len(self._joint_batch):
-            self._joint_batch = self._arm_rng.standard_normal((NOISE_BATCH, self._joint_scale.size)) * self._joint_scale
-            self._joint_row = 0
-        row = self._joint_batch[self._joint_row]
-        self._joint_row += 1
-        n = self.robot.n
-        for i, which in enumerate(self._joint_parts):
-            if which == "p":
-                self._noise_p = row[i * n : (i + 1) * n]
-            else:
-                self._noise_v = row[i * n : (i + 1) * n]
-
-    def _draw_base_noise(self) -> None:
-        if not self._base_noise:
-            return
-        if self._base_row == len(self._base_batch):
-            self._base_batch = self._sat_rng.standard_normal((NOISE_BATCH, 12)) * self._odom_std
-            self._base_row = 0
-        self._odom_noise = self._base_batch[self._base_row]
-        self._base_row += 1
+    def _refill(self, which: int) -> None:
+        """Draw the next batch of joint (``which`` 2) or odometry (4) noise, in place (the core holds it)."""
+        if which == 2:
+            np.multiply(self._joint_rng.standard_normal(self._joint_batch.shape), self._joint_scale,
+                        out=self._joint_batch)
+        else:
+            np.multiply(self._base_rng.standard_normal(self._base_batch.shape), self._odom_std, out=self._base_batch)
 
     def _odometry(self, t: float) -> BaseOdometry:
-        """SatellitePart.odometry."""
-        views, nz = self._views, self._odom_noise
-        pose = views["pose"]
-        quat = pose[3:7]
-        if self.effects.base_attitude_noise > 0.0:
-            quat = (pin.Quaternion(quat) * pin.Quaternion(pin.exp3(nz[3:6]))).coeffs().copy()
-        else:
-            quat = quat.copy()
-        return BaseOdometry(t, pose[:3] + nz[:3], quat, views["twist"] + nz[6:])
+        """SatellitePart.odometry (measured by the core)."""
+        odom = self._views["odom"]
+        return BaseOdometry(t, odom[:3].copy(), odom[3:7].copy(), odom[7:].copy())
 
     # ------------------------------------------------------------------ SplitPlant's interface
     @property
@@ -385,7 +370,7 @@ class NativeSplitPlant:
     def joint_state(self) -> JointStateMeasurement:
         """Latest measured joint state (``/arm/joint_states``), 1 kHz."""
         views = self._views
-        return JointStateMeasurement(self.t, views["q"][7:] + self._noise_p, views["v"][6:] + self._noise_v,
+        return JointStateMeasurement(self.t, views["meas_q"].copy(), views["meas_qd"].copy(),
                                      views["tau_applied"].copy())
 
     def true_state(self) -> SpaceRobotState:
@@ -448,10 +433,12 @@ class NativeSplitPlant:
             name = "tau" if bad & 1 else "contact_wrench" if bad & 4 else "base_wrench"
             raise ValueError(f"{name} has non-finite entries")
         self.steps += 1
-        if self._joint_noise:
-            self._draw_joint_noise()
-        if advanced:
-            self._draw_base_noise()
+        if advanced & 6:  # a noise batch is used up: the next draws, then the measurement
+            for which in (2, 4):
+                if advanced & which:
+                    self._refill(which)
+            self._lib.sp_noise_refilled(self._handle, advanced & 6)
+        if advanced & 1:
             self.odometry = self._odometry(self.t)
 
 

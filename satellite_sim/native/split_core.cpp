@@ -50,7 +50,7 @@ using Map = Eigen::Map<Eigen::VectorXd>;
 // code (the one Python calls) and are not compiled again here (that took most of the compile time)
 using CRef = Eigen::Ref<const Eigen::VectorXd>;
 
-constexpr int kVersion = 3;  // of this interface; satellite_sim/native.py checks it
+constexpr int kVersion = 4;  // of this interface; satellite_sim/native.py checks it
 constexpr double kRk4[4] = {1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0};
 
 std::string g_error;  // the last error, for sp_error()
@@ -85,6 +85,20 @@ struct Core {
   Map tau_applied{nullptr, 0};                        // arm: torque applied over the last step
   Map impulse{nullptr, 0};                            // arm: contact impulse of the last step
   Map pose{nullptr, 0}, h{nullptr, 0}, twist{nullptr, 0}, wb{nullptr, 0};  // satellite: at its tick; applied wrench
+  Map meas_q{nullptr, 0}, meas_qd{nullptr, 0};       // ArmPart.measure: the measured joint state
+  Map odom{nullptr, 0};                               // SatellitePart.odometry: position, quaternion, twist (13)
+
+  // ------------------------------------------------------------------ measurement noise (drawn in Python)
+  // Python-owned batches of draws, one row per draw, already scaled: the joints' [position noise (n) if on,
+  // velocity noise (n) if on]; the odometry's 12 values. A row is used per arm step / satellite step, as the
+  // Python parts draw; at the end of a batch step() asks for the next one (flags 2 / 4) and the measurement
+  // waits for sp_noise_refilled.
+  const double* joint_noise = nullptr;
+  int joint_rows = 0, joint_row = 0;
+  bool joint_p = false, joint_v = false;
+  const double* base_noise = nullptr;
+  int base_rows = 0, base_row = 0;
+  bool base_att = false;
 
   // ------------------------------------------------------------------ arm
   long arm_steps = 0;
@@ -347,6 +361,34 @@ struct Core {
     return bad;
   }
 
+  // ArmPart.measure: q + noise, qdot + noise (the row of the last draw)
+  void measure_joints() {
+    meas_q = q.tail(n);
+    meas_qd = v.tail(n);
+    if (joint_noise == nullptr) return;
+    const double* row = joint_noise + static_cast<std::ptrdiff_t>(joint_row) * ((joint_p + joint_v) * n);
+    if (joint_p) {
+      meas_q = q.tail(n) + Eigen::Map<const VecX>(row, n);
+      row += n;
+    }
+    if (joint_v) meas_qd = v.tail(n) + Eigen::Map<const VecX>(row, n);
+  }
+
+  // SatellitePart.odometry: position + noise, attitude * exp3(noise) (if its noise is on), twist + noise
+  void measure_odometry() {
+    static const double zeros[12] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+    const double* r = base_noise ? base_noise + static_cast<std::ptrdiff_t>(base_row) * 12 : zeros;
+    for (int i = 0; i < 3; ++i) odom[i] = pose[i] + r[i];
+    if (base_att) {
+      const Eigen::Quaterniond qa(Eigen::Map<const Eigen::Quaterniond>(pose.data() + 3));
+      const Eigen::Quaterniond qn(pin::exp3(Vec3(r[3], r[4], r[5])));
+      odom.segment<4>(3) = (qa * qn).coeffs();
+    } else {
+      odom.segment<4>(3) = pose.segment<4>(3);
+    }
+    for (int i = 0; i < 6; ++i) odom[7 + i] = twist[i] + r[6 + i];
+  }
+
   int step(int flags) {
     if (const int bad = non_finite(flags)) return -bad;  // refused: nothing changed
     const bool has_tau = flags & 1, has_wb = flags & 2, has_w = flags & 4;
@@ -355,13 +397,18 @@ struct Core {
       arm_receive();
     }
     arm_step(has_tau, has_w);
+    int out = 0;
+    if (joint_noise != nullptr && ++joint_row == joint_rows) out |= 2;  // the next draw is in the next batch
+    else measure_joints();
     const int s = static_cast<int>(arm_steps - sat_steps * ratio);
     sat_receive(s);
     if (s == ratio) {
       sat_advance();
-      return 1;
+      out |= 1;
+      if (base_noise != nullptr && ++base_row == base_rows) out |= 4;
+      else measure_odometry();
     }
-    return 0;
+    return out;
   }
 };
 
@@ -384,6 +431,9 @@ void bind_buffer(Core& c, double* b) {
   take(c.h, 6);
   take(c.twist, 6);
   take(c.wb, 6);
+  take(c.meas_q, n);
+  take(c.meas_qd, n);
+  take(c.odom, 13);
 }
 
 }  // namespace
@@ -475,6 +525,8 @@ void* sp_create(const int* ints, const double* reals, double* buffer) {
     c->twist = c->v.head<6>();
     c->wb.setZero();
     c->fw = pin::Force::Zero();
+    c->measure_joints();
+    c->measure_odometry();
     return c;
   } catch (const std::exception& e) {
     g_error = e.what();
@@ -483,14 +535,47 @@ void* sp_create(const int* ints, const double* reals, double* buffer) {
 }
 
 // One arm step (1 ms) of SplitPlant.step; flags: 1 tau_in holds a torque (else none), 2 wb_in a base wrench
-// (used at a tick only), 4 w_in a contact wrench. Returns 1 if the satellite advanced (a new tick: pose, h, twist
-// updated), 0 if not, and -(the flags of the inputs with a non-finite entry) if it refused them (nothing changed).
+// (used at a tick only), 4 w_in a contact wrench. Returns flags: 1 the satellite advanced (a new tick: pose, h,
+// twist, odom updated), 2 / 4 the joint / odometry noise batch is used up (refill it, then sp_noise_refilled:
+// the measurement waits for it); or -(the flags of the inputs with a non-finite entry) if it refused them
+// (nothing changed).
 int sp_step(void* core, int flags) { return static_cast<Core*>(core)->step(flags); }
 
 // SatellitePart.command at a tick with no arm step after it (the end of a run): the wrench applied from there.
 void sp_command(void* core, int has_wb) { static_cast<Core*>(core)->sat_command(has_wb != 0); }
 
 void sp_destroy(void* core) { delete static_cast<Core*>(core); }
+
+// The noise batches (see Core): joint (rows x (p + v) n values, or null), odometry (rows x 12, or null); both
+// start at their row 0, the draw the Python parts make at construction. The measurements are made anew.
+void sp_noise(void* core, const double* joint, int joint_rows, int joint_p, int joint_v, const double* base,
+              int base_rows, int base_att) {
+  auto& c = *static_cast<Core*>(core);
+  c.joint_noise = joint;
+  c.joint_rows = joint_rows;
+  c.joint_row = 0;
+  c.joint_p = joint_p != 0;
+  c.joint_v = joint_v != 0;
+  c.base_noise = base;
+  c.base_rows = base_rows;
+  c.base_row = 0;
+  c.base_att = base_att != 0;
+  c.measure_joints();
+  c.measure_odometry();
+}
+
+// After step() asked (flags 2 / 4, in `which`), the batch was refilled in place: its row 0 is the next draw.
+void sp_noise_refilled(void* core, int which) {
+  auto& c = *static_cast<Core*>(core);
+  if (which & 2) {
+    c.joint_row = 0;
+    c.measure_joints();
+  }
+  if (which & 4) {
+    c.base_row = 0;
+    c.measure_odometry();
+  }
+}
 
 // For bench/plant.py: the mean wall time (us) of one call of each Pinocchio function the step makes, at the
 // core's present state, over `reps` calls each: out = [aba, crba, computeFrameJacobian, integrate, exp6].
