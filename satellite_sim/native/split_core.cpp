@@ -7,8 +7,9 @@
 // (delay FIFO, saturation), SatellitePart.receive and SatellitePart.advance (Heun's trapezoid on SE(3) x R^6 per
 // 1 ms joint sample, the base twist rebuilt from the momentum at both ends). The Python classes are the
 // reference, and their docstrings the documentation: every function here names the one it follows, and
-// test/test_native_plant.py checks that the two give the same trajectory. The measurement noise is not here:
-// it touches only what is published, and satellite_sim/native.py draws it from the same generators as Python.
+// test/test_native_plant.py checks that the two give the same trajectory. The measurements (ArmPart.measure,
+// SatellitePart.odometry) are made here too; their noise is drawn in satellite_sim/native.py, from the Python
+// parts' generators in their order, in batches this reads a row per step.
 //
 // Frames and units as in plant.py: base twist [v_b; w_b] in base_link; momentum H = [P; L_O] with world axes
 // about the world origin (N s, N m s); base wrench [f_b; tau_b] in base_link at the base origin; contact wrench
