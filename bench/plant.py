@@ -4,16 +4,18 @@ Run: ``python bench/plant.py [--seconds 5] [--compare OLD_PLANT_PY]``. Measures,
 scenario of the tests (3-D pose, PD joint motion, base damping, a 20 N s contact impulse from 2 s to 2.5 s of
 every 5 s):
 
-* the offline :class:`SplitPlant` (ideal and with ``FacilityEffects.facility()``) and the :class:`ReferencePlant`,
-  in simulated seconds per wall second, once with the trivial PD controller in the loop (as a user's loop would
-  be) and once counting only the time inside ``plant.step``;
+* the offline :class:`SplitPlant` and its C++ twin :class:`NativeSplitPlant` (each ideal and with
+  ``FacilityEffects.facility()``) and the :class:`ReferencePlant`, in simulated seconds per wall second, once
+  with the trivial PD controller in the loop (as a user's loop would be) and once counting only the time inside
+  ``plant.step``; and the native core's C++ step alone, called back to back through ctypes;
 * median / p99 microseconds of each part's calls (``ArmPart.step`` without / with contact, ``ArmPart.receive``,
   ``SatellitePart.receive``, ``SatellitePart.command + advance``), stepped by hand as :class:`SplitPlant` does;
 * a cProfile summary of the split plant run (top functions by own time);
 * the floor: the Pinocchio calls one simulated ms of the split plant cannot do without (the arm's RK4: 4 ``aba``
   and 5 ``integrate``; the satellite's trapezoid: 1 ``crba`` per joint sample and 2 ``exp6``; the arm's re-anchoring:
   1 ``crba`` per 4 ms), called back to back from Python with nothing else in between: the rate no Python plant
-  that makes these calls can exceed (also that of the 4 ``aba`` alone).
+  that makes these calls can exceed (also that of the 4 ``aba`` alone); and the same calls' cost from C++
+  (``NativeSplitPlant.time_calls``), the floor of the native step.
 
 ``--compare`` loads another version of ``satellite_sim/plant.py`` (e.g. the one before the optimisation:
 ``git show d439fcf:satellite_sim/plant.py > /tmp/plant_before.py``) and measures it the same way, interleaved
