@@ -7,8 +7,9 @@ names the Python method each function follows; ``test/test_native_plant.py`` che
 It covers the offline plant with no message latency, which is what :func:`satellite_sim.experiment.run_offline`,
 sweeps and ``bench/plant.py`` run; a latency (and the nodes, which run the two parts in two processes) use the
 Python parts. The measurement noise is drawn here, in Python, from the same generators and in the same order
-as the Python parts draw it, 1000 draws at a time; the core adds it to what it measures. The step releases the GIL while it runs: plants in several threads (a sweep) step
-in parallel; one plant is not to be stepped from two threads at once.
+as the Python parts draw it, 1000 draws at a time; the core adds it to what it measures. The step releases
+the GIL while it runs: plants in several threads (a sweep) step in parallel; one plant is not to be stepped from
+two threads at once.
 
 The C++ is compiled against the Pinocchio that ``pin`` installed (its headers and ``libpinocchio_default``;
 the Eigen headers come from ``cmeel-eigen``) the first time it is needed, with the machine's ``g++``, and kept in
