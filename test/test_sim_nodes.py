@@ -431,14 +431,23 @@ def test_realtime_satellite_catches_up_with_the_arm_after_a_stall(ros):
         # two arm diagnostics after the stall (1 Hz), and a satellite one
         spin(ex, 10.0, until=lambda: len(client.diag["arm_node"]) >= n_diag + 3)
         arm_d, sat_d = client.last_diag("arm_node"), client.last_diag("satellite_node")
+        base_sat, base_arm = int(sat_d["stamp_base_ns"]), int(arm_d["stamp_base_ns"])
+
+        def lag() -> float:
+            """The arm's time minus the satellite's: newest joint state against newest odometry (s)."""
+            return ((max(client.js) - base_arm) - (max(client.odom) - base_sat)) * 1e-9
+
+        # the satellite's time becomes the arm's again. It works its backlog off at what the host gives it
+        # beyond 250 Hz: a second or two here, longer on a loaded host (seen once in CI: still 0.47 s behind
+        # 3 s after the stall, the satellite at 198 Hz). Skipping the ticks, it would stay 0.4 s behind for good.
+        spin(ex, 20.0, until=lambda: abs(lag()) < 0.1)
+        final_lag = lag()
+        arm_d = client.last_diag("arm_node")
     finally:
         stop(sat, arm)
         client.close()
     assert arm_d.get("stale_satellite_messages") == "0", arm_d
-    # the satellite's time is the arm's again: newest odometry against newest joint state, each from its base
-    t_sat = max(client.odom) - int(sat_d["stamp_base_ns"])
-    t_arm = max(client.js) - int(arm_d["stamp_base_ns"])
-    assert abs(t_arm - t_sat) < 100 * MS, (t_arm * 1e-9, t_sat * 1e-9, sat_d)
+    assert abs(final_lag) < 0.1, (final_lag, client.last_diag("satellite_node"))
 
 
 def test_realtime_satellite_waits_for_a_silent_arm(ros):
