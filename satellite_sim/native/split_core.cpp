@@ -154,7 +154,7 @@ struct Core {
     tau_applied = tau;
     gen.tail(n) = tau;
     if (!friction) {
-      if (has_w) rk4_contact(); else rk4();
+      rk4(has_w);
     } else {
       rk4_general(has_w);
     }
@@ -172,22 +172,29 @@ struct Core {
     ee.row(stage) = arm_data.oMf[fid].translation().transpose();
   }
 
-  // ArmPart._rk4
-  void rk4() {
+  // the generalized force of a stage at qq: gen, or with the contact gen + J^T w (its ee_link position into ee)
+  const VecX& stage_force(const VecX& qq, bool has_w, int stage) {
+    if (!has_w) return gen;
+    contact_force(qq, stage);
+    return fbuf;
+  }
+
+  // ArmPart._rk4 and, with the contact (its force re-evaluated at every stage), ArmPart._rk4_contact
+  void rk4(bool has_w) {
     const double dt = adt, h2 = 0.5 * adt;
     const VecX q0 = q, v0 = v;
-    k[0] = aba(q0, v0, gen);
+    k[0] = aba(q0, v0, stage_force(q0, has_w, 0));
     x[1] = v0 + h2 * k[0];
     pin::integrate(model, q0, (h2 * v0).eval(), qs);
-    k[1] = aba(qs, x[1], gen);
+    k[1] = aba(qs, x[1], stage_force(qs, has_w, 1));
     x[2] = v0 + h2 * k[1];
     pin::integrate(model, q0, (h2 * x[1]).eval(), qs);
-    k[2] = aba(qs, x[2], gen);
+    k[2] = aba(qs, x[2], stage_force(qs, has_w, 2));
     x[3] = v0 + dt * k[2];
     pin::integrate(model, q0, (dt * x[2]).eval(), qs);
-    k[3] = aba(qs, x[3], gen);
+    k[3] = aba(qs, x[3], stage_force(qs, has_w, 3));
     finish(q0, v0);
-    impulse.setZero();
+    if (has_w) contact_impulse(); else impulse.setZero();
   }
 
   void finish(const VecX& q0, const VecX& v0) {
@@ -204,28 +211,6 @@ struct Core {
     impulse = w_in * adt;
     const Vec3 f = impulse.head<3>();
     impulse.tail<3>() += pbar.cross(f);
-  }
-
-  // ArmPart._rk4_contact
-  void rk4_contact() {
-    const double dt = adt, h2 = 0.5 * adt;
-    const VecX q0 = q, v0 = v;
-    contact_force(q0, 0);
-    k[0] = aba(q0, v0, fbuf);
-    x[1] = v0 + h2 * k[0];
-    pin::integrate(model, q0, (h2 * v0).eval(), qs);
-    contact_force(qs, 1);
-    k[1] = aba(qs, x[1], fbuf);
-    x[2] = v0 + h2 * k[1];
-    pin::integrate(model, q0, (h2 * x[1]).eval(), qs);
-    contact_force(qs, 2);
-    k[2] = aba(qs, x[2], fbuf);
-    x[3] = v0 + dt * k[2];
-    pin::integrate(model, q0, (dt * x[2]).eval(), qs);
-    contact_force(qs, 3);
-    k[3] = aba(qs, x[3], fbuf);
-    finish(q0, v0);
-    contact_impulse();
   }
 
   // ArmPart._rk4_general, the stage derivative `acc`: of [v; z] with stiction, else of v
