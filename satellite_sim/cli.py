@@ -185,8 +185,8 @@ def _default_scenario() -> str:
     return str(find_config_file("scenarios/repeated_impulses.yaml"))
 
 
-def _prepare_native_plant() -> bool:
-    """Build the native split plant ahead of an offline run (once per machine), saying so; False if unavailable."""
+def _prepare_native_plant() -> None:
+    """Build the native split plant ahead of an offline run (once per machine), saying so, or why it cannot be."""
     from satellite_sim import native
 
     if os.environ.get("SPACE_ROBOT_NATIVE", "1") != "0" and not native.library_path().is_file():
@@ -194,7 +194,6 @@ def _prepare_native_plant() -> bool:
     ok, why = native.available()
     if not ok:
         print(f"native split plant unavailable ({why.splitlines()[0]}): the Python one runs", flush=True)
-    return ok
 
 
 def _cmd_build_native(args: argparse.Namespace) -> int:

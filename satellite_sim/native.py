@@ -42,7 +42,14 @@ import numpy as np
 import pinocchio as pin
 
 from satellite_sim.effects import FacilityEffects
-from satellite_sim.plant import BaseOdometry, JointStateMeasurement, SplitPlant, _check_vec, initial_momentum
+from satellite_sim.plant import (
+    BaseOdometry,
+    JointStateMeasurement,
+    SplitPlant,
+    _check_vec,
+    initial_momentum,
+    steps_per_satellite_step,
+)
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 
 log = logging.getLogger(__name__)
@@ -138,6 +145,7 @@ def build(verbose: bool = False) -> Path:
 _LIB: ctypes.CDLL | None = None
 _MODULE: ModuleType | None = None
 _FAILURE: str | None = None
+_PATH: Path | None = None  # of the loaded library
 CONVERT = -100
 """``split_core.step``'s answer when an input is not a float64 vector of its size (the caller converts)."""
 
@@ -149,19 +157,19 @@ def load() -> ctypes.CDLL:
     the extension module ``split_core`` for the step's fast entry point (``split_core.step``). A failure is
     remembered: the process does not compile again.
     """
-    global _LIB, _MODULE, _FAILURE
+    global _LIB, _MODULE, _FAILURE, _PATH
     if _FAILURE is not None:
         raise NativeUnavailableError(_FAILURE)
     if _LIB is None:
         try:
-            _LIB, _MODULE = _load()
+            _LIB, _MODULE, _PATH = _load()
         except (NativeUnavailableError, OSError, ImportError) as exc:
             _FAILURE = f"{type(exc).__name__}: {exc}" if not isinstance(exc, NativeUnavailableError) else str(exc)
             raise NativeUnavailableError(_FAILURE) from exc
     return _LIB
 
 
-def _load() -> tuple[ctypes.CDLL, ModuleType]:
+def _load() -> tuple[ctypes.CDLL, ModuleType, Path]:
     """Build, load and declare the C interface; load the module (see :func:`load`)."""
     path = build()
     lib = ctypes.CDLL(str(path))
@@ -190,7 +198,7 @@ def _load() -> tuple[ctypes.CDLL, ModuleType]:
         raise NativeUnavailableError(f"{path}: not loadable as a Python extension")
     module = importlib.util.module_from_spec(spec)
     loader.exec_module(module)
-    return lib, module
+    return lib, module, path
 
 
 def available() -> tuple[bool, str]:
@@ -201,7 +209,7 @@ def available() -> tuple[bool, str]:
         load()
     except NativeUnavailableError as exc:
         return False, str(exc)
-    return True, str(library_path())
+    return True, str(_PATH)
 
 
 # ---------------------------------------------------------------------------------------------------------- model
@@ -246,15 +254,12 @@ class NativeSplitPlant:
     ) -> None:
         """Start from the full state ``(q0, v0)`` (default: neutral, rest), as :class:`SplitPlant` does."""
         lib = load()
-        ratio = satellite_dt / arm_dt if arm_dt > 0 else float("nan")
-        if not (np.isfinite(arm_dt) and arm_dt > 0 and np.isfinite(ratio) and abs(ratio - round(ratio)) < 1e-9
-                and ratio >= 1):
-            raise ValueError(f"satellite dt {satellite_dt} s must be a whole multiple of the arm dt {arm_dt} s")
+        ratio = steps_per_satellite_step(satellite_dt, arm_dt)
         q0 = robot.neutral() if q0 is None else robot.check_configuration(q0)
         v0 = np.zeros(robot.nv) if v0 is None else robot.check_velocity(v0)
         self.robot = robot
         self.effects = e = effects if effects is not None else FacilityEffects()
-        self.ratio = round(ratio)
+        self.ratio = ratio
         self.arm_dt = float(arm_dt)
         self.satellite_dt = float(satellite_dt)
         n, nq, nv = robot.n, robot.nq, robot.nv
@@ -418,14 +423,14 @@ class NativeSplitPlant:
     ) -> None:
         """:meth:`SplitPlant.step`: one arm step (1 ms). Bad input raises ``ValueError`` and changes nothing.
 
-        The inputs go to the core as they are when they are float64 vectors of their size; anything else is
-        converted as ``_check_vec`` would (``np.asarray``; its shape error); the core checks the finiteness.
+        The inputs go to the core as they are when they are float64 vectors of their size, and the core checks
+        their finiteness; anything else goes through ``_check_vec`` first, as in :meth:`SplitPlant.step`.
         """
         advanced = self._py_step(self._handle, tau, base_wrench, contact_wrench)
-        if advanced == CONVERT:  # not all float64 vectors of their size: as _check_vec would take them
-            tau = None if tau is None else _shaped(tau, self.robot.n, "tau")
-            contact_wrench = None if contact_wrench is None else _shaped(contact_wrench, 6, "contact_wrench")
-            base_wrench = None if base_wrench is None else _shaped(base_wrench, 6, "base_wrench")
+        if advanced == CONVERT:  # not all float64 vectors of their size: checked and converted as SplitPlant does
+            tau = _contiguous(_check_vec(tau, self.robot.n, "tau"))
+            contact_wrench = _contiguous(_check_vec(contact_wrench, 6, "contact_wrench"))
+            base_wrench = _contiguous(_check_vec(base_wrench, 6, "base_wrench"))
             advanced = self._py_step(self._handle, tau, base_wrench, contact_wrench)
             if advanced == CONVERT:
                 raise RuntimeError("split_core.step refused converted inputs")  # (a bug, not bad input)
@@ -443,12 +448,9 @@ class NativeSplitPlant:
             self.odometry = self._odometry(self.t)
 
 
-def _shaped(x: object, size: int, name: str) -> np.ndarray:
-    """``x`` as a C-contiguous float64 array of shape ``(size,)``; ``ValueError`` naming ``name`` as _check_vec."""
-    a = np.asarray(x, dtype=np.float64)
-    if a.shape != (size,):
-        raise ValueError(f"{name} must have shape ({size},), got {a.shape}")
-    return np.ascontiguousarray(a)
+def _contiguous(x: np.ndarray | None) -> np.ndarray | None:
+    """``x`` (a checked vector or ``None``) as a C-contiguous array, as ``split_core.step`` takes its inputs."""
+    return None if x is None else np.ascontiguousarray(x)
 
 
 _FALLBACK_SAID: set[str] = set()

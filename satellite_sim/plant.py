@@ -221,6 +221,14 @@ def _check_vec(x: np.ndarray | None, size: int, name: str) -> np.ndarray | None:
     return a
 
 
+def steps_per_satellite_step(satellite_dt: float, arm_dt: float) -> int:
+    """Arm steps per satellite step; ``ValueError`` unless ``satellite_dt`` is a whole multiple (>= 1) of ``arm_dt``."""
+    ratio = satellite_dt / arm_dt if arm_dt > 0 else float("nan")
+    if not (np.isfinite(ratio) and abs(ratio - round(ratio)) < 1e-9 and ratio >= 1):
+        raise ValueError(f"satellite dt {satellite_dt} s must be a whole multiple of the arm dt {arm_dt} s")
+    return round(ratio)
+
+
 def initial_momentum(robot: SpaceRobotModel, q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Total momentum ``H = [P; L_O]`` (world axes, about the world origin) at ``(q, v)``."""
     m = robot.model.createData()
@@ -569,16 +577,14 @@ class SatellitePart:
         t0: float = 0.0,
     ) -> None:
         """Start from the full state ``(q0, v0)``; ``dt`` must be a whole multiple of ``arm_dt``."""
-        ratio = dt / arm_dt if arm_dt > 0 else float("nan")
-        if not (np.isfinite(ratio) and abs(ratio - round(ratio)) < 1e-9 and ratio >= 1):
-            raise ValueError(f"satellite dt {dt} s must be a whole multiple of the arm dt {arm_dt} s")
+        ratio = steps_per_satellite_step(dt, arm_dt)
         self.robot = robot
         self.model = robot.model
         self.data = robot.model.createData()
         self._ycrb = self.data.Ycrb  # live: after crba, Ycrb[1] is M_b (whole robot about B, base_link axes)
         self.dt = float(dt)
         self.arm_dt = float(arm_dt)
-        self.ratio = round(ratio)
+        self.ratio = ratio
         self.effects = effects if effects is not None else FacilityEffects()
         q0 = robot.check_configuration(q0)
         v0 = np.zeros(robot.nv) if v0 is None else robot.check_velocity(v0)
