@@ -168,6 +168,13 @@ class RecorderNode(Node):
     Counters: ``received[topic]`` (callbacks run), ``written[topic]`` (messages in the bag), ``lost[topic]``
     (write failures), ``sequence_gaps[topic]`` (holes in the DDS publication sequence numbers of topics that have
     had one publisher all along: samples the middleware did not deliver).
+
+    A received sample does not say which writer sent it, and sequence numbers are per writer, so a topic counts
+    as single-writer only while nothing says otherwise: the discovery passes (which run every
+    ``discovery_period``, so a writer that joins between two passes is not yet known), a sample numbered no
+    higher than the one before it (one writer's numbers only grow), and the graph as it stands when a hole is
+    seen (queried then). Holes counted on a topic later found to have had several writers are withdrawn: they
+    were another writer's numbers.
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -194,7 +201,7 @@ class RecorderNode(Node):
         self._clock_checked = False  # the time source is checked once, at the first /clock recorded
         self.written: dict[str, int] = {}
         self.lost: dict[str, int] = {}
-        self.sequence_gaps: dict[str, int] = {}
+        self._holes: dict[str, int] = {}  # sequence-number holes seen, kept only for single-writer topics
         self._last_seq: dict[str, int] = {}
         self._single_publisher: set[str] = set()
         self._had_several_publishers: set[str] = set()
@@ -253,8 +260,8 @@ class RecorderNode(Node):
     def _make_callback(self, topic: str, stamped: bool) -> Callable[[bytes, dict[str, Any]], None]:
         write = self.bag.write
         clock = self.get_clock()
-        received, written, lost, gaps = self.received, self.written, self.lost, self.sequence_gaps
-        last_seq, single = self._last_seq, self._single_publisher
+        received, written, lost, holes = self.received, self.written, self.lost, self._holes
+        last_seq, single, several = self._last_seq, self._single_publisher, self._had_several_publishers
         received.setdefault(topic, 0)
         written.setdefault(topic, 0)
 
@@ -270,8 +277,12 @@ class RecorderNode(Node):
             seq = info.get("publication_sequence_number")
             if seq is not None:
                 prev = last_seq.get(topic)
-                if prev is not None and seq > prev + 1 and topic in single:
-                    gaps[topic] = gaps.get(topic, 0) + (seq - prev - 1)
+                if prev is not None and topic not in several:
+                    if seq <= prev:  # one writer's numbers only grow: this is a second writer
+                        self._several_writers(topic)
+                    elif seq > prev + 1 and topic in single:
+                        holes[topic] = holes.get(topic, 0) + (seq - prev - 1)
+                        self._check_single_writer(topic)
                 last_seq[topic] = seq
             t = -1
             if stamped:
@@ -293,6 +304,25 @@ class RecorderNode(Node):
             self.total_written += 1
 
         return callback
+
+    @property
+    def sequence_gaps(self) -> dict[str, int]:
+        """Samples DDS did not deliver, per topic: the holes in the sequence numbers of single-writer topics."""
+        return {t: n for t, n in self._holes.items() if t not in self._had_several_publishers}
+
+    def _several_writers(self, topic: str) -> None:
+        """``topic`` has (had) more than one writer: its sequence numbers say nothing of loss from now on."""
+        self._had_several_publishers.add(topic)
+        self._single_publisher.discard(topic)
+
+    def _check_single_writer(self, topic: str) -> None:
+        """At a hole: ask the graph now, since a writer that joined after the last discovery pass is not known."""
+        try:
+            n = self.count_publishers(topic)
+        except Exception:  # noqa: BLE001 - graph queries fail transiently during shutdown
+            return
+        if n > 1:
+            self._several_writers(topic)
 
     def _subscribe(self, name: str, msg_type: str, qos: QoSProfile) -> None:
         """Create (or replace) the raw subscription of ``name``; declare the topic in the bag."""
@@ -346,8 +376,8 @@ class RecorderNode(Node):
             # are counted only on a topic that has had one writer all along (not /diagnostics, say, where every
             # node publishes: when all but one have left, the last sample of another writer is no predecessor)
             if len(pubs) > 1:
-                self._had_several_publishers.add(name)
-            if len(pubs) == 1 and name not in self._had_several_publishers:
+                self._several_writers(name)
+            elif len(pubs) == 1 and name not in self._had_several_publishers:
                 self._single_publisher.add(name)
             else:
                 self._single_publisher.discard(name)
@@ -423,6 +453,7 @@ class RecorderNode(Node):
               KeyValue(key="sequence_gaps", value=str(sum(self.sequence_gaps.values()))),
               KeyValue(key="topics", value=str(len(self._types)))]  # recorded (the subscriptions go at close)
         kv += [KeyValue(key=f"received{t}", value=str(n)) for t, n in sorted(self.received.items())]
+        kv += [KeyValue(key=f"sequence_gaps{t}", value=str(n)) for t, n in sorted(self.sequence_gaps.items()) if n]
         if final:
             kv.append(KeyValue(key="final", value="true"))
         st.values = kv

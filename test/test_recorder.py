@@ -280,6 +280,94 @@ def test_no_sequence_gap_where_one_of_two_publishers_leaves(ros, tmp_path):
     assert "sequence_gaps=0" in log.read_text(), log.read_text()
 
 
+def _send_vector(pub, k: int) -> None:
+    m = Vector3Stamped()
+    m.header.stamp.sec, m.header.frame_id, m.vector.x = 100, "world", float(k)
+    pub.publish(m)
+
+
+def _final_gaps(log: Path) -> int:
+    found = re.findall(r"bag closed: .* sequence_gaps=(\d+)", log.read_text())
+    assert found, log.read_text()
+    return int(found[-1])
+
+
+def test_no_sequence_gap_where_a_second_writer_joins_between_discovery_passes(ros, tmp_path):
+    """A writer that joins a single-writer topic between two discovery passes sends its own sequence numbers
+    before the recorder's graph knows it. Seen in CI on /diagnostics (``sequence_gaps=4`` in the summary of a
+    lockstep run that lost nothing): the recorder's first pass sees its own /diagnostics writer alone, then the
+    nodes start. Here A is alone at the recorder's only pass (discovery every 10 s), then B joins and both send:
+    A 1..2, B 1..10, A 3, B 11..13. Nothing was lost."""
+    node, ex = ros
+    out = tmp_path / "bag"
+    a = node.create_publisher(Vector3Stamped, "/sim/joining_writer", reliable(100))
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=10.0")
+    b = None
+    try:
+        wait_matched(ex, [a], proc, log)
+        for k in range(2):
+            _send_vector(a, k)
+        assert a.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
+        b = node.create_publisher(Vector3Stamped, "/sim/joining_writer", reliable(100))
+        wait_matched(ex, [b], proc, log)
+        for k in range(10):
+            _send_vector(b, 10 + k)
+        _send_vector(a, 2)
+        for k in range(3):
+            _send_vector(b, 20 + k)
+        for p in (a, b):
+            assert p.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
+        stop_recorder(proc, log)
+    finally:
+        kill_if_running(proc)
+        for p in (a, b):
+            if p is not None:
+                node.destroy_publisher(p)
+    got = [msg.vector.x for topic, _, _, msg in read_messages(out) if topic == "/sim/joining_writer"]
+    assert len(got) == 16, got
+    assert _final_gaps(log) == 0, log.read_text()
+
+
+def test_samples_dds_never_delivered_are_counted_as_sequence_gaps(ros, tmp_path):
+    """Real loss, counted exactly. The recorder is frozen (SIGSTOP) while a reliable KEEP_LAST 5 writer sends
+    3000 samples: the writer overwrites what the frozen reader has not acknowledged, so DDS delivers only some of
+    them. Every sample sent is then either in the bag or counted as a hole, and the bag's final
+    ``/diagnostics`` status names the topic."""
+    node, ex = ros
+    out = tmp_path / "bag"
+    topic = "/sim/loss_probe"
+    pub = node.create_publisher(Vector3Stamped, topic, reliable(5))
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.1")
+    n_before, n_frozen = 5, 3000
+    try:
+        wait_matched(ex, [pub], proc, log)
+        time.sleep(0.5)  # discovery passes see one writer
+        for k in range(n_before):
+            _send_vector(pub, k)
+        assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
+        proc.send_signal(signal.SIGSTOP)
+        try:
+            for k in range(n_frozen):
+                _send_vector(pub, n_before + k)
+        finally:
+            proc.send_signal(signal.SIGCONT)
+        assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=20.0))
+        stop_recorder(proc, log)
+    finally:
+        kill_if_running(proc)
+        node.destroy_publisher(pub)
+    got = [msg.vector.x for t, _, _, msg in read_messages(out) if t == topic]
+    gaps = _final_gaps(log)
+    assert got[:n_before] == [float(k) for k in range(n_before)]
+    assert got[-1] == float(n_before + n_frozen - 1)  # the newest is always kept
+    assert len(got) < n_before + n_frozen, "nothing was overwritten: the test did not make DDS lose samples"
+    assert len(got) + gaps == n_before + n_frozen, (len(got), gaps, log.read_text()[-2000:])
+    final = [{kv.key: kv.value for kv in st.values} for _, _, _, msg in read_messages(out, topics=["/diagnostics"])
+             for st in msg.status if st.name.endswith("recorder_node")][-1]
+    assert final["final"] == "true" and final["sequence_gaps"] == str(gaps) and final[f"sequence_gaps{topic}"] == \
+        str(gaps), final
+
+
 def test_sigkill_leaves_all_but_the_last_second_readable(ros, tmp_path):
     node, ex = ros
     out = tmp_path / "killed"
