@@ -5,7 +5,8 @@ Two ways to run the same scenario, writing the same bag layout (rosbag2 folder, 
 * :func:`run_offline`: no ROS. The split plant (:class:`satellite_sim.plant.SplitPlant`, the objects the
   satellite and arm nodes run, or its C++ twin :class:`satellite_sim.native.NativeSplitPlant`, the same
   arithmetic to rounding), the base-state estimator and the controller core (the objects the controller
-  node runs) stepped in one Python loop; the messages the nodes would publish are encoded with the nodes' own
+  node runs; the state and the law in one C++ call, :class:`satellite_sim.native.NativeControlStep`, where it can
+  be had) stepped in one Python loop; the messages the nodes would publish are encoded with the nodes' own
   CDR packers (:mod:`space_robot_control.cdr`, so the bytes are those the nodes publish) and written by
   :class:`satellite_sim.bag.BagWriter`.
 * the node suite over ROS (lockstep or real time): :mod:`satellite_sim.suite`.
@@ -31,7 +32,7 @@ import numpy as np
 
 from satellite_sim.bag import BagWriter, Finding, read_messages
 from satellite_sim.effects import FacilityEffects
-from satellite_sim.native import NativeSplitPlant, make_split_plant
+from satellite_sim.native import NativeControlStep, NativeSplitPlant, make_control_step, make_split_plant
 from satellite_sim.runs import SimRate, eta_text
 from satellite_sim.scenario import Scenario
 from satellite_sim.topics import TOPIC_TYPES
@@ -281,7 +282,7 @@ def _stamp(t_ns: int) -> tuple[int, int]:
 def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str],
                 robot: SpaceRobotModel | None = None, gains: ControllerGains | None = None,
                 progress: bool | ProgressSink = False, stop: Callable[[], bool] | None = None,
-                plant_backend: str = "auto") -> Path:
+                plant_backend: str = "auto", control_backend: str = "auto") -> Path:
     """Run ``scenario`` under ``strategy`` without ROS and record the bag into ``bag_dir``; return its path.
 
     The same objects as the node suite, in the same order per 1 ms step: the arm's joint state stamped t (and
@@ -292,6 +293,9 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     a :data:`ProgressSink` to report the simulated time to. ``plant_backend``: the split plant's
     (:func:`satellite_sim.native.make_split_plant`: ``"auto"`` is the native one where it can be had, else the
     Python one; the two agree to rounding, ``test/test_native_plant.py``); the bag's ``run.plant`` says which ran.
+    ``control_backend``: the control step's (:func:`satellite_sim.native.make_control_step`: ``robot.state`` of
+    the estimate and ``controller.compute``, in one C++ call where it can be had, else in Python; they agree to
+    rounding, ``test/test_native_control.py``); the bag's ``run.control`` says which ran.
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
@@ -301,6 +305,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
                              satellite_dt=SATELLITE_DT, backend=plant_backend)
     controller = WorkspaceFixationController(robot, gains=gains, strategy=strategy)
     estimator = BaseStateEstimator(robot)
+    control_step = make_control_step(robot, controller, backend=control_backend)
     names = robot.joint_names
     # the nodes' own packers: the bag holds the bytes the nodes publish (zeroed CDR padding; rclpy's
     # serialize_message leaves the padding uninitialised, and the bag would differ from run to run)
@@ -318,6 +323,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     path = Path(bag_dir)
     custom = run_custom_data(scenario, strategy, "offline", controller.gains)
     custom["run.plant"] = "native" if isinstance(plant, NativeSplitPlant) else "python"
+    custom["run.control"] = "native" if isinstance(control_step, NativeControlStep) else "python"
     writer = BagWriter(path, custom_data=custom)
     for name in RECORDED_TOPICS:
         writer.add_topic(name, TOPIC_TYPES[name])
@@ -341,9 +347,8 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
                     sec, nsec, np.concatenate((od.position, od.quaternion, pose_cov, od.twist, twist_cov))), t_ns)
                 estimator.add_base(t, od.position, od.quaternion, od.twist)
             q, v = estimator.estimate()
-            state = robot.state(q, v, check=False)
             # between the satellite's steps it holds the last base wrench: the joint torques compensate that one
-            out = controller.compute(state, held_base_wrench=None if tick else base_wrench)
+            out, state = control_step(q, v, None if tick else base_wrench)
             write("/arm/effort_cmd", effort_cdr.pack_array(sec, nsec, out.tau), t_ns)
             if tick:
                 base_wrench = out.base_wrench

@@ -50,12 +50,14 @@ from satellite_sim.plant import (
     initial_momentum,
     steps_per_satellite_step,
 )
+from space_robot_control.control import ControlOutput, WorkspaceFixationController
+from space_robot_control.damping import EndEffectorModes
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
-INTERFACE_VERSION = 4
+INTERFACE_VERSION = 5
 """Of the C interface (``sp_version()``)."""
 DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
            "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
@@ -192,6 +194,14 @@ def _load() -> tuple[ctypes.CDLL, ModuleType, Path]:
     lib.sp_noise_refilled.argtypes = [ctypes.c_void_p, ctypes.c_int]
     lib.sp_time_calls.restype = None
     lib.sp_time_calls.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+    lib.cc_create.restype = ctypes.c_void_p
+    lib.cc_create.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p]
+    lib.cc_output.restype = ctypes.POINTER(ctypes.c_double)
+    lib.cc_output.argtypes = [ctypes.c_void_p]
+    lib.cc_output_size.restype = ctypes.c_int
+    lib.cc_output_size.argtypes = [ctypes.c_void_p]
+    lib.cc_destroy.restype = None
+    lib.cc_destroy.argtypes = [ctypes.c_void_p]
     loader = importlib.machinery.ExtensionFileLoader("split_core", str(path))
     spec = importlib.util.spec_from_file_location("split_core", str(path), loader=loader)
     if spec is None:
@@ -489,3 +499,171 @@ def make_split_plant(
             _FALLBACK_SAID.add(why)
             log.warning("native split plant unavailable (%s): using the Python one", why.splitlines()[0])
     return SplitPlant(robot, q0, v0, effects, arm_dt, satellite_dt, latency_ms)
+
+
+# ---------------------------------------------------------------------------------------------------------- control
+def control_layout(n: int) -> dict[str, slice]:
+    """The controller core's output block for an ``n``-joint arm (``ControlLayout`` of control_core.hpp)."""
+    sizes = {"com": 3, "h": 6, "ee_p": 3, "ee_quat": 4, "manip": 1, "f_b": 3, "tau_b": 3, "tau": n, "f_c": 3,
+             "tau_c": 3, "f_c_app": 3, "tau_c_app": 3, "w_e": 6, "tau_null": n, "x_e": 6, "com_err": 3, "lyap": 1,
+             "p": 6, "w": 36, "p_reg": 6, "gain": 6, "p_t": 3, "q_t": 4, "p_cd": 3}
+    out: dict[str, slice] = {}
+    i = 0
+    for name, size in sizes.items():
+        out[name] = slice(i, i + size)
+        i += size
+    out["size"] = slice(i, i)
+    return out
+
+
+class ControlTelemetry:
+    """What the offline loop records of the state a control step evaluated, as :class:`SpaceRobotState` names it.
+
+    ``com_position`` (world, m), ``momentum`` (``[h_t; h_r]`` about the CoM, world axes; N s, N m s),
+    ``com_velocity`` (m/s), ``ee_position`` (world, m), ``ee_quaternion`` (x, y, z, w), ``manipulability`` (eq. 29).
+    """
+
+    __slots__ = ("com_position", "com_velocity", "ee_position", "ee_quaternion", "manipulability", "momentum")
+
+    def __init__(self, block: np.ndarray, lay: dict[str, slice], mass: float) -> None:
+        self.com_position = block[lay["com"]]
+        self.momentum = block[lay["h"]]
+        self.com_velocity = self.momentum[:3] / mass
+        self.ee_position = block[lay["ee_p"]]
+        self.ee_quaternion = block[lay["ee_quat"]]
+        self.manipulability = float(block[lay["manip"].start])
+
+
+class PythonControlStep:
+    """One control step in Python: ``robot.state(q, v)`` and ``controller.compute(state, held_base_wrench)``."""
+
+    def __init__(self, robot: SpaceRobotModel, controller: WorkspaceFixationController) -> None:
+        self.robot = robot
+        self.controller = controller
+
+    def __call__(self, q: np.ndarray, v: np.ndarray,
+                 held_base_wrench: np.ndarray | None = None) -> tuple[ControlOutput, SpaceRobotState]:
+        """The command for the estimate ``(q, v)`` (trusted: not checked, as the offline loop's), and the state."""
+        state = self.robot.state(q, v, check=False)
+        return self.controller.compute(state, held_base_wrench=held_base_wrench), state
+
+
+class NativeControlStep:
+    """:class:`PythonControlStep` in one C++ call (``satellite_sim/native/control_core.hpp``), for offline runs.
+
+    The controller object stays the owner of the strategy, the gains, the targets and the counters: the core
+    reads them (``law_parameters``) whenever its ``revision`` changed, the targets it captures at the first step
+    are set on it (``capture_targets``), and its counters count the core's steps. The state is not returned
+    whole: a :class:`ControlTelemetry` has what the loop records. The two agree to rounding
+    (``test/test_native_control.py``): the 6 x 6 inverse, the solve and the eigendecomposition are Eigen's here,
+    LAPACK's in numpy. ``NativeUnavailableError`` if the core cannot be built or does not cover the model.
+    """
+
+    def __init__(self, robot: SpaceRobotModel, controller: WorkspaceFixationController) -> None:
+        lib = load()
+        self.robot = robot
+        self.controller = controller
+        ints, reals = _model_arrays(robot)
+        self._ints = np.array(ints, dtype=np.intc)
+        self._reals = np.array(reals, dtype=np.float64)
+        effort = np.ascontiguousarray(robot.effort_limit, dtype=np.float64)
+        handle = lib.cc_create(self._ints.ctypes.data, self._reals.ctypes.data, float(robot.mass), effort.ctypes.data)
+        if not handle:
+            raise NativeUnavailableError(f"cc_create: {lib.sp_error().decode()}")
+        self._handle = handle
+        self._lib = lib
+        self._lay = lay = control_layout(robot.n)
+        size = lib.cc_output_size(handle)
+        if size != lay["size"].start:
+            raise NativeUnavailableError(f"controller core output of {size} values, expected {lay['size'].start}")
+        self._out = np.ctypeslib.as_array(lib.cc_output(handle), shape=(size,))
+        assert _MODULE is not None
+        self._control = _MODULE.control
+        self._revision = -1
+        self._params = np.zeros(23)
+        self._n = robot.n
+
+    def __copy__(self) -> NativeControlStep:
+        raise TypeError("a NativeControlStep cannot be copied (its state lives in the C++ core); make another")
+
+    def __deepcopy__(self, memo: dict[int, object]) -> NativeControlStep:
+        raise TypeError("a NativeControlStep cannot be copied (its state lives in the C++ core); make another")
+
+    def __reduce__(self) -> tuple[object, ...]:
+        raise TypeError("a NativeControlStep cannot be pickled (its state lives in the C++ core)")
+
+    def __del__(self) -> None:
+        handle = getattr(self, "_handle", None)
+        if handle:
+            self._lib.cc_destroy(handle)
+            self._handle = None
+
+    def __call__(self, q: np.ndarray, v: np.ndarray,
+                 held_base_wrench: np.ndarray | None = None) -> tuple[ControlOutput, ControlTelemetry]:
+        """The command for the estimate ``(q, v)``, and what the loop records of the state.
+
+        ``q``, ``v`` and ``held_base_wrench`` are taken as they are when they are float64 vectors of their size,
+        else converted; a wrong size raises ``ValueError`` (and nothing changes).
+        """
+        c = self.controller
+        if c.revision != self._revision:
+            self._params = c.law_parameters()
+            self._revision = c.revision
+        flags = self._control(self._handle, q, v, held_base_wrench, self._params)
+        if flags == CONVERT:
+            robot = self.robot
+            q = np.ascontiguousarray(q, dtype=np.float64)
+            v = np.ascontiguousarray(v, dtype=np.float64)
+            if q.shape != (robot.nq,) or v.shape != (robot.nv,):
+                raise ValueError(f"q and v must have shapes ({robot.nq},) and ({robot.nv},), got {q.shape} and "
+                                 f"{v.shape}")
+            held = _contiguous(_check_vec(held_base_wrench, 6, "held_base_wrench"))
+            flags = self._control(self._handle, q, v, held, self._params)
+            if flags == CONVERT:
+                raise RuntimeError("split_core.control refused converted inputs")  # (a bug, not bad input)
+        block = self._out.copy()
+        lay = self._lay
+        if self._params[1] == 0.0 or self._params[9] == 0.0:  # the targets this step captured from the state
+            c.capture_targets(block[lay["p_t"]], block[lay["q_t"]], block[lay["p_cd"]])
+        joint_sat, force_sat, torque_sat = bool(flags & 1), bool(flags & 2), bool(flags & 4)
+        c.steps += 1
+        if flags & 8:
+            c.nonfinite_count += 1
+        counts = c.saturation_counts
+        if joint_sat:
+            counts["joint"] += 1
+        if force_sat:
+            counts["base_force"] += 1
+        if torque_sat:
+            counts["base_torque"] += 1
+        modes = EndEffectorModes.from_factors(block[lay["p"]], block[lay["w"]].reshape(6, 6), block[lay["p_reg"]],
+                                              block[lay["gain"]])
+        out = ControlOutput(block[lay["f_b"]], block[lay["tau_b"]], block[lay["tau"]], block[lay["f_c"]],
+                            block[lay["tau_c"]], block[lay["f_c_app"]], block[lay["tau_c_app"]], block[lay["w_e"]],
+                            block[lay["tau_null"]], block[lay["x_e"]], block[lay["com_err"]],
+                            float(block[lay["lyap"].start]), joint_sat, force_sat, torque_sat, c.strategy, modes)
+        return out, ControlTelemetry(block, lay, self.robot.mass)
+
+
+def make_control_step(robot: SpaceRobotModel, controller: WorkspaceFixationController,
+                      backend: str = "auto") -> PythonControlStep | NativeControlStep:
+    """The offline loop's control step of ``backend``.
+
+    ``"native"``: :class:`NativeControlStep` (:class:`NativeUnavailableError` if it cannot be had); ``"python"``:
+    :class:`PythonControlStep`; ``"auto"``: native if it can be had, else Python (saying why, once, in the log).
+    """
+    if backend not in ("auto", "native", "python"):
+        raise ValueError(f"backend must be 'auto', 'native' or 'python', got {backend!r}")
+    if backend != "python":
+        ok, why = available() if backend == "auto" else (True, "")
+        if ok:
+            try:
+                return NativeControlStep(robot, controller)
+            except NativeUnavailableError as exc:
+                if backend == "native":
+                    raise
+                why = str(exc)
+        if why not in _FALLBACK_SAID:
+            _FALLBACK_SAID.add(why)
+            log.warning("native control step unavailable (%s): using the Python one", why.splitlines()[0])
+    return PythonControlStep(robot, controller)

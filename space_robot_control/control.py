@@ -282,7 +282,9 @@ class WorkspaceFixationController:
 
     Not thread safe: the node calls it from one callback. Counters: ``steps``, ``saturation_counts`` (steps with
     an active joint / base-force / base-torque saturation) and ``nonfinite_count`` (steps whose command came out
-    non-finite and was replaced by zero, i.e. free floating).
+    non-finite and was replaced by zero, i.e. free floating). ``revision`` grows with every change of the
+    strategy, the gains or the targets (a compiled copy of the law, :mod:`satellite_sim.native`, re-reads them
+    then).
     """
 
     def __init__(self, robot: SpaceRobotModel, gains: ControllerGains | None = None,
@@ -297,6 +299,7 @@ class WorkspaceFixationController:
 
         if not np.all(self._effort > 0.0):
             raise ValueError(f"robot.effort_limit must be positive, got {self._effort}")
+        self.revision = 0
         self._strategy = "com_control"
         self.set_strategy(strategy)
         self._gains = ControllerGains()
@@ -324,6 +327,7 @@ class WorkspaceFixationController:
         if not isinstance(name, str) or name not in STRATEGIES:
             raise ValueError(f"unknown strategy {name!r}; expected one of {', '.join(STRATEGIES)}")
         self._strategy = name
+        self.revision += 1
 
     def set_gains(self, **kw: float) -> None:
         """Change any gains by name; everything is validated before anything changes (``ValueError``)."""
@@ -346,6 +350,7 @@ class WorkspaceFixationController:
         self._omega2 = g.min_mode_frequency * g.min_mode_frequency
         self._two_zeta = 2.0 * g.damping_ratio
         self._gains = g
+        self.revision += 1
 
     def set_target(self, position: np.ndarray, quaternion_xyzw: np.ndarray) -> None:
         """Set the end-effector target T: ``position`` (world, m), ``quaternion_xyzw`` (world attitude).
@@ -365,6 +370,7 @@ class WorkspaceFixationController:
 
     def _set_target(self, p: np.ndarray, q: np.ndarray) -> None:
         self._p_t, self._q_t = p, q
+        self.revision += 1
         self._p_t_f = tuple(p.tolist())  # plain floats for the law
         self._q_t_f = tuple(q.tolist())
 
@@ -377,7 +383,37 @@ class WorkspaceFixationController:
 
     def _set_com_setpoint(self, p: np.ndarray) -> None:
         self._p_cd = p
+        self.revision += 1
         self._p_cd_f = tuple(p.tolist())
+
+    def capture_targets(self, ee_position: np.ndarray, ee_quaternion: np.ndarray, com_position: np.ndarray) -> None:
+        """Set the target and the CoM set point, whichever is not set, to the state's (as :meth:`compute` does).
+
+        ``ee_position`` (world, m), ``ee_quaternion`` (x, y, z, w; taken as it is, as the state computes it),
+        ``com_position`` (world, m); copied.
+        """
+        if self._p_t is None or self._q_t is None:
+            self._set_target(np.array(ee_position, dtype=float), np.array(ee_quaternion, dtype=float))
+        if self._p_cd is None:
+            self._set_com_setpoint(np.array(com_position, dtype=float))
+
+    def law_parameters(self) -> np.ndarray:
+        """The law's inputs besides the state, as the compiled law takes them (23 floats).
+
+        ``[strategy (index in STRATEGIES), target set, p_t (3), q_t (4), CoM set point set, p_cd (3), the gains
+        in ControllerGains' field order (10)]``; an unset target is zeros.
+        """
+        out = np.zeros(23)
+        out[0] = STRATEGIES.index(self._strategy)
+        if self._p_t is not None and self._q_t is not None:
+            out[1] = 1.0
+            out[2:5] = self._p_t
+            out[5:9] = self._q_t
+        if self._p_cd is not None:
+            out[9] = 1.0
+            out[10:13] = self._p_cd
+        out[13:23] = [getattr(self._gains, f.name) for f in fields(ControllerGains)]
+        return out
 
     @property
     def target(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -394,6 +430,7 @@ class WorkspaceFixationController:
     def reset(self) -> None:
         """Forget the targets (recaptured at the next step) and zero the counters."""
         self._p_t = self._q_t = self._p_cd = None
+        self.revision += 1
         self.steps = 0
         self.saturation_counts = {"joint": 0, "base_force": 0, "base_torque": 0}
         self.nonfinite_count = 0
@@ -441,10 +478,8 @@ class WorkspaceFixationController:
         against a direct evaluation.
         """
         g = self._gains
-        if self._p_t is None or self._q_t is None:
-            self._set_target(state.ee_position.copy(), state.ee_quaternion.copy())
-        if self._p_cd is None:
-            self._set_com_setpoint(state.com_position.copy())
+        if self._p_t is None or self._q_t is None or self._p_cd is None:
+            self.capture_targets(state.ee_position, state.ee_quaternion, state.com_position)
         strategy = self._strategy
 
         # --- end-effector error (15), ee_link coordinates: p_e = R_we^T (p_we - p_wt), 2 eps of R_te

@@ -32,9 +32,12 @@
 #include "pinocchio/multibody.hpp"
 #include "pinocchio/spatial.hpp"
 #include "pinocchio/algorithm/aba.hpp"
+#include "pinocchio/algorithm/centroidal.hpp"
 #include "pinocchio/algorithm/crba.hpp"
 #include "pinocchio/algorithm/frames.hpp"
 #include "pinocchio/algorithm/joint-configuration.hpp"
+
+#include <Eigen/Eigenvalues>  // SelfAdjointEigenSolver (control_core.hpp)
 
 namespace pin = pinocchio;
 
@@ -51,7 +54,7 @@ using Map = Eigen::Map<Eigen::VectorXd>;
 // code (the one Python calls) and are not compiled again here (that took most of the compile time)
 using CRef = Eigen::Ref<const Eigen::VectorXd>;
 
-constexpr int kVersion = 4;  // of this interface; satellite_sim/native.py checks it
+constexpr int kVersion = 5;  // of this interface; satellite_sim/native.py checks it
 constexpr double kRk4[4] = {1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0};
 
 std::string g_error;  // the last error, for sp_error()
@@ -422,6 +425,37 @@ void bind_buffer(Core& c, double* b) {
   take(c.odom, 13);
 }
 
+// The model of sp_create's layout (see there; `r` at the first joint's reals), zero gravity, its ee frame in
+// `fid`; returns where the reals after the ee placement begin
+const double* build_model(const int* ints, const double* r, pin::Model& model, pin::FrameIndex& fid) {
+  const int njoints = ints[0];
+  const int* ji = ints + 10;
+  for (int i = 1; i < njoints; ++i, ji += 2, r += 7 + 1 + 3 + 9 + 3) {
+    const int parent = ji[0], type = ji[1];
+    const pin::SE3 placement = se3_from_pose(r);
+    pin::JointModel jm;
+    switch (type) {
+      case 0: jm = pin::JointModelFreeFlyer(); break;
+      case 1: jm = pin::JointModelRX(); break;
+      case 2: jm = pin::JointModelRY(); break;
+      case 3: jm = pin::JointModelRZ(); break;
+      case 4: jm = pin::JointModelRevoluteUnaligned(Vec3(r[20], r[21], r[22])); break;
+      default: throw std::runtime_error("joint " + std::to_string(i) + ": unsupported type " + std::to_string(type));
+    }
+    const pin::JointIndex id = model.addJoint(parent, jm, placement, "joint_" + std::to_string(i));
+    Eigen::Matrix3d inertia;
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) inertia(a, b) = r[11 + 3 * a + b];
+    model.inertias[id] = pin::Inertia(r[7], Vec3(r[8], r[9], r[10]), inertia);
+  }
+  if (model.nq != ints[1] || model.nv != ints[2]) throw std::runtime_error("model size differs from the Python model's");
+  model.gravity.setZero();
+  model.armature = Eigen::Map<const VecX>(r, model.nv);
+  r += model.nv;
+  fid = model.addFrame(pin::Frame("ee_link", ints[4], se3_from_pose(r), pin::OP_FRAME));
+  return r + 7;
+}
+
 }  // namespace
 
 extern "C" {
@@ -439,39 +473,13 @@ const char* sp_error() { return g_error.c_str(); }
 void* sp_create(const int* ints, const double* reals, double* buffer) {
   try {
     auto* c = new Core();
-    const int njoints = ints[0];
     c->ratio = ints[3];
     c->adt = reals[0];
-    const double* r = reals + 1;
-    const int* ji = ints + 10;
-    for (int i = 1; i < njoints; ++i, ji += 2, r += 7 + 1 + 3 + 9 + 3) {
-      const int parent = ji[0], type = ji[1];
-      const pin::SE3 placement = se3_from_pose(r);
-      pin::JointModel jm;
-      switch (type) {
-        case 0: jm = pin::JointModelFreeFlyer(); break;
-        case 1: jm = pin::JointModelRX(); break;
-        case 2: jm = pin::JointModelRY(); break;
-        case 3: jm = pin::JointModelRZ(); break;
-        case 4: jm = pin::JointModelRevoluteUnaligned(Vec3(r[20], r[21], r[22])); break;
-        default: throw std::runtime_error("joint " + std::to_string(i) + ": unsupported type " + std::to_string(type));
-      }
-      const pin::JointIndex id = c->model.addJoint(parent, jm, placement, "joint_" + std::to_string(i));
-      Eigen::Matrix3d inertia;
-      for (int a = 0; a < 3; ++a)
-        for (int b = 0; b < 3; ++b) inertia(a, b) = r[11 + 3 * a + b];
-      c->model.inertias[id] = pin::Inertia(r[7], Vec3(r[8], r[9], r[10]), inertia);
-    }
+    const double* r = build_model(ints, reals + 1, c->model, c->fid);
     c->nq = c->model.nq;
     c->nv = c->model.nv;
     c->n = c->nv - 6;
-    if (c->nq != ints[1] || c->nv != ints[2]) throw std::runtime_error("model size differs from the Python model's");
     const int nv = c->nv, n = c->n;
-    c->model.gravity.setZero();
-    c->model.armature = Eigen::Map<const VecX>(r, nv);
-    r += nv;
-    c->fid = c->model.addFrame(pin::Frame("ee_link", ints[4], se3_from_pose(r), pin::OP_FRAME));
-    r += 7;
     c->tau_max = Eigen::Map<const VecX>(r, n); r += n;
     c->wb_min = Eigen::Map<const Vec6>(r); r += 6;
     c->wb_max = Eigen::Map<const Vec6>(r); r += 6;
@@ -637,9 +645,17 @@ PyObject* py_step(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   return PyLong_FromLong(result);
 }
 
+}  // namespace
+
+#include "control_core.hpp"  // the controller step (uses take_input, build_model, g_error)
+
+namespace {
+
 PyMethodDef kMethods[] = {
     {"step", reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(py_step)), METH_FASTCALL,
      "step(handle, tau, base_wrench, contact_wrench) -> int"},
+    {"control", reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(py_control)), METH_FASTCALL,
+     "control(handle, q, v, held_base_wrench, params) -> int"},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "split_core", "The native split plant's step (satellite_sim/native.py).",
