@@ -12,6 +12,9 @@ the revision is not available):
   "before" code with the lazy model quantities it reads already evaluated: the laws' own cost);
 * ``pipeline``: estimator + ``robot.state(q, v)`` + ``compute`` (com_control), from a joint sample to commands,
   everything the controller does per step except messages.
+* ``state + laws``: ``robot.state`` + ``compute`` (com_control) in Python (``PythonControlStep``) against the same
+  in one C++ call (``satellite_sim.native.NativeControlStep``, what offline runs use), alternating call by call on
+  the same states; and ``pipeline`` with the native step. Skipped where the native core cannot be had.
 
 "before" and "after" alternate call by call (``--rounds`` x ``--n`` calls each), so a load that comes and goes on
 the shared machine affects both alike; the medians and p99 are over all calls. The ratio is before/after of
@@ -162,6 +165,7 @@ def main():
                 ctl.compute(robot.state(q, vel, check=False))
                 record(("pipeline", v), clock() - t0)
 
+    native_rows(robot, qs, vs, args, samples, record, clock)
     m, p = stats(samples[("model.state", "")])
     print(f"{'model.state (unchanged)':28s} median {m:7.1f} us  p99 {p:7.1f} us")
     for what in ["estimator"] + [f"laws {s}" for s in STRATEGIES] + ["pipeline"]:
@@ -174,6 +178,39 @@ def main():
         if "before" in meds:
             line += f"   ratio {meds['before'] / meds['after']:4.2f}x"
         print(line)
+    for what in ("state + laws", "pipeline, native step"):
+        if (what, "python") not in samples:
+            continue
+        (mp, pp), (mn, pn) = stats(samples[(what, "python")]), stats(samples[(what, "native")])
+        print(f"{what:28s}  python: median {mp:7.1f} us  p99 {pp:7.1f} us  native: median {mn:7.1f} us  p99 "
+              f"{pn:7.1f} us   ratio {mp / mn:4.2f}x")
+
+
+def native_rows(robot, qs, vs, args, samples, record, clock) -> None:
+    """The ``state + laws`` rows: the Python control step against the native one (see the module docstring)."""
+    from satellite_sim import native
+
+    ok, why = native.available()
+    if not ok:
+        print(f"(no native rows: {why})")
+        return
+    steps = {"python": native.PythonControlStep(robot, control_after.WorkspaceFixationController(robot)),
+             "native": native.NativeControlStep(robot, control_after.WorkspaceFixationController(robot))}
+    feeds = {k: EstimatorFeed(robot, estimation_after.BaseStateEstimator, seed=2) for k in steps}
+    for step in steps.values():
+        step(qs[0], vs[0])
+    for _ in range(args.rounds):
+        for i in range(args.n):
+            for k, step in steps.items():
+                t0 = clock()
+                step(qs[i % 50], vs[i % 50])
+                record(("state + laws", k), clock() - t0)
+        for _ in range(args.n):
+            for k, step in steps.items():
+                t0 = clock()
+                q, vel = feeds[k].step()
+                step(q, vel)
+                record(("pipeline, native step", k), clock() - t0)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,14 @@ import numpy as np
 
 from satellite_sim.bag import BagWriter, Finding, read_messages
 from satellite_sim.effects import FacilityEffects
-from satellite_sim.native import NativeControlStep, NativeSplitPlant, make_control_step, make_split_plant
+from satellite_sim.native import (
+    NativeBaseStateEstimator,
+    NativeControlStep,
+    NativeSplitPlant,
+    make_control_step,
+    make_estimator,
+    make_split_plant,
+)
 from satellite_sim.runs import SimRate, eta_text
 from satellite_sim.scenario import Scenario
 from satellite_sim.topics import TOPIC_TYPES
@@ -45,7 +52,6 @@ from space_robot_control.cdr import (
     serialize_float64,
 )
 from space_robot_control.control import ControllerGains, WorkspaceFixationController
-from space_robot_control.estimation import BaseStateEstimator
 from space_robot_control.model import SpaceRobotModel
 
 ARM_DT = 1e-3
@@ -293,9 +299,11 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     a :data:`ProgressSink` to report the simulated time to. ``plant_backend``: the split plant's
     (:func:`satellite_sim.native.make_split_plant`: ``"auto"`` is the native one where it can be had, else the
     Python one; the two agree to rounding, ``test/test_native_plant.py``); the bag's ``run.plant`` says which ran.
-    ``control_backend``: the control step's (:func:`satellite_sim.native.make_control_step`: ``robot.state`` of
-    the estimate and ``controller.compute``, in one C++ call where it can be had, else in Python; they agree to
-    rounding, ``test/test_native_control.py``); the bag's ``run.control`` says which ran.
+    ``control_backend``: the controller's (:func:`satellite_sim.native.make_estimator` and
+    :func:`~satellite_sim.native.make_control_step`: the base-state estimator, and ``robot.state`` of its estimate
+    with ``controller.compute`` in one call, in C++ where they can be had, else in Python; they agree to rounding,
+    ``test/test_native_estimator.py``, ``test/test_native_control.py``); the bag's ``run.estimator`` and
+    ``run.control`` say which ran.
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
@@ -304,7 +312,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     plant = make_split_plant(robot, q0, np.zeros(robot.nv), effects=effects_from_scenario(scenario), arm_dt=ARM_DT,
                              satellite_dt=SATELLITE_DT, backend=plant_backend)
     controller = WorkspaceFixationController(robot, gains=gains, strategy=strategy)
-    estimator = BaseStateEstimator(robot)
+    estimator = make_estimator(robot, backend=control_backend)
     control_step = make_control_step(robot, controller, backend=control_backend)
     names = robot.joint_names
     # the nodes' own packers: the bag holds the bytes the nodes publish (zeroed CDR padding; rclpy's
@@ -324,6 +332,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     custom = run_custom_data(scenario, strategy, "offline", controller.gains)
     custom["run.plant"] = "native" if isinstance(plant, NativeSplitPlant) else "python"
     custom["run.control"] = "native" if isinstance(control_step, NativeControlStep) else "python"
+    custom["run.estimator"] = "native" if isinstance(estimator, NativeBaseStateEstimator) else "python"
     writer = BagWriter(path, custom_data=custom)
     for name in RECORDED_TOPICS:
         writer.add_topic(name, TOPIC_TYPES[name])
@@ -367,7 +376,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
                 sec, nsec, np.concatenate((state.ee_position, state.ee_quaternion))), t_ns)
             write("/controller/manipulability", serialize_float64(float(state.manipulability)), t_ns)
             contact = scenario.contact_wrench_at(t)
-            active = bool(np.any(contact))
+            active = bool(contact.any())
             if active or in_contact:  # while a contact lasts, and one zero wrench when it ends
                 write("/contact/wrench", contact_cdr.pack_array(sec, nsec, contact), t_ns)
             in_contact = active

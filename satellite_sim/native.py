@@ -29,6 +29,7 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import logging
+import math
 import os
 import shutil
 import subprocess
@@ -52,12 +53,13 @@ from satellite_sim.plant import (
 )
 from space_robot_control.control import ControlOutput, WorkspaceFixationController
 from space_robot_control.damping import EndEffectorModes
+from space_robot_control.estimation import BaseStateEstimator
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
-INTERFACE_VERSION = 5
+INTERFACE_VERSION = 6
 """Of the C interface (``sp_version()``)."""
 DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
            "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
@@ -202,6 +204,12 @@ def _load() -> tuple[ctypes.CDLL, ModuleType, Path]:
     lib.cc_output_size.argtypes = [ctypes.c_void_p]
     lib.cc_destroy.restype = None
     lib.cc_destroy.argtypes = [ctypes.c_void_p]
+    lib.es_create.restype = ctypes.c_void_p
+    lib.es_create.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_int, ctypes.c_double]
+    lib.es_output.restype = ctypes.POINTER(ctypes.c_double)
+    lib.es_output.argtypes = [ctypes.c_void_p]
+    lib.es_destroy.restype = None
+    lib.es_destroy.argtypes = [ctypes.c_void_p]
     loader = importlib.machinery.ExtensionFileLoader("split_core", str(path))
     spec = importlib.util.spec_from_file_location("split_core", str(path), loader=loader)
     if spec is None:
@@ -576,7 +584,9 @@ class NativeControlStep:
         size = lib.cc_output_size(handle)
         if size != lay["size"].start:
             raise NativeUnavailableError(f"controller core output of {size} values, expected {lay['size'].start}")
-        self._out = np.ctypeslib.as_array(lib.cc_output(handle), shape=(size,))
+        # (as_array's dtype is "<f8", whose buffer format "<d" the core's inputs do not take: the outputs feed the
+        # plant's step, so the block is viewed as the native float64, format "d")
+        self._out = np.ctypeslib.as_array(lib.cc_output(handle), shape=(size,)).view(np.float64)
         assert _MODULE is not None
         self._control = _MODULE.control
         self._revision = -1
@@ -667,3 +677,167 @@ def make_control_step(robot: SpaceRobotModel, controller: WorkspaceFixationContr
             _FALLBACK_SAID.add(why)
             log.warning("native control step unavailable (%s): using the Python one", why.splitlines()[0])
     return PythonControlStep(robot, controller)
+
+
+# ---------------------------------------------------------------------------------------------------------- estimator
+class NativeBaseStateEstimator:
+    """:class:`~space_robot_control.estimation.BaseStateEstimator` in C++ (``native/estimator_core.hpp``).
+
+    The same interface (``add_joints``, ``add_base``, ``add_wrench``, ``estimate``, ``ready``, ``time``,
+    ``momentum_origin``, ``unmatched_base_samples``) and the same errors for bad input, checked here before the
+    core sees it; the same arithmetic (``test/test_native_estimator.py``). ``NativeUnavailableError`` if the core
+    cannot be built or does not cover the model.
+    """
+
+    def __init__(self, robot: SpaceRobotModel, history: int = 64, stamp_tolerance: float = 2.5e-4) -> None:
+        """As :class:`BaseStateEstimator`."""
+        if history < 2:
+            raise ValueError(f"history must be >= 2, got {history}")
+        lib = load()
+        self.robot = robot
+        self.n = robot.n
+        self.tolerance = float(stamp_tolerance)
+        ints, reals = _model_arrays(robot)
+        self._ints = np.array(ints, dtype=np.intc)
+        self._reals = np.array(reals, dtype=np.float64)
+        handle = lib.es_create(self._ints.ctypes.data, self._reals.ctypes.data, float(robot.mass), int(history),
+                               self.tolerance)
+        if not handle:
+            raise NativeUnavailableError(f"es_create: {lib.sp_error().decode()}")
+        self._handle = handle
+        self._lib = lib
+        nq, nv = robot.nq, robot.nv
+        self._out = np.ctypeslib.as_array(lib.es_output(handle), shape=(nq + nv + 9,)).view(np.float64)
+        self._nq, self._nv = nq, nv
+        assert _MODULE is not None
+        self._call = _MODULE.estimator
+        self._last_joint_t: float | None = None
+        self._last_wrench_t: float | None = None
+        self._read = False  # the output block holds the current estimate
+
+    def __copy__(self) -> NativeBaseStateEstimator:
+        raise TypeError("a NativeBaseStateEstimator cannot be copied (its state lives in the C++ core)")
+
+    def __deepcopy__(self, memo: dict[int, object]) -> NativeBaseStateEstimator:
+        raise TypeError("a NativeBaseStateEstimator cannot be copied (its state lives in the C++ core)")
+
+    def __reduce__(self) -> tuple[object, ...]:
+        raise TypeError("a NativeBaseStateEstimator cannot be pickled (its state lives in the C++ core)")
+
+    def __del__(self) -> None:
+        handle = getattr(self, "_handle", None)
+        if handle:
+            self._lib.es_destroy(handle)
+            self._handle = None
+
+    # ------------------------------------------------------------------ inputs (checked as the Python class does)
+    def add_wrench(self, t: float, f_b: np.ndarray, tau_b: np.ndarray) -> None:
+        """:meth:`BaseStateEstimator.add_wrench`."""
+        fb = np.asarray(f_b, dtype=float)
+        tb = np.asarray(tau_b, dtype=float)
+        if fb.shape != (3,) or tb.shape != (3,):
+            raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
+        w = np.concatenate((fb, tb))
+        if not math.isfinite(w.dot(w)) and not np.isfinite(w).all():
+            raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
+        t = float(t)
+        if self._last_wrench_t is not None and t < self._last_wrench_t:
+            raise ValueError(f"wrench time {t} is older than the last one {self._last_wrench_t}")
+        self._last_wrench_t = t
+        self._read = False
+        self._call(self._handle, 2, t, w, None)
+
+    def add_joints(self, t: float, q_joints: np.ndarray, qdot_joints: np.ndarray, check: bool = True) -> None:
+        """:meth:`BaseStateEstimator.add_joints` (``check=False``: the caller vouches for finite arrays of ``n``)."""
+        if check:
+            qj = np.asarray(q_joints, dtype=float)
+            vj = np.asarray(qdot_joints, dtype=float)
+            if qj.shape != (self.n,) or vj.shape != (self.n,) or (
+                    not math.isfinite(qj @ qj + vj @ vj) and not (np.isfinite(qj).all() and np.isfinite(vj).all())):
+                raise ValueError(f"joint sample must be {self.n} finite positions and {self.n} finite velocities")
+        else:
+            qj, vj = q_joints, qdot_joints
+        t = float(t)
+        if self._last_joint_t is not None and t <= self._last_joint_t:
+            raise ValueError(f"joint stamp {t} is not newer than the last one {self._last_joint_t}")
+        if self._call(self._handle, 0, t, qj, vj) == CONVERT:
+            self._call(self._handle, 0, t, np.ascontiguousarray(qj, dtype=np.float64),
+                       np.ascontiguousarray(vj, dtype=np.float64))
+        self._last_joint_t = t
+        self._read = False
+
+    def add_base(self, t: float, position: np.ndarray, quaternion_xyzw: np.ndarray, twist: np.ndarray) -> None:
+        """:meth:`BaseStateEstimator.add_base`."""
+        p = np.asarray(position, dtype=float)
+        quat = np.asarray(quaternion_xyzw, dtype=float)
+        tw = np.asarray(twist, dtype=float)
+        if p.shape != (3,) or quat.shape != (4,) or tw.shape != (6,):
+            raise ValueError("base sample needs position (3), quaternion (4) and twist (6)")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(quat)) and np.all(np.isfinite(tw))):
+            raise ValueError("base sample has non-finite entries")
+        norm = float(np.linalg.norm(quat))
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"base quaternion must be unit, its norm is {norm:.6g}")
+        self._read = False
+        self._call(self._handle, 1, float(t), np.concatenate((p, quat / norm)), np.ascontiguousarray(tw))
+
+    # ------------------------------------------------------------------ output
+    def _block(self) -> np.ndarray:
+        if not self._read:
+            self._call(self._handle, 3, 0.0, None, None)
+            self._read = True
+        return self._out
+
+    @property
+    def ready(self) -> bool:
+        """True once a base sample has been anchored to a joint sample."""
+        return bool(self._block()[self._nq + self._nv + 7])
+
+    @property
+    def time(self) -> float | None:
+        """Stamp (s) of the current estimate (the newest joint sample), or ``None``."""
+        out = self._block()
+        return float(out[self._nq + self._nv + 6]) if out[self._nq + self._nv + 7] else None
+
+    @property
+    def unmatched_base_samples(self) -> int:
+        """Base samples anchored to a joint sample more than ``stamp_tolerance`` away (counted, still used)."""
+        return int(self._block()[self._nq + self._nv + 8])
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(q, v)`` at :attr:`time`: base pose and twist propagated, joints as sampled (copies)."""
+        out = self._block()
+        nq, nv = self._nq, self._nv
+        if not out[nq + nv + 7]:
+            raise RuntimeError("no estimate yet: needs a base sample and a joint sample")
+        return out[:nq].copy(), out[nq : nq + nv].copy()
+
+    @property
+    def momentum_origin(self) -> np.ndarray | None:
+        """The propagated momentum about the world origin, world axes ``[h_t; h_O,r]`` (N s, N m s)."""
+        out = self._block()
+        nq, nv = self._nq, self._nv
+        return out[nq + nv : nq + nv + 6].copy() if out[nq + nv + 7] else None
+
+
+def make_estimator(robot: SpaceRobotModel, backend: str = "auto") -> BaseStateEstimator | NativeBaseStateEstimator:
+    """The offline loop's base-state estimator of ``backend``.
+
+    ``"native"``: :class:`NativeBaseStateEstimator` (:class:`NativeUnavailableError` if it cannot be had);
+    ``"python"``: :class:`BaseStateEstimator`; ``"auto"``: native if it can be had, else Python (saying why, once).
+    """
+    if backend not in ("auto", "native", "python"):
+        raise ValueError(f"backend must be 'auto', 'native' or 'python', got {backend!r}")
+    if backend != "python":
+        ok, why = available() if backend == "auto" else (True, "")
+        if ok:
+            try:
+                return NativeBaseStateEstimator(robot)
+            except NativeUnavailableError as exc:
+                if backend == "native":
+                    raise
+                why = str(exc)
+        if why not in _FALLBACK_SAID:
+            _FALLBACK_SAID.add(why)
+            log.warning("native estimator unavailable (%s): using the Python one", why.splitlines()[0])
+    return BaseStateEstimator(robot)

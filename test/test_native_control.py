@@ -186,10 +186,10 @@ def test_make_control_step_chooses_the_backend(robot, monkeypatch, native_built)
 
 @pytest.mark.parametrize("strategy, effects", [("com_control", "ideal"), ("momentum_dumping", "facility")])
 def test_offline_runs_with_either_control_step_agree(tmp_path, native_built, strategy, effects):
-    """The closed loop: a 2 s run with a 15 N s push (the quick scenario's first, with the facility's friction,
-    noise, delays and saturation in one case) recorded with the native and with the Python control step. The
-    joint states and the CoM the bags hold agree to 1e-10 (measured: 1e-14 and less); ``run.control`` says which
-    ran."""
+    """The closed loop: a 2 s run with a 15 N s push (the quick scenario's first; with the facility's friction,
+    noise, delays and saturation in one case) recorded with the native estimator and control step and with the
+    Python ones. The joint states and the CoM the bags hold agree to 1e-10 (measured: 1e-14 and less);
+    ``run.estimator`` and ``run.control`` say which ran."""
     from satellite_sim.bag import bag_info, read_messages
     from satellite_sim.experiment import run_offline
     from satellite_sim.scenario import Scenario
@@ -200,7 +200,8 @@ def test_offline_runs_with_either_control_step_agree(tmp_path, native_built, str
     series = {}
     for backend in ("native", "python"):
         bag = run_offline(scenario, strategy, tmp_path / backend, control_backend=backend)
-        assert bag_info(bag)["custom_data"]["run.control"] == backend
+        custom = bag_info(bag)["custom_data"]
+        assert custom["run.control"] == custom["run.estimator"] == backend
         rows = []
         for topic, _, _, m in read_messages(bag, topics=["/arm/joint_states", "/controller/com"]):
             js = topic == "/arm/joint_states"

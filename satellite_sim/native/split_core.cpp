@@ -22,8 +22,11 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>  // first, as Python asks; only the step's fast entry point (py_step) uses it
 
+#include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
+#include <deque>
 #include <cstring>
 #include <exception>
 #include <string>
@@ -54,7 +57,7 @@ using Map = Eigen::Map<Eigen::VectorXd>;
 // code (the one Python calls) and are not compiled again here (that took most of the compile time)
 using CRef = Eigen::Ref<const Eigen::VectorXd>;
 
-constexpr int kVersion = 5;  // of this interface; satellite_sim/native.py checks it
+constexpr int kVersion = 6;  // of this interface; satellite_sim/native.py checks it
 constexpr double kRk4[4] = {1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0};
 
 std::string g_error;  // the last error, for sp_error()
@@ -647,7 +650,8 @@ PyObject* py_step(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
 
 }  // namespace
 
-#include "control_core.hpp"  // the controller step (uses take_input, build_model, g_error)
+#include "control_core.hpp"    // the controller step (uses take_input, build_model, g_error)
+#include "estimator_core.hpp"  // the base-state estimator (the same)
 
 namespace {
 
@@ -656,6 +660,8 @@ PyMethodDef kMethods[] = {
      "step(handle, tau, base_wrench, contact_wrench) -> int"},
     {"control", reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(py_control)), METH_FASTCALL,
      "control(handle, q, v, held_base_wrench, params) -> int"},
+    {"estimator", reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(py_estimator)), METH_FASTCALL,
+     "estimator(handle, op, t, a, b) -> int"},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "split_core", "The native split plant's step (satellite_sim/native.py).",
