@@ -21,8 +21,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=["space_robot_control", "satellite_sim"],
-    # the native split plant's C++ source, compiled on first use (satellite_sim/native.py)
-    package_data={"satellite_sim": ["native/*.cpp"]},
+    # the native core's C++ sources (split plant, estimator, control step), compiled on first use (native.py)
+    package_data={"satellite_sim": ["native/*.cpp", "native/*.hpp"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -34,7 +34,7 @@ setup(
         "ros-jazzy-common-interfaces==5.3.6",
         "ros-jazzy-rmw-fastrtps-cpp",
         "pin",
-        "cmeel-eigen>=3.4,<3.5",  # Eigen's headers, for compiling the native split plant against pin's libpinocchio
+        "cmeel-eigen>=3.4,<3.5",  # Eigen's headers, for compiling the native core against pin's libpinocchio
         "numpy",
         "mcap",
         "mcap-ros2-support",

@@ -14,7 +14,8 @@ the revision is not available):
   everything the controller does per step except messages.
 * ``state + laws``: ``robot.state`` + ``compute`` (com_control) in Python (``PythonControlStep``) against the same
   in one C++ call (``satellite_sim.native.NativeControlStep``, what offline runs use), alternating call by call on
-  the same states; and ``pipeline`` with the native step. Skipped where the native core cannot be had.
+  the same states; ``estimator``, Python against ``NativeBaseStateEstimator`` on the same feed; and ``pipeline``
+  with both native. Skipped where the native core cannot be had.
 
 "before" and "after" alternate call by call (``--rounds`` x ``--n`` calls each), so a load that comes and goes on
 the shared machine affects both alike; the medians and p99 are over all calls. The ratio is before/after of
@@ -178,7 +179,7 @@ def main():
         if "before" in meds:
             line += f"   ratio {meds['before'] / meds['after']:4.2f}x"
         print(line)
-    for what in ("state + laws", "pipeline, native step"):
+    for what in ("state + laws", "estimator, native", "pipeline, native"):
         if (what, "python") not in samples:
             continue
         (mp, pp), (mn, pn) = stats(samples[(what, "python")]), stats(samples[(what, "native")])
@@ -196,7 +197,9 @@ def native_rows(robot, qs, vs, args, samples, record, clock) -> None:
         return
     steps = {"python": native.PythonControlStep(robot, control_after.WorkspaceFixationController(robot)),
              "native": native.NativeControlStep(robot, control_after.WorkspaceFixationController(robot))}
-    feeds = {k: EstimatorFeed(robot, estimation_after.BaseStateEstimator, seed=2) for k in steps}
+    classes = {"python": estimation_after.BaseStateEstimator, "native": native.NativeBaseStateEstimator}
+    feeds = {k: EstimatorFeed(robot, classes[k], seed=2) for k in steps}
+    est_feeds = {k: EstimatorFeed(robot, classes[k], seed=3) for k in steps}
     for step in steps.values():
         step(qs[0], vs[0])
     for _ in range(args.rounds):
@@ -206,11 +209,16 @@ def native_rows(robot, qs, vs, args, samples, record, clock) -> None:
                 step(qs[i % 50], vs[i % 50])
                 record(("state + laws", k), clock() - t0)
         for _ in range(args.n):
+            for k in steps:
+                t0 = clock()
+                est_feeds[k].step()
+                record(("estimator, native", k), clock() - t0)
+        for _ in range(args.n):
             for k, step in steps.items():
                 t0 = clock()
                 q, vel = feeds[k].step()
                 step(q, vel)
-                record(("pipeline, native step", k), clock() - t0)
+                record(("pipeline, native", k), clock() - t0)
 
 
 if __name__ == "__main__":

@@ -5,8 +5,9 @@ Two ways to run the same scenario, writing the same bag layout (rosbag2 folder, 
 * :func:`run_offline`: no ROS. The split plant (:class:`satellite_sim.plant.SplitPlant`, the objects the
   satellite and arm nodes run, or its C++ twin :class:`satellite_sim.native.NativeSplitPlant`, the same
   arithmetic to rounding), the base-state estimator and the controller core (the objects the controller
-  node runs; the state and the law in one C++ call, :class:`satellite_sim.native.NativeControlStep`, where it can
-  be had) stepped in one Python loop; the messages the nodes would publish are encoded with the nodes' own
+  node runs; the estimator, and the state with the law in one call, are C++ twins too where they can be had:
+  :class:`satellite_sim.native.NativeBaseStateEstimator`, :class:`~satellite_sim.native.NativeControlStep`)
+  stepped in one Python loop; the messages the nodes would publish are encoded with the nodes' own
   CDR packers (:mod:`space_robot_control.cdr`, so the bytes are those the nodes publish) and written by
   :class:`satellite_sim.bag.BagWriter`.
 * the node suite over ROS (lockstep or real time): :mod:`satellite_sim.suite`.
@@ -338,6 +339,9 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
         writer.add_topic(name, TOPIC_TYPES[name])
     write = writer.write
     base_wrench = np.zeros(6)
+    wrenches = [c.wrench for c in scenario.contacts]
+    nonzero = [bool(w.any()) for w in wrenches]
+    no_contact = np.zeros(6)
     in_contact = False
     target_written = False
     try:
@@ -375,8 +379,9 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             write("/controller/ee_pose", pose_cdr.pack_array(
                 sec, nsec, np.concatenate((state.ee_position, state.ee_quaternion))), t_ns)
             write("/controller/manipulability", serialize_float64(float(state.manipulability)), t_ns)
-            contact = scenario.contact_wrench_at(t)
-            active = bool(contact.any())
+            i = scenario.active_contact(t)  # (scenario.contact_wrench_at, with each wrench made once)
+            contact = no_contact if i is None else wrenches[i]
+            active = i is not None and nonzero[i]
             if active or in_contact:  # while a contact lasts, and one zero wrench when it ends
                 write("/contact/wrench", contact_cdr.pack_array(sec, nsec, contact), t_ns)
             in_contact = active

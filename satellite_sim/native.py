@@ -1,4 +1,4 @@
-"""The native split plant: :class:`satellite_sim.plant.SplitPlant` with its step in C++, for fast offline runs.
+"""The native core of offline runs: the split plant, the base-state estimator and the control step in C++.
 
 :class:`NativeSplitPlant` has the interface of :class:`~satellite_sim.plant.SplitPlant` (``step``,
 ``joint_state``, ``odometry``, ``true_state``, ``q``, ``v``, ``t``, ``satellite_tick``, ``command_base``,
@@ -11,14 +11,20 @@ as the Python parts draw it, 1000 draws at a time; the core adds it to what it m
 the GIL while it runs: plants in several threads (a sweep) step in parallel; one plant is not to be stepped from
 two threads at once.
 
-The C++ is compiled against the Pinocchio that ``pin`` installed (its headers and ``libpinocchio_default``;
-the Eigen headers come from ``cmeel-eigen``) the first time it is needed, with the machine's ``g++``, and kept in
-a cache keyed by the source, the flags and the Pinocchio version: ``$SPACE_ROBOT_NATIVE_CACHE``, else
-``$XDG_CACHE_HOME/space_robot_control/native``, else ``~/.cache/space_robot_control/native``. The compile
-takes about a minute of one core and 1.9 GB of memory here (``space-robot build-native`` does it ahead).
-Concurrent first uses wait for one compile (a file lock). :func:`make_split_plant` with ``backend="auto"``
-falls back to the Python plant, saying why once, when there is no compiler or the compile fails;
-``SPACE_ROBOT_NATIVE=0`` turns the native plant off.
+:class:`NativeBaseStateEstimator` is :class:`~space_robot_control.estimation.BaseStateEstimator`
+(``native/estimator_core.hpp``; its inputs checked here, with the same errors), and :class:`NativeControlStep`
+is ``robot.state(q, v)`` with ``WorkspaceFixationController.compute`` in one call (``native/control_core.hpp``;
+the controller object keeps its strategy, gains, targets and counters). :func:`make_split_plant`,
+:func:`make_estimator` and :func:`make_control_step` choose them where they can be had.
+
+The C++ is one library, compiled against the Pinocchio that ``pin`` installed (its headers and
+``libpinocchio_default``; the Eigen headers come from ``cmeel-eigen``) the first time it is needed, with the
+machine's ``g++``, and kept in a cache keyed by the sources, the flags and the Pinocchio version:
+``$SPACE_ROBOT_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/space_robot_control/native``, else
+``~/.cache/space_robot_control/native``. The compile takes about three minutes of one core here
+(``space-robot build-native`` does it ahead). Concurrent first uses wait for one compile (a file lock). With
+``backend="auto"`` the factories fall back to the Python parts, saying why once, when there is no compiler or
+the compile fails; ``SPACE_ROBOT_NATIVE=0`` turns the native parts off.
 """
 
 from __future__ import annotations
@@ -59,6 +65,8 @@ from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
+HEADERS = tuple(SOURCE.with_name(name) for name in ("control_core.hpp", "estimator_core.hpp"))
+"""Included by ``SOURCE``: part of the cache key."""
 INTERFACE_VERSION = 6
 """Of the C interface (``sp_version()``)."""
 DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
@@ -104,7 +112,8 @@ def compile_command(out: Path) -> list[str]:
 def library_path() -> Path:
     """The cached library for this source, these flags and this Pinocchio (it may not exist yet)."""
     key = hashlib.sha256()
-    key.update(SOURCE.read_bytes())
+    for source in (SOURCE, *HEADERS):
+        key.update(source.read_bytes())
     key.update(repr((compile_command(Path("out")), pin.__version__, sys.platform, sys.version)).encode())
     return cache_dir() / f"split_core-{key.hexdigest()[:16]}.so"
 
@@ -773,13 +782,15 @@ class NativeBaseStateEstimator:
         tw = np.asarray(twist, dtype=float)
         if p.shape != (3,) or quat.shape != (4,) or tw.shape != (6,):
             raise ValueError("base sample needs position (3), quaternion (4) and twist (6)")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(quat)) and np.all(np.isfinite(tw))):
+        x = np.concatenate((p, quat, tw))
+        if not math.isfinite(x.dot(x)) and not np.isfinite(x).all():  # (the sum of squares: one pass)
             raise ValueError("base sample has non-finite entries")
-        norm = float(np.linalg.norm(quat))
+        norm = math.sqrt(quat.dot(quat))  # np.linalg.norm's arithmetic
         if abs(norm - 1.0) > 1e-3:
             raise ValueError(f"base quaternion must be unit, its norm is {norm:.6g}")
+        x[3:7] /= norm
         self._read = False
-        self._call(self._handle, 1, float(t), np.concatenate((p, quat / norm)), np.ascontiguousarray(tw))
+        self._call(self._handle, 1, float(t), x[:7], x[7:])
 
     # ------------------------------------------------------------------ output
     def _block(self) -> np.ndarray:

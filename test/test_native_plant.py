@@ -157,6 +157,12 @@ def test_a_failed_compile_names_the_error_and_leaves_nothing(robot, tmp_path, mo
     key = native.library_path()
     broken.write_text('#error "deliberately broken"\n')
     assert native.library_path() != key  # the cache is keyed by the source
+    header = tmp_path / "part.hpp"  # and by the headers it includes
+    header.write_text("// one\n")
+    monkeypatch.setattr(native, "HEADERS", (header,))
+    key = native.library_path()
+    header.write_text("// two\n")
+    assert native.library_path() != key
     with pytest.raises(NativeUnavailableError, match="deliberately broken"):
         native.build()
     assert not any(p.suffix == ".so" for p in (tmp_path / "cache").iterdir())
