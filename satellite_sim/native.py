@@ -35,7 +35,6 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import logging
-import math
 import os
 import shutil
 import subprocess
@@ -59,7 +58,12 @@ from satellite_sim.plant import (
 )
 from space_robot_control.control import ControlOutput, WorkspaceFixationController
 from space_robot_control.damping import EndEffectorModes
-from space_robot_control.estimation import BaseStateEstimator
+from space_robot_control.estimation import (
+    BaseStateEstimator,
+    check_base_sample,
+    check_joint_sample,
+    check_wrench,
+)
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 
 log = logging.getLogger(__name__)
@@ -262,13 +266,38 @@ def _model_arrays(robot: SpaceRobotModel) -> tuple[list[int], list[float]]:
     return [model.njoints, model.nq, model.nv, 0, int(frame.parentJoint)] + [0] * 5 + ints, reals
 
 
+class _CoreOwner:
+    """An object whose state lives in a C++ core (``_handle``, freed with ``_lib.<_DESTROY>``): not copied."""
+
+    _DESTROY = ""
+    _handle: int | None
+    _lib: ctypes.CDLL
+
+    def __copy__(self) -> _CoreOwner:
+        raise TypeError(f"a {type(self).__name__} cannot be copied (its state lives in the C++ core); make another")
+
+    def __deepcopy__(self, memo: dict[int, object]) -> _CoreOwner:
+        return self.__copy__()
+
+    def __reduce__(self) -> tuple[object, ...]:
+        raise TypeError(f"a {type(self).__name__} cannot be pickled (its state lives in the C++ core)")
+
+    def __del__(self) -> None:
+        handle = getattr(self, "_handle", None)
+        if handle:
+            getattr(self._lib, self._DESTROY)(handle)
+            self._handle = None
+
+
 # ---------------------------------------------------------------------------------------------------------- plant
-class NativeSplitPlant:
+class NativeSplitPlant(_CoreOwner):
     """:class:`~satellite_sim.plant.SplitPlant` (no message latency) with its step in C++; the same interface.
 
     Build it with :func:`make_split_plant`. ``NativeUnavailableError`` if the core cannot be built or does not cover
     the model.
     """
+
+    _DESTROY = "sp_destroy"
 
     def __init__(
         self,
@@ -353,26 +382,12 @@ class NativeSplitPlant:
         self.odometry: BaseOdometry = self._odometry(0.0)
         """Latest measured base state (``/satellite/odom``), updated every satellite step."""
 
-    def __copy__(self) -> NativeSplitPlant:
-        raise TypeError("a NativeSplitPlant cannot be copied (its state lives in the C++ core); make another")
-
-    def __deepcopy__(self, memo: dict[int, object]) -> NativeSplitPlant:
-        raise TypeError("a NativeSplitPlant cannot be copied (its state lives in the C++ core); make another")
-
-    def __reduce__(self) -> tuple[object, ...]:
-        raise TypeError("a NativeSplitPlant cannot be pickled (its state lives in the C++ core)")
-
     def time_calls(self, reps: int = 2000) -> dict[str, float]:
         """Mean wall time (us) of one call of each Pinocchio function the native step makes (``bench/plant.py``)."""
         out = np.zeros(5)
         self._lib.sp_time_calls(self._handle, int(reps), out.ctypes.data)
         return dict(zip(("aba", "crba", "computeFrameJacobian", "integrate", "exp6"), out.tolist(), strict=True))
 
-    def __del__(self) -> None:
-        handle = getattr(self, "_handle", None)
-        if handle:
-            self._lib.sp_destroy(handle)
-            self._handle = None
 
     # ------------------------------------------------------------------ noise (as ArmPart / SatellitePart)
     def _refill(self, which: int) -> None:
@@ -565,7 +580,7 @@ class PythonControlStep:
         return self.controller.compute(state, held_base_wrench=held_base_wrench), state
 
 
-class NativeControlStep:
+class NativeControlStep(_CoreOwner):
     """:class:`PythonControlStep` in one C++ call (``satellite_sim/native/control_core.hpp``), for offline runs.
 
     The controller object stays the owner of the strategy, the gains, the targets and the counters: the core
@@ -575,6 +590,8 @@ class NativeControlStep:
     (``test/test_native_control.py``): the 6 x 6 inverse, the solve and the eigendecomposition are Eigen's here,
     LAPACK's in numpy. ``NativeUnavailableError`` if the core cannot be built or does not cover the model.
     """
+
+    _DESTROY = "cc_destroy"
 
     def __init__(self, robot: SpaceRobotModel, controller: WorkspaceFixationController) -> None:
         lib = load()
@@ -602,20 +619,6 @@ class NativeControlStep:
         self._params = np.zeros(23)
         self._n = robot.n
 
-    def __copy__(self) -> NativeControlStep:
-        raise TypeError("a NativeControlStep cannot be copied (its state lives in the C++ core); make another")
-
-    def __deepcopy__(self, memo: dict[int, object]) -> NativeControlStep:
-        raise TypeError("a NativeControlStep cannot be copied (its state lives in the C++ core); make another")
-
-    def __reduce__(self) -> tuple[object, ...]:
-        raise TypeError("a NativeControlStep cannot be pickled (its state lives in the C++ core)")
-
-    def __del__(self) -> None:
-        handle = getattr(self, "_handle", None)
-        if handle:
-            self._lib.cc_destroy(handle)
-            self._handle = None
 
     def __call__(self, q: np.ndarray, v: np.ndarray,
                  held_base_wrench: np.ndarray | None = None) -> tuple[ControlOutput, ControlTelemetry]:
@@ -689,7 +692,7 @@ def make_control_step(robot: SpaceRobotModel, controller: WorkspaceFixationContr
 
 
 # ---------------------------------------------------------------------------------------------------------- estimator
-class NativeBaseStateEstimator:
+class NativeBaseStateEstimator(_CoreOwner):
     """:class:`~space_robot_control.estimation.BaseStateEstimator` in C++ (``native/estimator_core.hpp``).
 
     The same interface (``add_joints``, ``add_base``, ``add_wrench``, ``estimate``, ``ready``, ``time``,
@@ -697,6 +700,8 @@ class NativeBaseStateEstimator:
     core sees it; the same arithmetic (``test/test_native_estimator.py``). ``NativeUnavailableError`` if the core
     cannot be built or does not cover the model.
     """
+
+    _DESTROY = "es_destroy"
 
     def __init__(self, robot: SpaceRobotModel, history: int = 64, stamp_tolerance: float = 2.5e-4) -> None:
         """As :class:`BaseStateEstimator`."""
@@ -724,31 +729,12 @@ class NativeBaseStateEstimator:
         self._last_wrench_t: float | None = None
         self._read = False  # the output block holds the current estimate
 
-    def __copy__(self) -> NativeBaseStateEstimator:
-        raise TypeError("a NativeBaseStateEstimator cannot be copied (its state lives in the C++ core)")
 
-    def __deepcopy__(self, memo: dict[int, object]) -> NativeBaseStateEstimator:
-        raise TypeError("a NativeBaseStateEstimator cannot be copied (its state lives in the C++ core)")
-
-    def __reduce__(self) -> tuple[object, ...]:
-        raise TypeError("a NativeBaseStateEstimator cannot be pickled (its state lives in the C++ core)")
-
-    def __del__(self) -> None:
-        handle = getattr(self, "_handle", None)
-        if handle:
-            self._lib.es_destroy(handle)
-            self._handle = None
 
     # ------------------------------------------------------------------ inputs (checked as the Python class does)
     def add_wrench(self, t: float, f_b: np.ndarray, tau_b: np.ndarray) -> None:
         """:meth:`BaseStateEstimator.add_wrench`."""
-        fb = np.asarray(f_b, dtype=float)
-        tb = np.asarray(tau_b, dtype=float)
-        if fb.shape != (3,) or tb.shape != (3,):
-            raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
-        w = np.concatenate((fb, tb))
-        if not math.isfinite(w.dot(w)) and not np.isfinite(w).all():
-            raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
+        w = check_wrench(f_b, tau_b)
         t = float(t)
         if self._last_wrench_t is not None and t < self._last_wrench_t:
             raise ValueError(f"wrench time {t} is older than the last one {self._last_wrench_t}")
@@ -759,11 +745,7 @@ class NativeBaseStateEstimator:
     def add_joints(self, t: float, q_joints: np.ndarray, qdot_joints: np.ndarray, check: bool = True) -> None:
         """:meth:`BaseStateEstimator.add_joints` (``check=False``: the caller vouches for finite arrays of ``n``)."""
         if check:
-            qj = np.asarray(q_joints, dtype=float)
-            vj = np.asarray(qdot_joints, dtype=float)
-            if qj.shape != (self.n,) or vj.shape != (self.n,) or (
-                    not math.isfinite(qj @ qj + vj @ vj) and not (np.isfinite(qj).all() and np.isfinite(vj).all())):
-                raise ValueError(f"joint sample must be {self.n} finite positions and {self.n} finite velocities")
+            qj, vj = check_joint_sample(q_joints, qdot_joints, self.n)
         else:
             qj, vj = q_joints, qdot_joints
         t = float(t)
@@ -777,20 +759,9 @@ class NativeBaseStateEstimator:
 
     def add_base(self, t: float, position: np.ndarray, quaternion_xyzw: np.ndarray, twist: np.ndarray) -> None:
         """:meth:`BaseStateEstimator.add_base`."""
-        p = np.asarray(position, dtype=float)
-        quat = np.asarray(quaternion_xyzw, dtype=float)
-        tw = np.asarray(twist, dtype=float)
-        if p.shape != (3,) or quat.shape != (4,) or tw.shape != (6,):
-            raise ValueError("base sample needs position (3), quaternion (4) and twist (6)")
-        x = np.concatenate((p, quat, tw))
-        if not math.isfinite(x.dot(x)) and not np.isfinite(x).all():  # (the sum of squares: one pass)
-            raise ValueError("base sample has non-finite entries")
-        norm = math.sqrt(quat.dot(quat))  # np.linalg.norm's arithmetic
-        if abs(norm - 1.0) > 1e-3:
-            raise ValueError(f"base quaternion must be unit, its norm is {norm:.6g}")
-        x[3:7] /= norm
+        pose, tw = check_base_sample(position, quaternion_xyzw, twist)
         self._read = False
-        self._call(self._handle, 1, float(t), x[:7], x[7:])
+        self._call(self._handle, 1, float(t), pose, tw)
 
     # ------------------------------------------------------------------ output
     def _block(self) -> np.ndarray:

@@ -138,6 +138,50 @@ def _world_wrench(r: Rot, p: list[float], w: Vec6) -> Vec6:
             (px * fy - py * fx) + (r6 * t0 + r7 * t1 + r8 * t2))
 
 
+def check_wrench(f_b: np.ndarray, tau_b: np.ndarray) -> np.ndarray:
+    """``[f_b; tau_b]`` (6,) as floats, or ``ValueError`` unless they are 3 + 3 finite numbers."""
+    fb = np.asarray(f_b, dtype=float)
+    tb = np.asarray(tau_b, dtype=float)
+    if fb.shape != (3,) or tb.shape != (3,):
+        raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
+    w = np.concatenate((fb, tb))
+    if not math.isfinite(w.dot(w)) and not np.isfinite(w).all():  # the sum of squares: finite unless an entry
+        raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")  # is (or huge)
+    return w
+
+
+def check_joint_sample(q_joints: np.ndarray, qdot_joints: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Copies of a joint sample (rad, rad/s) as float arrays, or ``ValueError`` unless ``n`` finite of each."""
+    qj = np.array(q_joints, dtype=float)
+    vj = np.array(qdot_joints, dtype=float)
+    # the sum of squares is finite unless an entry is NaN or inf (or absurdly large: then check entrywise)
+    if qj.shape != (n,) or vj.shape != (n,) or (
+            not math.isfinite(qj @ qj + vj @ vj) and not (np.isfinite(qj).all() and np.isfinite(vj).all())):
+        raise ValueError(f"joint sample must be {n} finite positions and {n} finite velocities")
+    return qj, vj
+
+
+def check_base_sample(position: np.ndarray, quaternion_xyzw: np.ndarray,
+                      twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(pose [p; quat / |quat|] (7), twist (6))`` of a base sample, or ``ValueError`` naming what is wrong.
+
+    ``position`` (world, m), ``quaternion_xyzw`` (within 1e-3 of unit norm), ``twist`` ``[v_b; w_b]`` (base_link).
+    """
+    p = np.asarray(position, dtype=float)
+    quat = np.asarray(quaternion_xyzw, dtype=float)
+    tw = np.asarray(twist, dtype=float)
+    if p.shape != (3,) or quat.shape != (4,) or tw.shape != (6,):
+        raise ValueError("base sample needs position (3), quaternion (4) and twist (6)")
+    x = np.concatenate((p, quat, tw))
+    if not math.isfinite(x.dot(x)) and not np.isfinite(x).all():
+        raise ValueError("base sample has non-finite entries")
+    norm = math.sqrt(quat.dot(quat))  # np.linalg.norm's arithmetic
+    if abs(norm - 1.0) > 1e-3:
+        raise ValueError(f"base quaternion must be unit, its norm is {norm:.6g}")
+    x[3:7] /= norm
+    return x[:7], x[7:]
+
+
 class BaseStateEstimator:
     """Propagates the base pose and twist between base samples with momentum conservation.
 
@@ -181,13 +225,7 @@ class BaseStateEstimator:
     # ------------------------------------------------------------------ inputs
     def add_wrench(self, t: float, f_b: np.ndarray, tau_b: np.ndarray) -> None:
         """Record that the base wrench ``[f_b; tau_b]`` (``base_link``, N, N m) is applied from time ``t`` on."""
-        fb = np.asarray(f_b, dtype=float)
-        tb = np.asarray(tau_b, dtype=float)
-        if fb.shape != (3,) or tb.shape != (3,):
-            raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
-        w = tuple(fb.tolist() + tb.tolist())
-        if not all(map(math.isfinite, w)):
-            raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
+        w = tuple(check_wrench(f_b, tau_b).tolist())
         t = float(t)
         if self._wt and t < self._wt[-1]:
             raise ValueError(f"wrench time {t} is older than the last one {self._wt[-1]}")
@@ -211,12 +249,7 @@ class BaseStateEstimator:
         change (the controller node's parsed message), so they are kept without a copy or a check.
         """
         if check:
-            qj = np.array(q_joints, dtype=float)
-            vj = np.array(qdot_joints, dtype=float)
-            # the sum of squares is finite unless an entry is NaN or inf (or absurdly large: then check entrywise)
-            if qj.shape != (self.n,) or vj.shape != (self.n,) or (
-                    not math.isfinite(qj @ qj + vj @ vj) and not (np.isfinite(qj).all() and np.isfinite(vj).all())):
-                raise ValueError(f"joint sample must be {self.n} finite positions and {self.n} finite velocities")
+            qj, vj = check_joint_sample(q_joints, qdot_joints, self.n)
         else:
             qj, vj = q_joints, qdot_joints
         t = float(t)
@@ -235,17 +268,8 @@ class BaseStateEstimator:
 
     def add_base(self, t: float, position: np.ndarray, quaternion_xyzw: np.ndarray, twist: np.ndarray) -> None:
         """A base sample stamped ``t``: position (world, m), attitude (x, y, z, w), body twist ``[v_b; w_b]``."""
-        p = np.asarray(position, dtype=float)
-        quat = np.asarray(quaternion_xyzw, dtype=float)
-        tw = np.asarray(twist, dtype=float)
-        if p.shape != (3,) or quat.shape != (4,) or tw.shape != (6,):
-            raise ValueError("base sample needs position (3), quaternion (4) and twist (6)")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(quat)) and np.all(np.isfinite(tw))):
-            raise ValueError("base sample has non-finite entries")
-        norm = float(np.linalg.norm(quat))
-        if abs(norm - 1.0) > 1e-3:
-            raise ValueError(f"base quaternion must be unit, its norm is {norm:.6g}")
-        self._pending = (float(t), np.concatenate((p, quat / norm)), tw.copy())
+        pose, tw = check_base_sample(position, quaternion_xyzw, twist)
+        self._pending = (float(t), pose, tw)
         if self._joints and self._joints[-1][0] >= float(t) - self.tolerance:
             self._anchor()
 

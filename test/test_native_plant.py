@@ -6,6 +6,8 @@ side by side under every effect, the choice of backend, and the build's failure 
 
 from __future__ import annotations
 
+import copy
+import pickle
 import types
 
 import numpy as np
@@ -130,6 +132,11 @@ def test_native_plant_refuses_bad_input_and_changes_nothing(robot, home, native_
     assert sp.t == pytest.approx(3e-3)
     with pytest.raises(ValueError, match="whole multiple"):
         NativeSplitPlant(robot, satellite_dt=2.5e-3)
+    # its state lives in the core: no copies (a copy would share it)
+    with pytest.raises(TypeError, match="NativeSplitPlant cannot be copied"):
+        copy.deepcopy(sp)
+    with pytest.raises(TypeError, match="NativeSplitPlant cannot be pickled"):
+        pickle.dumps(sp)
 
 
 def test_make_split_plant_chooses_the_backend(robot, monkeypatch, native_built, caplog):

@@ -253,15 +253,8 @@ struct StateCore {
 };
 
 PyObject* py_control(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
-  if (nargs != 5) {
-    PyErr_SetString(PyExc_TypeError, "control(handle, q, v, held_base_wrench, params)");
-    return nullptr;
-  }
-  auto* c = static_cast<StateCore*>(PyLong_AsVoidPtr(args[0]));
-  if (c == nullptr) {
-    if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "null controller core");
-    return nullptr;
-  }
+  auto* c = core_arg<StateCore>(args, nargs, 5, "control(handle, q, v, held_base_wrench, params)");
+  if (c == nullptr) return nullptr;
   const int q = take_input(args[1], c->q.data(), c->nq);
   const int v = take_input(args[2], c->v.data(), c->nv);
   const int held = take_input(args[3], c->held.data(), 6);

@@ -305,15 +305,8 @@ struct EstimatorCore {
 // normalised), twist b), 2 add_wrench(t, wrench a (6)), 3 read into the output block. The inputs are checked by
 // the caller; returns 0, or kConvert if one is not a float64 vector of its size.
 PyObject* py_estimator(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
-  if (nargs != 5) {
-    PyErr_SetString(PyExc_TypeError, "estimator(handle, op, t, a, b)");
-    return nullptr;
-  }
-  auto* c = static_cast<EstimatorCore*>(PyLong_AsVoidPtr(args[0]));
-  if (c == nullptr) {
-    if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "null estimator core");
-    return nullptr;
-  }
+  auto* c = core_arg<EstimatorCore>(args, nargs, 5, "estimator(handle, op, t, a, b)");
+  if (c == nullptr) return nullptr;
   const long op = PyLong_AsLong(args[1]);
   const double t = PyFloat_AsDouble(args[2]);
   if (PyErr_Occurred()) return nullptr;

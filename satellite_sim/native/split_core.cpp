@@ -627,16 +627,21 @@ int take_input(PyObject* obj, double* dst, Py_ssize_t size) {
   return ok ? 1 : kConvert;
 }
 
+// the core a fast entry point is called for (its first argument), or nullptr with a Python error set
+template <class T>
+T* core_arg(PyObject* const* args, Py_ssize_t nargs, Py_ssize_t want, const char* usage) {
+  if (nargs != want) {
+    PyErr_SetString(PyExc_TypeError, usage);
+    return nullptr;
+  }
+  auto* c = static_cast<T*>(PyLong_AsVoidPtr(args[0]));
+  if (c == nullptr && !PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "null core");
+  return c;
+}
+
 PyObject* py_step(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
-  if (nargs != 4) {
-    PyErr_SetString(PyExc_TypeError, "step(handle, tau, base_wrench, contact_wrench)");
-    return nullptr;
-  }
-  auto* c = static_cast<Core*>(PyLong_AsVoidPtr(args[0]));
-  if (c == nullptr) {
-    if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "null core");
-    return nullptr;
-  }
+  auto* c = core_arg<Core>(args, nargs, 4, "step(handle, tau, base_wrench, contact_wrench)");
+  if (c == nullptr) return nullptr;
   const int tau = take_input(args[1], c->tau_in.data(), c->n);
   const int wb = take_input(args[2], c->wb_in.data(), 6);
   const int w = take_input(args[3], c->w_in.data(), 6);
