@@ -41,8 +41,10 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import TypeVar
 
 import numpy as np
 import pinocchio as pin
@@ -495,7 +497,8 @@ def _contiguous(x: np.ndarray | None) -> np.ndarray | None:
     return None if x is None else np.ascontiguousarray(x)
 
 
-_FALLBACK_SAID: set[str] = set()
+_FALLBACK_SAID: set[tuple[str, str]] = set()  # (part, reason) said in the log
+_T = TypeVar("_T")
 
 
 def make_split_plant(
@@ -519,18 +522,30 @@ def make_split_plant(
     if backend == "native" or (backend == "auto" and latency_ms == 0.0):
         if latency_ms != 0.0:
             raise NativeUnavailableError("the native plant has no message latency; use backend='python'")
-        ok, why = available() if backend == "auto" else (True, "")
-        if ok:
-            try:
-                return NativeSplitPlant(robot, q0, v0, effects, arm_dt, satellite_dt)
-            except NativeUnavailableError as exc:
-                if backend == "native":
-                    raise
-                why = str(exc)
-        if why not in _FALLBACK_SAID:
-            _FALLBACK_SAID.add(why)
-            log.warning("native split plant unavailable (%s): using the Python one", why.splitlines()[0])
+        plant = _native_or_none("split plant", backend,
+                                lambda: NativeSplitPlant(robot, q0, v0, effects, arm_dt, satellite_dt))
+        if plant is not None:
+            return plant
     return SplitPlant(robot, q0, v0, effects, arm_dt, satellite_dt, latency_ms)
+
+
+def _native_or_none(what: str, backend: str, make: Callable[[], _T]) -> _T | None:
+    """``make()`` where the native core can be had, else ``None``, saying why once (``what``: the part).
+
+    ``backend`` ``"native"``: ``NativeUnavailableError`` instead of ``None``; ``"auto"``: ask :func:`available`.
+    """
+    ok, why = available() if backend == "auto" else (True, "")
+    if ok:
+        try:
+            return make()
+        except NativeUnavailableError as exc:
+            if backend == "native":
+                raise
+            why = str(exc)
+    if (what, why) not in _FALLBACK_SAID:
+        _FALLBACK_SAID.add((what, why))
+        log.warning("native %s unavailable (%s): using the Python one", what, why.splitlines()[0])
+    return None
 
 
 # ---------------------------------------------------------------------------------------------------------- control
@@ -676,19 +691,9 @@ def make_control_step(robot: SpaceRobotModel, controller: WorkspaceFixationContr
     """
     if backend not in ("auto", "native", "python"):
         raise ValueError(f"backend must be 'auto', 'native' or 'python', got {backend!r}")
-    if backend != "python":
-        ok, why = available() if backend == "auto" else (True, "")
-        if ok:
-            try:
-                return NativeControlStep(robot, controller)
-            except NativeUnavailableError as exc:
-                if backend == "native":
-                    raise
-                why = str(exc)
-        if why not in _FALLBACK_SAID:
-            _FALLBACK_SAID.add(why)
-            log.warning("native control step unavailable (%s): using the Python one", why.splitlines()[0])
-    return PythonControlStep(robot, controller)
+    native = None if backend == "python" else _native_or_none(
+        "control step", backend, lambda: NativeControlStep(robot, controller))
+    return native if native is not None else PythonControlStep(robot, controller)
 
 
 # ---------------------------------------------------------------------------------------------------------- estimator
@@ -810,16 +815,6 @@ def make_estimator(robot: SpaceRobotModel, backend: str = "auto") -> BaseStateEs
     """
     if backend not in ("auto", "native", "python"):
         raise ValueError(f"backend must be 'auto', 'native' or 'python', got {backend!r}")
-    if backend != "python":
-        ok, why = available() if backend == "auto" else (True, "")
-        if ok:
-            try:
-                return NativeBaseStateEstimator(robot)
-            except NativeUnavailableError as exc:
-                if backend == "native":
-                    raise
-                why = str(exc)
-        if why not in _FALLBACK_SAID:
-            _FALLBACK_SAID.add(why)
-            log.warning("native estimator unavailable (%s): using the Python one", why.splitlines()[0])
-    return BaseStateEstimator(robot)
+    native = None if backend == "python" else _native_or_none(
+        "estimator", backend, lambda: NativeBaseStateEstimator(robot))
+    return native if native is not None else BaseStateEstimator(robot)

@@ -36,12 +36,7 @@ struct ControlLayout {
 constexpr int kParams = 1 + 1 + 3 + 4 + 1 + 3 + 10;
 constexpr double kPFloor = 1e-300;  // damping.P_FLOOR
 
-struct StateCore {
-  pin::Model model;
-  pin::Data data;
-  pin::FrameIndex fid = 0;
-  int nq = 0, nv = 0, n = 0;
-  double mass = 0.0;
+struct StateCore : ModelCore {
   VecX effort;  // robot.effort_limit
   ControlLayout lay{0};
   std::vector<double> out;
@@ -278,12 +273,7 @@ extern "C" {
 void* cc_create(const int* ints, const double* reals, double mass, const double* effort) {
   try {
     auto* c = new StateCore();
-    build_model(ints, reals, c->model, c->fid);
-    c->nq = c->model.nq;
-    c->nv = c->model.nv;
-    c->n = c->nv - 6;
-    c->data = pin::Data(c->model);
-    c->mass = mass;
+    c->init(ints, reals, mass);
     c->effort = Eigen::Map<const VecX>(effort, c->n);
     c->lay = ControlLayout(c->n);
     c->out.assign(c->lay.size, 0.0);

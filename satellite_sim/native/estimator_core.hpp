@@ -86,13 +86,9 @@ struct JointSample {
 };
 
 // estimation.BaseStateEstimator
-struct EstimatorCore {
-  pin::Model model;
-  pin::Data data;
-  pin::FrameIndex fid = 0;
-  int nq = 0, nv = 0, n = 0;
+struct EstimatorCore : ModelCore {
   std::size_t history = 64;
-  double tolerance = 2.5e-4, mass = 0.0;
+  double tolerance = 2.5e-4;
   std::deque<JointSample> joints;
   std::vector<double> wt;
   std::vector<V6> ww;
@@ -345,12 +341,7 @@ extern "C" {
 void* es_create(const int* ints, const double* reals, double mass, int history, double tolerance) {
   try {
     auto* c = new EstimatorCore();
-    build_model(ints, reals, c->model, c->fid);
-    c->nq = c->model.nq;
-    c->nv = c->model.nv;
-    c->n = c->nv - 6;
-    c->data = pin::Data(c->model);
-    c->mass = mass;
+    c->init(ints, reals, mass);
     c->history = static_cast<std::size_t>(history);
     c->tolerance = tolerance;
     c->q = VecX::Zero(c->nq);

@@ -459,6 +459,24 @@ const double* build_model(const int* ints, const double* r, pin::Model& model, p
   return r + 7;
 }
 
+// The model part of the controller's cores (control_core.hpp, estimator_core.hpp): the model of sp_create's
+// layout, its data, sizes and total mass
+struct ModelCore {
+  pin::Model model;
+  pin::Data data;
+  pin::FrameIndex fid = 0;
+  int nq = 0, nv = 0, n = 0;
+  double mass = 0.0;
+  void init(const int* ints, const double* reals, double total_mass) {
+    build_model(ints, reals, model, fid);
+    nq = model.nq;
+    nv = model.nv;
+    n = nv - 6;
+    data = pin::Data(model);
+    mass = total_mass;
+  }
+};
+
 }  // namespace
 
 extern "C" {
