@@ -220,8 +220,8 @@ def _decoded(bag: Path, topic: str) -> dict[int, np.ndarray]:
 def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path):
     """A scenario's own effects mapping runs on the node suite too (each effect a node parameter), and the offline
     mode gives the same run: every joint state, command and odometry of the lockstep bag (covariances included)
-    to rounding (measured 2e-13 with the Python plant offline, 2.6e-13 with the native one), the facility's noise
-    streams and delays included."""
+    to rounding (measured 2e-13 with the Python plant offline, 2.6e-13 with the native one, 2.5e-13 with the native
+    estimator and control step as well), the facility's noise streams and delays included."""
     from satellite_sim.experiment import run_offline
     from satellite_sim.suite import run_suite
 
