@@ -145,8 +145,9 @@ def check_wrench(f_b: np.ndarray, tau_b: np.ndarray) -> np.ndarray:
     if fb.shape != (3,) or tb.shape != (3,):
         raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
     w = np.concatenate((fb, tb))
-    if not math.isfinite(w.dot(w)) and not np.isfinite(w).all():  # the sum of squares: finite unless an entry
-        raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")  # is (or huge)
+    # the sum of squares is finite unless an entry is NaN or inf (or absurdly large: then check entrywise)
+    if not math.isfinite(w.dot(w)) and not np.isfinite(w).all():
+        raise ValueError(f"base wrench must be 3 + 3 finite numbers, got {f_b!r}, {tau_b!r}")
     return w
 
 
