@@ -91,17 +91,28 @@ def test_native_step_matches_the_python_one(robot, rng, native_built, strategy, 
     print(f"{strategy}, held {held}: largest relative difference {worst:.1e}")
 
 
-def test_native_step_saturates_as_the_python_one(robot, rng, native_built):
-    """Low thruster and joint limits: force, torque and lever-arm saturation (every branch of ``_saturate``) and
-    the joint clip happen, and are the same."""
-    native, python = pair(robot, "com_control", max_base_force=5.0, max_base_torque=2.0)
+@pytest.mark.parametrize("max_force, max_torque, branch", [
+    (5.0, 2.0, "both"),  # the force scaled, then the centroidal torque (0 < s < 1)
+    (5.0, 0.05, "lever"),  # the force's lever-arm torque alone beyond the limit: less force, s = 0
+    (5.0, 1e6, "force"),  # the force only
+    (1e6, 100.0, "torque"),  # the torque only (in some of the states; the others take the lever branch)
+])
+def test_native_step_saturates_as_the_python_one(robot, rng, native_built, max_force, max_torque, branch):
+    """Low thruster limits and the joint clip, at joint rates of 1 rad/s: the same commands and the same counts.
+
+    Each branch of ``_saturate`` is taken: by every state in the first three cases (checked by instrumenting it),
+    by 17 of the 60 in the last."""
+    native, python = pair(robot, "com_control", max_base_force=max_force, max_base_torque=max_torque)
     for c in (native.controller, python.controller):
         c.set_target(np.array([0.2, 0.3, 0.5]), np.array([0.1, 0.0, 0.0, 1.0]) / np.sqrt(1.01))
     for q, v in random_states(robot, rng, 60, speed=1.0):
         assert_same_step(native(q, v), python(q, v))
     counts = python.controller.saturation_counts
     assert native.controller.saturation_counts == counts
-    assert counts["base_force"] > 0 and counts["base_torque"] > 0 and counts["joint"] > 0, counts
+    force, torque = counts["base_force"], counts["base_torque"]
+    assert {"both": force == torque == 60, "lever": force == torque == 60, "force": force == 60 and torque == 0,
+            "torque": torque > force}[branch], counts
+    assert counts["joint"] > 0, counts
 
 
 def test_native_step_captures_the_targets_and_follows_changes(robot, home, native_built):
