@@ -14,8 +14,8 @@ Subcommands:
 * ``space-robot plot BAG [BAG ...] [--out DIR]``: the paper's figures from bags alone (satellite_sim.figures).
 * ``space-robot reindex BAG``: finish a bag whose writer was killed (summary, indexes, ``metadata.yaml``) from
   the messages that are readable.
-* ``space-robot build-native [--verbose]``: compile the native split plant (:mod:`satellite_sim.native`) into
-  its cache and print its path; the offline runs do it on first use.
+* ``space-robot build-native [--verbose]``: compile the native core (:mod:`satellite_sim.native`: the split plant,
+  the estimator, the control step) into its cache and print its path; the offline runs do it on first use.
 """
 
 from __future__ import annotations
@@ -186,14 +186,14 @@ def _default_scenario() -> str:
 
 
 def _prepare_native_plant() -> None:
-    """Build the native split plant ahead of an offline run (once per machine), saying so, or why it cannot be."""
+    """Build the native core ahead of an offline run (once per machine), saying so, or why it cannot be."""
     from satellite_sim import native
 
     if os.environ.get("SPACE_ROBOT_NATIVE", "1") != "0" and not native.library_path().is_file():
-        print("compiling the native split plant (once; about a minute)...", flush=True)
+        print("compiling the native core (once; about three minutes)...", flush=True)
     ok, why = native.available()
     if not ok:
-        print(f"native split plant unavailable ({why.splitlines()[0]}): the Python one runs", flush=True)
+        print(f"native core unavailable ({why.splitlines()[0]}): the Python parts run", flush=True)
 
 
 def _cmd_build_native(args: argparse.Namespace) -> int:
@@ -301,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bags", nargs="+", help="bag folders, one per strategy (drawn side by side)")
     p.add_argument("--out", help="output folder (default: the folder that holds the first bag)")
     p.set_defaults(func=_cmd_plot)
-    p = sub.add_parser("build-native", help="compile the native split plant into its cache (else done on first use)")
+    p = sub.add_parser("build-native", help="compile the native core into its cache (else done on first use)")
     p.add_argument("--verbose", action="store_true", help="print the compile command")
     p.set_defaults(func=_cmd_build_native)
     return parser

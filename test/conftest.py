@@ -64,7 +64,8 @@ def robot():
 
 @pytest.fixture(scope="session")
 def native_built() -> None:
-    """The native split plant, compiled (once per machine: about a minute; then from its cache).
+    """The native core (split plant, estimator, control step), compiled (once per machine: about three minutes;
+    then from its cache).
 
     Skips only where there is no ``g++`` (the plant cannot be built there); a failed compile fails the test.
     """
@@ -73,7 +74,7 @@ def native_built() -> None:
     from satellite_sim import native
 
     if shutil.which("g++") is None:
-        pytest.skip("no g++: the native split plant cannot be built here")
+        pytest.skip("no g++: the native core cannot be built here")
     native.load()
 
 
