@@ -185,7 +185,7 @@ def _default_scenario() -> str:
     return str(find_config_file("scenarios/repeated_impulses.yaml"))
 
 
-def _prepare_native_plant() -> None:
+def _prepare_native_core() -> None:
     """Build the native core ahead of an offline run (once per machine), saying so, or why it cannot be."""
     from satellite_sim import native
 
@@ -237,7 +237,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.mode == "offline":
-        _prepare_native_plant()
+        _prepare_native_core()
     out.mkdir(parents=True, exist_ok=True)
     print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
           f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)

@@ -291,6 +291,12 @@ class _CoreOwner:
             self._handle = None
 
 
+def _model_buffers(robot: SpaceRobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_model_arrays` as the arrays ``cc_create`` and ``es_create`` read (int, float64)."""
+    ints, reals = _model_arrays(robot)
+    return np.array(ints, dtype=np.intc), np.array(reals, dtype=np.float64)
+
+
 # ---------------------------------------------------------------------------------------------------------- plant
 class NativeSplitPlant(_CoreOwner):
     """:class:`~satellite_sim.plant.SplitPlant` (no message latency) with its step in C++; the same interface.
@@ -612,9 +618,7 @@ class NativeControlStep(_CoreOwner):
         lib = load()
         self.robot = robot
         self.controller = controller
-        ints, reals = _model_arrays(robot)
-        self._ints = np.array(ints, dtype=np.intc)
-        self._reals = np.array(reals, dtype=np.float64)
+        self._ints, self._reals = _model_buffers(robot)
         effort = np.ascontiguousarray(robot.effort_limit, dtype=np.float64)
         handle = lib.cc_create(self._ints.ctypes.data, self._reals.ctypes.data, float(robot.mass), effort.ctypes.data)
         if not handle:
@@ -632,8 +636,6 @@ class NativeControlStep(_CoreOwner):
         self._control = _MODULE.control
         self._revision = -1
         self._params = np.zeros(23)
-        self._n = robot.n
-
 
     def __call__(self, q: np.ndarray, v: np.ndarray,
                  held_base_wrench: np.ndarray | None = None) -> tuple[ControlOutput, ControlTelemetry]:
@@ -663,16 +665,7 @@ class NativeControlStep(_CoreOwner):
         if self._params[1] == 0.0 or self._params[9] == 0.0:  # the targets this step captured from the state
             c.capture_targets(block[lay["p_t"]], block[lay["q_t"]], block[lay["p_cd"]])
         joint_sat, force_sat, torque_sat = bool(flags & 1), bool(flags & 2), bool(flags & 4)
-        c.steps += 1
-        if flags & 8:
-            c.nonfinite_count += 1
-        counts = c.saturation_counts
-        if joint_sat:
-            counts["joint"] += 1
-        if force_sat:
-            counts["base_force"] += 1
-        if torque_sat:
-            counts["base_torque"] += 1
+        c.count_step(joint_sat, force_sat, torque_sat, bool(flags & 8))
         modes = EndEffectorModes.from_factors(block[lay["p"]], block[lay["w"]].reshape(6, 6), block[lay["p_reg"]],
                                               block[lay["gain"]])
         out = ControlOutput(block[lay["f_b"]], block[lay["tau_b"]], block[lay["tau"]], block[lay["f_c"]],
@@ -716,9 +709,7 @@ class NativeBaseStateEstimator(_CoreOwner):
         self.robot = robot
         self.n = robot.n
         self.tolerance = float(stamp_tolerance)
-        ints, reals = _model_arrays(robot)
-        self._ints = np.array(ints, dtype=np.intc)
-        self._reals = np.array(reals, dtype=np.float64)
+        self._ints, self._reals = _model_buffers(robot)
         handle = lib.es_create(self._ints.ctypes.data, self._reals.ctypes.data, float(robot.mass), int(history),
                                self.tolerance)
         if not handle:
@@ -750,7 +741,7 @@ class NativeBaseStateEstimator(_CoreOwner):
     def add_joints(self, t: float, q_joints: np.ndarray, qdot_joints: np.ndarray, check: bool = True) -> None:
         """:meth:`BaseStateEstimator.add_joints` (``check=False``: the caller vouches for finite arrays of ``n``)."""
         if check:
-            qj, vj = check_joint_sample(q_joints, qdot_joints, self.n)
+            qj, vj = check_joint_sample(q_joints, qdot_joints, self.n, copy=False)  # (the core copies them)
         else:
             qj, vj = q_joints, qdot_joints
         t = float(t)

@@ -397,6 +397,19 @@ class WorkspaceFixationController:
         if self._p_cd is None:
             self._set_com_setpoint(np.array(com_position, dtype=float))
 
+    def count_step(self, joint: bool, base_force: bool, base_torque: bool, nonfinite: bool) -> None:
+        """Count one step of the law and the saturations active in it (``compute``'s, or a compiled copy's)."""
+        self.steps += 1
+        if nonfinite:
+            self.nonfinite_count += 1
+        counts = self.saturation_counts
+        if joint:
+            counts["joint"] += 1
+        if base_force:
+            counts["base_force"] += 1
+        if base_torque:
+            counts["base_torque"] += 1
+
     def law_parameters(self) -> np.ndarray:
         """The law's inputs besides the state, as the compiled law takes them (23 floats).
 
@@ -619,19 +632,14 @@ class WorkspaceFixationController:
                     break
         if joint_sat:
             tau = np.clip(tau, -self._effort, self._effort)
-        self.steps += 1
-        if not math.isfinite(sum(tl) + (fbx * fbx + fby * fby + fbz * fbz) + (tbx * tbx + tby * tby + tbz * tbz)):
-            self.nonfinite_count += 1
+        nonfinite = not math.isfinite(
+            sum(tl) + (fbx * fbx + fby * fby + fbz * fbz) + (tbx * tbx + tby * tby + tbz * tbz))
+        if nonfinite:
             tau = np.zeros(self.robot.n)
             f_b = np.zeros(3)
             tau_b = np.zeros(3)
             joint_sat = base_f_sat = base_t_sat = False
-        if joint_sat:
-            self.saturation_counts["joint"] += 1
-        if base_f_sat:
-            self.saturation_counts["base_force"] += 1
-        if base_t_sat:
-            self.saturation_counts["base_torque"] += 1
+        self.count_step(joint_sat, base_f_sat, base_t_sat, nonfinite)
         modes = EndEffectorModes.from_factors(p, w_mat, buf[27:33], buf[33:39])
         # positional, in the field order of ControlOutput (a third of the cost of keywords)
         return ControlOutput(f_b, tau_b, tau, f_c, tau_c, f_c_app, tau_c_app, buf[6:12], tau_null, buf[0:6],

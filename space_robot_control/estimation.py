@@ -151,10 +151,15 @@ def check_wrench(f_b: np.ndarray, tau_b: np.ndarray) -> np.ndarray:
     return w
 
 
-def check_joint_sample(q_joints: np.ndarray, qdot_joints: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Copies of a joint sample (rad, rad/s) as float arrays, or ``ValueError`` unless ``n`` finite of each."""
-    qj = np.array(q_joints, dtype=float)
-    vj = np.array(qdot_joints, dtype=float)
+def check_joint_sample(q_joints: np.ndarray, qdot_joints: np.ndarray, n: int,
+                       copy: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A joint sample (rad, rad/s) as float arrays, or ``ValueError`` unless ``n`` finite of each.
+
+    Copies; with ``copy=False`` the inputs themselves where they are float arrays already.
+    """
+    conv = np.array if copy else np.asarray
+    qj = conv(q_joints, dtype=float)
+    vj = conv(qdot_joints, dtype=float)
     # the sum of squares is finite unless an entry is NaN or inf (or absurdly large: then check entrywise)
     if qj.shape != (n,) or vj.shape != (n,) or (
             not math.isfinite(qj @ qj + vj @ vj) and not (np.isfinite(qj).all() and np.isfinite(vj).all())):

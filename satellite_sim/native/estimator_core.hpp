@@ -184,10 +184,7 @@ struct EstimatorCore : ModelCore {
     for (int k = 0; k < 3; ++k) pos[k] = pending_q[k];
     rot = quat_to_rot(pending_q[3], pending_q[4], pending_q[5], pending_q[6]);
     for (int k = 0; k < 6; ++k) vb[k] = pending_v[k];
-    for (std::size_t k = i + 1; k < joints.size(); ++k) {
-      const JointSample sk = joints[k];
-      propagate_to(sk.t, sk.q, sk.v);
-    }
+    for (std::size_t k = i + 1; k < joints.size(); ++k) propagate_to(joints[k].t, joints[k].q, joints[k].v);
   }
 
   // _impulse: the world-origin impulse of the recorded wrench over [t0, t1) when it changes inside

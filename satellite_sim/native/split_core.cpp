@@ -1,5 +1,6 @@
-// The native core of the offline split plant: satellite_sim/plant.py's SplitPlant.step with no message latency,
-// the same arithmetic in C++ against Pinocchio (the libpinocchio wheel that `pin` installs).
+// The native core of offline runs: satellite_sim/plant.py's SplitPlant.step with no message latency (here), and
+// the controller's estimator and control step (estimator_core.hpp, control_core.hpp, included below); the same
+// arithmetic in C++ against Pinocchio (the libpinocchio wheel that `pin` installs).
 //
 // What it is: ArmPart._step (the 13-DoF RK4 with pinocchio::aba in the WORLD convention; the three variants:
 // free, contact wrench J^T w at ee_link, joint friction with or without the bristle state z), ArmPart.receive
@@ -15,12 +16,14 @@
 // about the world origin (N s, N m s); base wrench [f_b; tau_b] in base_link at the base origin; contact wrench
 // at the ee_link origin with world axes.
 //
-// Interface: plain C (loaded with ctypes). Python owns one float64 buffer that holds the state it reads and the
-// inputs it writes (the layout is BufferLayout below, mirrored by satellite_sim/native.py); the calls take no
-// other arrays, so that a step costs one ctypes call.
+// Interface: plain C (loaded with ctypes) to create, configure and destroy the cores; the per-step calls are
+// METH_FASTCALL functions of the same library loaded as the module split_core (py_step, py_control,
+// py_estimator), which take the caller's float64 arrays. The plant's Python owns one float64 buffer that holds
+// the state it reads and the inputs it writes (the layout is BufferLayout below, mirrored by
+// satellite_sim/native.py).
 
 #define PY_SSIZE_T_CLEAN
-#include <Python.h>  // first, as Python asks; only the step's fast entry point (py_step) uses it
+#include <Python.h>  // first, as Python asks; only the fast entry points (py_step, py_control, py_estimator) use it
 
 #include <algorithm>
 #include <array>
@@ -687,7 +690,9 @@ PyMethodDef kMethods[] = {
      "estimator(handle, op, t, a, b) -> int"},
     {nullptr, nullptr, 0, nullptr}};
 
-PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "split_core", "The native split plant's step (satellite_sim/native.py).",
+PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "split_core",
+                       "The native core's per-step calls: the split plant, the control step, the estimator "
+                       "(satellite_sim/native.py).",
                        -1, kMethods, nullptr, nullptr, nullptr, nullptr};
 
 }  // namespace
