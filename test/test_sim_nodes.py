@@ -516,7 +516,12 @@ def test_realtime_command_timeout_gives_zero(ros):
             client.send_effort(0, NAMES, [math.nan] * 7)
             client.send_wrench(0, [math.nan] * 6)
             spin(ex, 0.01)
-        assert zero_after_timeout(), "the held command outlived command_timeout under a stream of invalid ones"
+        assert zero_after_timeout(), (
+            "the held command outlived command_timeout under a stream of invalid ones",
+            {"arm effort": list(client.js[max(client.js)].effort), "joint states": len(client.js),
+             "base wrench": SatelliteToArm.from_array(client.s2a[-1]).base_wrench.tolist(),
+             "satellite messages": len(client.s2a), "arm": client.last_diag("arm_node"),
+             "satellite": client.last_diag("satellite_node")})
         after = client.js[max(client.js)]
         after_s2a = client.s2a[-1]
         n, m = len(client.diag["arm_node"]), len(client.diag["satellite_node"])
