@@ -16,8 +16,10 @@ after an empty sequence or a Float64MultiArray's data, measured); no reader look
 Contents: :class:`CdrWriter` (any layout, field by field) and the ``serialize_*`` functions built on it; the
 pre-serialized packers :class:`StampedCdr` (header, constant fields, then doubles: PointStamped, Vector3Stamped,
 PoseStamped, WrenchStamped, Odometry, a JointState command) and :class:`JointStateCdr`, which give the same bytes
-as :class:`CdrWriter` with only the stamp and the doubles written per message; decoders of the stamped layouts
-(``stamped_doubles_decoder``, ``float64_decoder``) that read bag payloads without a message object.
+as :class:`CdrWriter` with only the stamp and the doubles written per message (their ``pack_rows``,
+:func:`clock_rows` and :func:`float64_rows` pack many messages at once, into the rows of a byte table);
+decoders of the stamped layouts (``stamped_doubles_decoder``, ``float64_decoder``) that read bag payloads without
+a message object.
 ``test/test_cdr.py`` checks every packer byte for byte against :class:`CdrWriter` and field by field against
 rclpy's ``serialize_message``/``deserialize_message``. No rclpy import: the offline runner uses it too.
 """
@@ -158,6 +160,45 @@ def serialize_float64_multiarray(values: Any) -> bytes:
     return _CDR_LE + _SEQ_HEAD.pack(0, 0, a.size) + b"\x00\x00\x00\x00" + a.tobytes()
 
 
+def _stamp_columns(stamps_ns: np.ndarray) -> np.ndarray:
+    """The (m x 8) bytes of builtin_interfaces/Time ``(sec int32, nanosec uint32)`` of integer stamps (ns, >= 0)."""
+    t = np.asarray(stamps_ns, dtype=np.int64)
+    if t.ndim != 1 or (t.size and (t.min() < 0 or t.max() // NS_PER_S > 2**31 - 1)):
+        raise ValueError("stamps must be a vector of ns in [0, 2**31 s)")
+    out = np.empty((t.size, 2), dtype="<u4")
+    out[:, 0] = t // NS_PER_S
+    out[:, 1] = t % NS_PER_S
+    return out.view(np.uint8)
+
+
+def _doubles(values: np.ndarray, m: int, n: int, what: str) -> np.ndarray:
+    """``values`` as an (m x 8 n) byte table of little-endian doubles, or ``ValueError``."""
+    a = np.ascontiguousarray(values, dtype="<f8")
+    if a.shape != (m, n):
+        raise ValueError(f"{what}: expected {m} rows of {n} doubles, got shape {a.shape}")
+    return a.view(np.uint8)
+
+
+def clock_rows(stamps_ns: np.ndarray) -> np.ndarray:
+    """:func:`serialize_clock` of each stamp (ns), as the rows of an (m x 12) uint8 table."""
+    stamp = _stamp_columns(stamps_ns)
+    out = np.empty((stamp.shape[0], 12), dtype=np.uint8)
+    out[:, :4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
+    out[:, 4:] = stamp
+    return out
+
+
+def float64_rows(values: np.ndarray) -> np.ndarray:
+    """:func:`serialize_float64` of each value, as the rows of an (m x 12) uint8 table."""
+    a = np.ascontiguousarray(values, dtype="<f8")
+    if a.ndim != 1:
+        raise ValueError(f"expected a vector of values, got shape {a.shape}")
+    out = np.empty((a.size, 12), dtype=np.uint8)
+    out[:, :4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
+    out[:, 4:] = a.reshape(-1, 1).view(np.uint8)
+    return out
+
+
 class StampedCdr:
     """Fast CDR bytes of a message laid out as a ``std_msgs/Header``, constant fields, then ``n`` float64.
 
@@ -194,6 +235,20 @@ class StampedCdr:
         _STAMP.pack_into(self._prefix, 4, sec, nanosec)
         return bytes(self._prefix) + a.tobytes()
 
+    def pack_rows(self, stamps_ns: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """:meth:`pack_array` of many messages, as the rows of an (m x size) uint8 table (row i: message i).
+
+        ``stamps_ns``: m integer stamps (ns); ``values``: (m x ``n``) doubles.
+        """
+        stamp = _stamp_columns(stamps_ns)
+        m, head = stamp.shape[0], len(self._prefix)
+        doubles = _doubles(values, m, self.n, "StampedCdr.pack_rows")
+        out = np.empty((m, head + 8 * self.n), dtype=np.uint8)
+        out[:, :head] = np.frombuffer(bytes(self._prefix), dtype=np.uint8)
+        out[:, 4:12] = stamp
+        out[:, head:] = doubles
+        return out
+
 
 class JointStateCdr:
     """Fast CDR bytes of a sensor_msgs/JointState with fixed names and ``n`` positions, velocities and efforts.
@@ -222,6 +277,24 @@ class JointStateCdr:
         _STAMP.pack_into(self._prefix, 4, stamp_ns // NS_PER_S, stamp_ns % NS_PER_S)
         b = self._between
         return b"".join((self._prefix, p.tobytes(), b, v.tobytes(), b, e.tobytes()))
+
+    def pack_rows(self, stamps_ns: np.ndarray, position: np.ndarray, velocity: np.ndarray,
+                  effort: np.ndarray) -> np.ndarray:
+        """:meth:`pack` of many messages: stamps (ns, m) and three (m x ``n``) tables -> an (m x size) uint8 table."""
+        stamp = _stamp_columns(stamps_ns)
+        m, n, head, gap = stamp.shape[0], self.n, len(self._prefix), len(self._between)
+        out = np.empty((m, head + 3 * 8 * n + 2 * gap), dtype=np.uint8)
+        out[:, :head] = np.frombuffer(bytes(self._prefix), dtype=np.uint8)
+        out[:, 4:12] = stamp
+        between = np.frombuffer(self._between, dtype=np.uint8)
+        i = head
+        for k, (x, name) in enumerate(((position, "position"), (velocity, "velocity"), (effort, "effort"))):
+            if k:
+                out[:, i : i + gap] = between
+                i += gap
+            out[:, i : i + 8 * n] = _doubles(x, m, n, f"JointStateCdr.pack_rows {name}")
+            i += 8 * n
+        return out
 
 
 def effort_command_cdr(names: Sequence[str]) -> StampedCdr:

@@ -132,3 +132,46 @@ def test_decoders_read_what_rclpy_wrote(rng):
     assert cdr.float64_decoder(serialize_message(Float64(data=0.125))) == 0.125
     with pytest.raises(ValueError, match="too short"):
         cdr.stamped_doubles_decoder(3)(b"\x00\x01\x00\x00\x01\x00")
+
+
+def test_rows_are_the_messages_packed_one_by_one(rng):
+    """``pack_rows``, ``clock_rows`` and ``float64_rows``: row i is the bytes of message i packed alone."""
+    m = 37
+    stamps = np.sort(rng.integers(0, 2**31 * cdr.NS_PER_S - 1, size=m))
+    stamps[:3] = [0, 999_999_999, 1_000_000_000]
+    names = [f"lwr_joint_{i}" for i in range(1, 8)]
+    for packer, n in ((cdr.StampedCdr("world", 3), 3), (cdr.StampedCdr("base_link", 6), 6),
+                      (cdr.odometry_cdr("world", "base_link"), 85), (cdr.effort_command_cdr(names), 7)):
+        values = rng.normal(size=(m, n))
+        rows = packer.pack_rows(stamps, values)
+        assert rows.dtype == np.uint8 and rows.shape[0] == m
+        for i in range(m):
+            sec, nsec = divmod(int(stamps[i]), cdr.NS_PER_S)
+            assert rows[i].tobytes() == packer.pack_array(sec, nsec, values[i])
+    js = cdr.JointStateCdr("", names)
+    p, v, e = (rng.normal(size=(m, 7)) for _ in range(3))
+    rows = js.pack_rows(stamps, p, v, e)
+    for i in range(m):
+        assert rows[i].tobytes() == js.pack(int(stamps[i]), p[i], v[i], e[i])
+    clock, values = cdr.clock_rows(stamps), rng.normal(size=m)
+    floats = cdr.float64_rows(values)
+    for i in range(m):
+        assert clock[i].tobytes() == cdr.serialize_clock(int(stamps[i]))
+        assert floats[i].tobytes() == cdr.serialize_float64(float(values[i]))
+    assert cdr.clock_rows(np.zeros(0, dtype=np.int64)).shape == (0, 12)
+
+
+def test_rows_refuse_what_does_not_fit():
+    vec3 = cdr.StampedCdr("world", 3)
+    with pytest.raises(ValueError, match="3 doubles"):
+        vec3.pack_rows(np.arange(4), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="4 rows"):
+        vec3.pack_rows(np.arange(4), np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="stamps"):
+        vec3.pack_rows(np.array([-1, 0]), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="stamps"):
+        cdr.clock_rows(np.array([2**31 * cdr.NS_PER_S]))
+    with pytest.raises(ValueError, match="velocity"):
+        cdr.JointStateCdr("", ["a", "b"]).pack_rows(np.arange(3), np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="vector"):
+        cdr.float64_rows(np.zeros((2, 2)))
