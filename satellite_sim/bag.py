@@ -66,6 +66,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
@@ -624,6 +625,96 @@ class BagWriter:
         elif len(buf) >= self._chunk_size or time.monotonic() - self._chunk_since >= self._flush_period:
             self._close_chunk()
 
+    def write_batch(self, batches: Sequence[tuple[str, Any, Any]]) -> None:
+        """Append many messages at once: ``batches`` of ``(topic, payloads, log_times_ns)``.
+
+        ``payloads``: an (m x size) uint8 table, row i the serialised (CDR) bytes of message i; ``log_times_ns``:
+        the m message times (integer ns, >= 0). The messages go in the order of their time, those of equal time in
+        the order of the batches, then of the rows; the bag is the one :meth:`write` of each in that order makes
+        (publish time = log time, sequence 0), chunk for chunk, except that a chunk whose oldest message is
+        ``flush_period`` old is closed only after the batch. ValueError (and nothing written) for an unknown
+        topic, a topic in two batches, a closed bag, or a table or times that do not fit.
+        """
+        checked, order = self._batch_order(batches)
+        if not order.size:
+            return
+        tops = [t for t, _, _ in checked]
+        which, rows = order[0], order[1]
+        m = which.size
+        rec_len = np.array([_MESSAGE_HEAD.size + p.shape[1] for _, p, _ in checked], dtype=np.int64)
+        sizes = rec_len[which]
+        pos = 0
+        while pos < m:
+            base = len(self._buf)
+            ends = base + np.cumsum(sizes[pos:])
+            starts = ends - sizes[pos:]
+            # write() closes the chunk after a message that fills it, unless it is the chunk's first
+            full = np.flatnonzero((ends >= self._chunk_size) & (starts > 0))
+            stop = int(full[0]) + 1 if full.size else m - pos
+            for b in dict.fromkeys(which[pos : pos + stop].tolist()):  # a channel is registered (its record
+                if tops[b].channel_id < 0:  # written) at its first message, before the chunk that holds it, as in
+                    self._register(tops[b])  # write()
+            self._append_records(checked, which[pos : pos + stop], rows[pos : pos + stop], starts[:stop], base)
+            if base == 0:
+                self._chunk_since = time.monotonic()
+            if full.size:
+                self._close_chunk()
+            pos += stop
+        if self._buf and time.monotonic() - self._chunk_since >= self._flush_period:
+            self._close_chunk()
+
+    def _batch_order(self, batches: Sequence[tuple[str, Any, Any]]) -> tuple[list[tuple[_Topic, Any, Any]], Any]:
+        """:meth:`write_batch`'s checked batches, and the order of their messages: ``[batch index; row]`` (2 x m)."""
+        self._check_open()
+        checked = []
+        for topic, payloads, log_times in batches:
+            t = self._topics.get(topic)
+            if t is None:
+                raise ValueError(f"unknown topic {topic!r}: add_topic() it first")
+            if any(t is other for other, _, _ in checked):
+                raise ValueError(f"{topic}: one batch per topic in a write_batch")
+            p = np.ascontiguousarray(payloads)
+            lt = np.asarray(log_times)
+            if p.dtype != np.uint8 or p.ndim != 2:
+                raise ValueError(f"{topic}: payloads must be an (m x size) uint8 table, got {p.dtype} {p.shape}")
+            if lt.dtype.kind not in "iu" or lt.shape != (p.shape[0],):
+                raise ValueError(f"{topic}: log_times_ns must be {p.shape[0]} integers, got {lt.dtype} {lt.shape}")
+            if lt.size and lt.min() < 0:
+                raise ValueError(f"{topic}: log_times_ns must be >= 0")
+            checked.append((t, p, lt.astype(np.uint64)))
+        if not checked:
+            return checked, np.zeros((2, 0), dtype=np.int64)
+        times = np.concatenate([lt for _, _, lt in checked])
+        which = np.concatenate([np.full(lt.size, i, dtype=np.int64) for i, (_, _, lt) in enumerate(checked)])
+        rows = np.concatenate([np.arange(lt.size, dtype=np.int64) for _, _, lt in checked])
+        order = np.lexsort((rows, which, times))
+        return checked, np.stack((which[order], rows[order]))
+
+    def _append_records(self, checked: list[tuple[_Topic, Any, Any]], which: Any, rows: Any, starts: Any,
+                        base: int) -> None:
+        """Append the Message records of the messages ``(which, rows)`` at ``starts`` (offsets in the chunk)."""
+        seg = np.zeros(int(starts[-1] - base + _MESSAGE_HEAD.size + checked[which[-1]][1].shape[1]), dtype=np.uint8)
+        for b in np.unique(which).tolist():
+            t, payloads, log_times = checked[b]
+            mine = which == b
+            r, at = rows[mine], starts[mine]
+            size = payloads.shape[1]
+            rec = np.zeros(r.size, dtype=np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"),
+                                                   ("sequence", "<u4"), ("log", "<u8"), ("publish", "<u8"),
+                                                   ("data", "u1", (size,))]))
+            rec["op"] = _OP_MESSAGE
+            rec["length"] = _MESSAGE_FIXED + size
+            rec["channel"] = t.channel_id
+            rec["log"] = rec["publish"] = log_times[r]
+            rec["data"] = payloads[r]
+            width = _MESSAGE_HEAD.size + size
+            seg[(at - base)[:, None] + np.arange(width)] = rec.view(np.uint8).reshape(r.size, width)
+            pairs = np.empty((r.size, 2), dtype=np.uint64)
+            pairs[:, 0] = log_times[r]
+            pairs[:, 1] = at
+            t.index += pairs.ravel().tolist()
+        self._buf += seg.tobytes()
+
     def flush_if_due(self) -> bool:
         """Close the current chunk if its oldest message is ``flush_period`` old; return True if it did."""
         if self._buf and not self.closed and time.monotonic() - self._chunk_since >= self._flush_period:
@@ -777,6 +868,13 @@ class _McapLibraryBagWriter(BagWriter):
             self._chunk_since = now
         elif now - self._chunk_since >= self._flush_period:
             self.flush()
+
+    def write_batch(self, batches: Sequence[tuple[str, Any, Any]]) -> None:
+        """As :meth:`BagWriter.write_batch`, one :meth:`write` per message."""
+        checked, order = self._batch_order(batches)
+        for b, r in order.T.tolist():
+            t, payloads, log_times = checked[b]
+            self.write(t.name, payloads[r].tobytes(), int(log_times[r]))
 
     def flush_if_due(self) -> bool:
         """As :meth:`BagWriter.flush_if_due`."""

@@ -954,3 +954,94 @@ def test_fast_raw_reader_chunk_layouts_by_hand(tmp_path, layout):
     assert_fast_equals_library(path, [None, ["/x"]])
     # the order spelled out: by log time, ties by chunk (file order), then position in the chunk
     assert list(read_messages(path, raw=True)) == sorted(written, key=lambda m: m[2])
+
+
+BATCH_TOPICS = {"/b/small": 12, "/b/mid": 100, "/b/odd": 333, "/b/big": 1500,  # payload bytes; /b/big > chunk_size
+                "/b/late": 40}  # from the 20th call on, at its end: its channel is registered after a chunk closed
+
+
+def make_batches(rng: np.random.Generator, calls: int = 40) -> list[list[tuple[str, np.ndarray, np.ndarray]]]:
+    """Calls of write_batch: each a few topics (in a random order, some absent), times with ties within and across
+    batches and going back a little, random payloads."""
+    out = []
+    t0 = 5 * NS
+    for _ in range(calls):
+        topics = [t for t in BATCH_TOPICS if rng.random() < 0.7 and t != "/b/late"]
+        rng.shuffle(topics)
+        call = []
+        for topic in [*topics, *(["/b/late"] if len(out) >= 20 else [])]:
+            m = int(rng.integers(0, 12))
+            times = t0 + rng.integers(-2, 10, size=m) * 1_000_000 if topic != "/b/late" else np.full(m, t0 + 10**7)
+            call.append((topic, rng.integers(0, 256, size=(m, BATCH_TOPICS[topic]), dtype=np.uint8), times))
+        out.append(call)
+        t0 += 8_000_000
+    return out
+
+
+def test_write_batch_writes_the_bag_of_write_one_by_one(tmp_path, rng):
+    """The same file, byte for byte, as write() of each message in the batch's order (time, then batch, then row):
+    the same Message records, chunks closed at the same messages (one larger than chunk_size included), channels
+    registered at the same place."""
+    calls = make_batches(rng)
+    paths = {}
+    for way in ("batch", "one_by_one"):
+        paths[way] = tmp_path / way
+        with BagWriter(paths[way], name="bag", chunk_size=1024, flush_period=60.0) as bag:
+            for topic in BATCH_TOPICS:
+                bag.add_topic(topic, "std_msgs/msg/String")
+            for call in calls:
+                if way == "batch":
+                    bag.write_batch(call)
+                    continue
+                order = sorted(((int(t), b, r) for b, (_, _, times) in enumerate(call) for r, t in enumerate(times)))
+                for t, b, r in order:
+                    bag.write(call[b][0], call[b][1][r].tobytes(), t)
+    n = sum(len(times) for call in calls for _, _, times in call)
+    assert n > 300
+    a, b = ((p / "bag_0.mcap").read_bytes() for p in paths.values())
+    assert a == b
+    assert (paths["batch"] / "metadata.yaml").read_text() == (paths["one_by_one"] / "metadata.yaml").read_text()
+    assert bag_info(paths["batch"])["message_count"] == n
+    assert len(list(read_messages(paths["batch"], raw=True))) == n
+
+
+def test_write_batch_of_the_reference_writer(tmp_path, rng):
+    """The mcap-library writer's write_batch writes the same messages as the fast one's."""
+    from satellite_sim.bag import _McapLibraryBagWriter
+
+    calls = make_batches(rng, calls=10)
+    out = {}
+    for cls in (BagWriter, _McapLibraryBagWriter):
+        path = tmp_path / cls.__name__
+        with cls(path, chunk_size=2048) as bag:
+            for topic in BATCH_TOPICS:
+                bag.add_topic(topic, "std_msgs/msg/String")
+            for call in calls:
+                bag.write_batch(call)
+        out[cls] = [(topic, t, data) for topic, _, t, data in read_messages(path, raw=True)]
+    assert out[BagWriter] == out[_McapLibraryBagWriter] and len(out[BagWriter]) > 50
+
+
+def test_write_batch_refuses_bad_input(tmp_path):
+    rows = np.zeros((3, 12), dtype=np.uint8)
+    times = np.arange(3)
+    with BagWriter(tmp_path / "b") as bag:
+        bag.add_topic("/a", "std_msgs/msg/String")
+        bag.add_topic("/b", "std_msgs/msg/String")
+        bag.write_batch([("/a", rows, times)])
+        for batches, match in (
+                ([("/b", rows, times), ("/nope", rows, times)], "unknown topic '/nope'"),
+                ([("/a", rows, times), ("/a", rows, times)], "one batch per topic"),
+                ([("/b", rows.astype(np.float64), times)], "uint8 table"),
+                ([("/b", rows[0], times)], "uint8 table"),
+                ([("/b", rows, times[:2])], "3 integers"),
+                ([("/b", rows, times * 1.0)], "3 integers"),
+                ([("/b", rows, times - 1)], ">= 0")):
+            with pytest.raises(ValueError, match=re.escape(match)):
+                bag.write_batch(batches)
+            assert bag.message_count == 3 and bag.topic_counts == {"/a": 3, "/b": 0}
+            assert not bag.is_registered("/b")
+        bag.write_batch([])
+    with pytest.raises(ValueError, match="closed"):
+        bag.write_batch([("/a", rows, times)])
+    assert bag_info(tmp_path / "b")["message_count"] == 3
