@@ -494,8 +494,11 @@ def test_realtime_command_timeout_gives_zero(ros):
              start("arm_node", "arm.yaml", "-p", "mode:=realtime", "-p", "wait_for:=[satellite]",
                    "-p", "command_timeout:=0.2")]
     try:
-        assert spin(ex, 30.0, until=lambda: len(client.js) > 100 and len(client.s2a) > 25), (len(client.js),
-                                                                                          len(client.s2a))
+        assert spin(ex, 30.0, until=lambda: len(client.js) > 100 and len(client.s2a) > 25), (
+            "the real-time arm and satellite did not both start", {
+                "joint states": len(client.js), "satellite messages": len(client.s2a),
+                "alive": [p.poll() is None for p in procs], "arm": client.last_diag("arm_node"),
+                "satellite": client.last_diag("satellite_node")})
         t_end = time.monotonic() + 0.6
         while time.monotonic() < t_end:
             client.send_effort(0, list(reversed(NAMES)), [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0])
