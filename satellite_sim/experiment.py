@@ -34,11 +34,15 @@ import numpy as np
 from satellite_sim.bag import BagWriter, Finding, read_messages
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.native import (
+    TICK_LAYOUT,
+    LoopBlock,
     NativeBaseStateEstimator,
     NativeControlStep,
+    NativeOfflineLoop,
     NativeSplitPlant,
     make_control_step,
     make_estimator,
+    make_offline_loop,
     make_split_plant,
 )
 from satellite_sim.runs import SimRate, eta_text
@@ -47,7 +51,9 @@ from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.cdr import (
     JointStateCdr,
     StampedCdr,
+    clock_rows,
     effort_command_cdr,
+    float64_rows,
     odometry_cdr,
     serialize_clock,
     serialize_float64,
@@ -289,22 +295,26 @@ def _stamp(t_ns: int) -> tuple[int, int]:
 def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str],
                 robot: SpaceRobotModel | None = None, gains: ControllerGains | None = None,
                 progress: bool | ProgressSink = False, stop: Callable[[], bool] | None = None,
-                plant_backend: str = "auto", control_backend: str = "auto") -> Path:
+                plant_backend: str = "auto", control_backend: str = "auto", loop_backend: str = "auto") -> Path:
     """Run ``scenario`` under ``strategy`` without ROS and record the bag into ``bag_dir``; return its path.
 
     The same objects as the node suite, in the same order per 1 ms step: the arm's joint state stamped t (and
     the satellite's odometry at the 4 ms ticks) feed the estimator, the controller answers with joint torques
     (and at the ticks the base wrench, held by the satellite over its step), the contact wrench of the scenario
-    acts on the end effector over ``[t, t + 1 ms)``. ``stop()`` is polled every simulated 10 ms: when it returns
-    True the run ends early and the bag is still finalised (Ctrl-C does the same). ``progress``: draw a bar, or
-    a :data:`ProgressSink` to report the simulated time to. ``plant_backend``: the split plant's
-    (:func:`satellite_sim.native.make_split_plant`: ``"auto"`` is the native one where it can be had, else the
-    Python one; the two agree to rounding, ``test/test_native_plant.py``); the bag's ``run.plant`` says which ran.
-    ``control_backend``: the controller's (:func:`satellite_sim.native.make_estimator` and
-    :func:`~satellite_sim.native.make_control_step`: the base-state estimator, and ``robot.state`` of its estimate
-    with ``controller.compute`` in one call, in C++ where they can be had, else in Python; they agree to rounding,
-    ``test/test_native_estimator.py``, ``test/test_native_control.py``); the bag's ``run.estimator`` and
-    ``run.control`` say which ran.
+    acts on the end effector over ``[t, t + 1 ms)``. ``stop()`` is polled every simulated 10 ms (every block of
+    the native loop, at most 256 ms): when it returns True the run ends early and the bag is still finalised
+    (Ctrl-C does the same). ``progress``: draw a bar, or a :data:`ProgressSink` to report the simulated time to.
+    ``plant_backend``: the split plant's (:func:`satellite_sim.native.make_split_plant`: ``"auto"`` is the native
+    one where it can be had, else the Python one; the two agree to rounding, ``test/test_native_plant.py``); the
+    bag's ``run.plant`` says which ran. ``control_backend``: the controller's
+    (:func:`satellite_sim.native.make_estimator` and :func:`~satellite_sim.native.make_control_step`: the
+    base-state estimator, and ``robot.state`` of its estimate with ``controller.compute`` in one call, in C++ where
+    they can be had, else in Python; they agree to rounding, ``test/test_native_estimator.py``,
+    ``test/test_native_control.py``); the bag's ``run.estimator`` and ``run.control`` say which ran.
+    ``loop_backend``: the loop's (:func:`satellite_sim.native.make_offline_loop`: ``"auto"`` takes the steps in
+    blocks in C++ where the plant, estimator and control step are all native, and packs and writes each block's
+    messages at once; ``"python"`` one step at a time; the bags hold the same messages, byte for byte,
+    ``test/test_native_loop.py``); the bag's ``run.loop`` says which ran.
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
@@ -315,17 +325,14 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     controller = WorkspaceFixationController(robot, gains=gains, strategy=strategy)
     estimator = make_estimator(robot, backend=control_backend)
     control_step = make_control_step(robot, controller, backend=control_backend)
+    loop = make_offline_loop(plant, estimator, control_step, backend=loop_backend)
     names = robot.joint_names
     # the nodes' own packers: the bag holds the bytes the nodes publish (zeroed CDR padding; rclpy's
     # serialize_message leaves the padding uninitialised, and the bag would differ from run to run)
-    js_cdr = JointStateCdr("", names)
-    odom_cdr = odometry_cdr("world", "base_link")
-    effort_cdr = effort_command_cdr(names)
-    wrench_cdr = StampedCdr("base_link", 6)
-    contact_cdr = StampedCdr("world", 6)
-    vec3_cdr = StampedCdr("world", 3)  # PointStamped and Vector3Stamped: the same layout
-    pose_cdr = StampedCdr("world", 7)
-    pose_cov, twist_cov = plant.effects.odometry_covariances()  # as the satellite node publishes them
+    packers = _OfflinePackers(names, *plant.effects.odometry_covariances())  # (covariances as the satellite node's)
+    js_cdr, odom_cdr, effort_cdr, wrench_cdr = packers.js, packers.odom, packers.effort, packers.wrench
+    contact_cdr, vec3_cdr, pose_cdr = packers.contact, packers.vec3, packers.pose
+    pose_cov, twist_cov = packers.pose_cov, packers.twist_cov
     n_steps = round(scenario.duration / ARM_DT)
     ratio = round(SATELLITE_DT / ARM_DT)
     bar = make_progress(strategy, scenario.duration, progress)
@@ -334,6 +341,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     custom["run.plant"] = "native" if isinstance(plant, NativeSplitPlant) else "python"
     custom["run.control"] = "native" if isinstance(control_step, NativeControlStep) else "python"
     custom["run.estimator"] = "native" if isinstance(estimator, NativeBaseStateEstimator) else "python"
+    custom["run.loop"] = "native" if loop is not None else "python"
     writer = BagWriter(path, custom_data=custom)
     for name in RECORDED_TOPICS:
         writer.add_topic(name, TOPIC_TYPES[name])
@@ -342,10 +350,29 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     wrenches = [c.wrench for c in scenario.contacts]
     nonzero = [bool(w.any()) for w in wrenches]
     no_contact = np.zeros(6)
+    contact_table = np.vstack([*wrenches, no_contact])  # row -1: no contact
+    contact_nonzero = np.array([*nonzero, False])
     in_contact = False
     target_written = False
+    k = 0
     try:
-        for k in range(n_steps + 1):
+        while k <= n_steps:
+            if loop is not None and 0 < k < n_steps and loop.ready():
+                # a block of steps in C++, then its messages packed and written at once
+                steps = np.arange(k, min(k + loop.block, n_steps), dtype=np.int64)
+                active = _active_contacts(scenario, steps * ARM_DT)
+                held = np.array(base_wrench, dtype=np.float64)
+                block = loop.run(k, contact_table[active], held)
+                if block.steps:
+                    base_wrench = held
+                    in_contact = _record_block(writer, packers, loop, block, robot.mass, contact_table,
+                                               contact_nonzero, active[: block.steps], in_contact)
+                    k += block.steps
+                    bar.update((k - 1) * ARM_DT)
+                    if stop is not None and stop():
+                        break
+                    continue
+                # (none taken: the step below raises the estimator's error for its sample)
             t_ns = k * 1_000_000
             t = k * ARM_DT
             sec, nsec = _stamp(t_ns)
@@ -381,10 +408,10 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             write("/controller/manipulability", serialize_float64(float(state.manipulability)), t_ns)
             i = scenario.active_contact(t)  # (scenario.contact_wrench_at, with each wrench made once)
             contact = no_contact if i is None else wrenches[i]
-            active = i is not None and nonzero[i]
-            if active or in_contact:  # while a contact lasts, and one zero wrench when it ends
+            active_now = i is not None and nonzero[i]
+            if active_now or in_contact:  # while a contact lasts, and one zero wrench when it ends
                 write("/contact/wrench", contact_cdr.pack_array(sec, nsec, contact), t_ns)
-            in_contact = active
+            in_contact = active_now
             if k < n_steps:
                 plant.step(out.tau, base_wrench, contact)
             elif tick:  # the plant ends here; the satellite still takes the last tick's command, as the node does
@@ -397,10 +424,76 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
                 bar.update(t)
                 if stop is not None and stop():
                     break
+            k += 1
     finally:
         writer.close()
         bar.done()
     return path
+
+
+class _OfflinePackers:
+    """The CDR packers of the offline loop's topics (the nodes' own), and the odometry's constant covariances."""
+
+    def __init__(self, joint_names: list[str], pose_cov: np.ndarray, twist_cov: np.ndarray) -> None:
+        self.js = JointStateCdr("", joint_names)
+        self.odom = odometry_cdr("world", "base_link")
+        self.effort = effort_command_cdr(joint_names)
+        self.wrench = StampedCdr("base_link", 6)
+        self.contact = StampedCdr("world", 6)
+        self.vec3 = StampedCdr("world", 3)  # PointStamped and Vector3Stamped: the same layout
+        self.pose = StampedCdr("world", 7)
+        self.pose_cov = np.asarray(pose_cov, dtype=float)
+        self.twist_cov = np.asarray(twist_cov, dtype=float)
+
+
+def _active_contacts(scenario: Scenario, t: np.ndarray) -> np.ndarray:
+    """:meth:`Scenario.active_contact` at each of the times ``t`` (s), with -1 for none."""
+    out = np.full(t.size, -1, dtype=np.int64)
+    for i in range(len(scenario.contacts) - 1, -1, -1):  # the first active one wins, as there
+        c = scenario.contacts[i]
+        out[(c.start <= t) & (t < c.end)] = i
+    return out
+
+
+def _record_block(writer: BagWriter, packers: _OfflinePackers, loop: NativeOfflineLoop, block: LoopBlock, mass: float,
+                  contact_table: np.ndarray, contact_nonzero: np.ndarray, active: np.ndarray,
+                  in_contact: bool) -> bool:
+    """Write the messages of ``block``: those the step-by-step loop writes for its steps, in its order.
+
+    ``active``: the contact index of each step (-1: none); ``in_contact``: whether the step before was in contact.
+    Returns whether the block's last step was.
+    """
+    stamps = np.arange(block.k0, block.k0 + block.steps, dtype=np.int64) * 1_000_000
+    lay, rows, ticks = loop.layout, block.rows, block.ticks
+    tick_stamps = block.tick_steps * 1_000_000
+    h = rows[:, lay["h"]]
+    m_ticks = ticks.shape[0]
+    odom = np.hstack((ticks[:, TICK_LAYOUT["odom"]][:, :7], np.tile(packers.pose_cov, (m_ticks, 1)),
+                      ticks[:, TICK_LAYOUT["odom"]][:, 7:], np.tile(packers.twist_cov, (m_ticks, 1))))
+    on = contact_nonzero[active]
+    was = np.concatenate(([in_contact], on[:-1]))
+    sent = on | was  # while a contact lasts, and one zero wrench when it ends
+    vec3 = packers.vec3
+    writer.write_batch([
+        ("/clock", clock_rows(stamps), stamps),
+        ("/arm/joint_states", packers.js.pack_rows(stamps, rows[:, lay["q"]], rows[:, lay["qd"]],
+                                                   rows[:, lay["effort"]]), stamps),
+        ("/satellite/odom", packers.odom.pack_rows(tick_stamps, odom), tick_stamps),
+        ("/arm/effort_cmd", packers.effort.pack_rows(stamps, rows[:, lay["tau"]]), stamps),
+        ("/satellite/wrench_cmd", packers.wrench.pack_rows(tick_stamps, ticks[:, TICK_LAYOUT["wrench_cmd"]]),
+         tick_stamps),
+        ("/controller/com", vec3.pack_rows(stamps, rows[:, lay["com"]]), stamps),
+        ("/controller/com_velocity", vec3.pack_rows(stamps, h[:, :3] / mass), stamps),
+        ("/controller/linear_momentum", vec3.pack_rows(stamps, h[:, :3]), stamps),
+        ("/controller/angular_momentum", vec3.pack_rows(stamps, h[:, 3:]), stamps),
+        ("/controller/ee_pose", packers.pose.pack_rows(stamps, np.hstack((rows[:, lay["ee_p"]],
+                                                                          rows[:, lay["ee_quat"]]))), stamps),
+        ("/controller/manipulability", float64_rows(rows[:, lay["manip"].start]), stamps),
+        ("/contact/wrench", packers.contact.pack_rows(stamps[sent], contact_table[active[sent]]), stamps[sent]),
+        ("/satellite/wrench_applied", packers.wrench.pack_rows(tick_stamps, ticks[:, TICK_LAYOUT["wrench_applied"]]),
+         tick_stamps),
+    ])
+    return bool(on[-1])
 
 
 # ---------------------------------------------------------------------------------------------------------- summary

@@ -71,9 +71,9 @@ from space_robot_control.model import SpaceRobotModel, SpaceRobotState
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "split_core.cpp"
-HEADERS = tuple(SOURCE.with_name(name) for name in ("control_core.hpp", "estimator_core.hpp"))
+HEADERS = tuple(SOURCE.with_name(name) for name in ("control_core.hpp", "estimator_core.hpp", "loop_core.hpp"))
 """Included by ``SOURCE``: part of the cache key."""
-INTERFACE_VERSION = 6
+INTERFACE_VERSION = 7
 """Of the C interface (``sp_version()``)."""
 DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
            "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
@@ -167,6 +167,8 @@ _FAILURE: str | None = None
 _PATH: Path | None = None  # of the loaded library
 CONVERT = -100
 """``split_core.step``'s answer when an input is not a float64 vector of its size (the caller converts)."""
+REFUSED = -2
+"""``split_core.estimator``'s answer to a base sample its own check refuses (the caller's check refuses it first)."""
 
 
 def load() -> ctypes.CDLL:
@@ -489,13 +491,27 @@ class NativeSplitPlant(_CoreOwner):
             name = "tau" if bad & 1 else "contact_wrench" if bad & 4 else "base_wrench"
             raise ValueError(f"{name} has non-finite entries")
         self.steps += 1
-        if advanced & 6:  # a noise batch is used up: the next draws, then the measurement
-            for which in (2, 4):
-                if advanced & which:
-                    self._refill(which)
-            self._lib.sp_noise_refilled(self._handle, advanced & 6)
+        if advanced & 6:
+            self._refilled(advanced)
         if advanced & 1:
             self.odometry = self._odometry(self.t)
+
+    def _refilled(self, advanced: int) -> None:
+        """After a step that used up a noise batch (``advanced`` & 6): the next draws, then the measurement."""
+        for which in (2, 4):
+            if advanced & which:
+                self._refill(which)
+        self._lib.sp_noise_refilled(self._handle, advanced & 6)
+
+    def _stepped(self, steps: int, advanced: int) -> None:
+        """After ``steps`` steps taken by the offline loop's core, the last one answering ``advanced``."""
+        before = self.steps
+        self.steps += steps
+        if advanced & 6:
+            self._refilled(advanced)
+        last_tick = self.steps - self.steps % self.ratio  # the satellite advances at each multiple of ratio
+        if last_tick > before:
+            self.odometry = self._odometry(last_tick * self.arm_dt)
 
 
 def _contiguous(x: np.ndarray | None) -> np.ndarray | None:
@@ -637,6 +653,14 @@ class NativeControlStep(_CoreOwner):
         self._revision = -1
         self._params = np.zeros(23)
 
+    def law_parameters(self) -> np.ndarray:
+        """The controller's ``law_parameters()``, asked again only when its ``revision`` changed."""
+        c = self.controller
+        if c.revision != self._revision:
+            self._params = c.law_parameters()
+            self._revision = c.revision
+        return self._params
+
     def __call__(self, q: np.ndarray, v: np.ndarray,
                  held_base_wrench: np.ndarray | None = None) -> tuple[ControlOutput, ControlTelemetry]:
         """The command for the estimate ``(q, v)``, and what the loop records of the state.
@@ -645,10 +669,7 @@ class NativeControlStep(_CoreOwner):
         else converted; a wrong size raises ``ValueError`` (and nothing changes).
         """
         c = self.controller
-        if c.revision != self._revision:
-            self._params = c.law_parameters()
-            self._revision = c.revision
-        flags = self._control(self._handle, q, v, held_base_wrench, self._params)
+        flags = self._control(self._handle, q, v, held_base_wrench, self.law_parameters())
         if flags == CONVERT:
             robot = self.robot
             q = np.ascontiguousarray(q, dtype=np.float64)
@@ -755,9 +776,10 @@ class NativeBaseStateEstimator(_CoreOwner):
 
     def add_base(self, t: float, position: np.ndarray, quaternion_xyzw: np.ndarray, twist: np.ndarray) -> None:
         """:meth:`BaseStateEstimator.add_base`."""
-        pose, tw = check_base_sample(position, quaternion_xyzw, twist)
+        pose, tw = check_base_sample(position, quaternion_xyzw, twist, normalize=False)  # (the core normalises)
         self._read = False
-        self._call(self._handle, 1, float(t), pose, tw)
+        if self._call(self._handle, 1, float(t), pose, tw) == REFUSED:
+            raise RuntimeError("the estimator core refused a base sample check_base_sample took")  # (a bug)
 
     # ------------------------------------------------------------------ output
     def _block(self) -> np.ndarray:
@@ -809,3 +831,139 @@ def make_estimator(robot: SpaceRobotModel, backend: str = "auto") -> BaseStateEs
     native = None if backend == "python" else _native_or_none(
         "estimator", backend, lambda: NativeBaseStateEstimator(robot))
     return native if native is not None else BaseStateEstimator(robot)
+
+
+# ---------------------------------------------------------------------------------------------------------- loop
+def loop_layout(n: int) -> dict[str, slice]:
+    """The columns of a :class:`LoopBlock`'s ``rows`` for an ``n``-joint arm (``run_steps`` of loop_core.hpp).
+
+    ``q``, ``qd``, ``effort``: the joint state the arm measured (``/arm/joint_states``); ``tau``: the command;
+    ``com``, ``h`` (``[h_t; h_r]``), ``ee_p``, ``ee_quat``, ``manip``: the state the control step evaluated.
+    """
+    sizes = {"q": n, "qd": n, "effort": n, "tau": n, "com": 3, "h": 6, "ee_p": 3, "ee_quat": 4, "manip": 1}
+    out: dict[str, slice] = {}
+    i = 0
+    for name, size in sizes.items():
+        out[name] = slice(i, i + size)
+        i += size
+    out["size"] = slice(i, i)
+    return out
+
+
+TICK_LAYOUT = {"odom": slice(0, 13), "wrench_cmd": slice(13, 19), "wrench_applied": slice(19, 25)}
+"""The columns of a :class:`LoopBlock`'s ``ticks``: the odometry (position, quaternion x y z w, twist ``[v; w]``),
+the base wrench commanded at the tick and the one the satellite applies from it (after delay and saturation)."""
+_LOOP_COUNTS = 7  # kCounts of loop_core.hpp
+_NO_ESTIMATE = -1000
+
+
+class LoopBlock:
+    """Steps ``k0 .. k0 + steps - 1`` of :class:`NativeOfflineLoop`: what the loop records of each.
+
+    ``rows`` (steps x :func:`loop_layout`), one per step; ``ticks`` (x :data:`TICK_LAYOUT`), one per satellite
+    tick among them (``k % ratio == 0``), in order; ``tick_steps``, the steps they belong to. Views of the loop's
+    tables, valid until its next :meth:`NativeOfflineLoop.run`.
+    """
+
+    __slots__ = ("k0", "rows", "steps", "tick_steps", "ticks")
+
+    def __init__(self, k0: int, steps: int, rows: np.ndarray, ticks: np.ndarray, tick_steps: np.ndarray) -> None:
+        self.k0 = k0
+        self.steps = steps
+        self.rows = rows
+        self.ticks = ticks
+        self.tick_steps = tick_steps
+
+
+class NativeOfflineLoop:
+    """Many steps of :func:`satellite_sim.experiment.run_offline`'s loop in one C++ call (``native/loop_core.hpp``).
+
+    Over the three native parts the loop would call one by one: ``plant`` (:class:`NativeSplitPlant`),
+    ``estimator`` (:class:`NativeBaseStateEstimator`) and ``control`` (:class:`NativeControlStep`), in the loop's
+    order per 1 ms step, with the loop's arithmetic; the three objects stay the owners of their state (their
+    steps, noise batches, stamps, and the controller's counters are brought up to date after each call). What the
+    loop records comes back as a :class:`LoopBlock`; the caller packs and writes it. A bag written through this
+    loop holds the messages, byte for byte, of one written step by step with the same parts
+    (``test/test_native_loop.py``).
+
+    The step-by-step loop still takes the steps this one does not: the first (it captures the controller's targets),
+    a step whose sample the estimator refuses (the loop stops before it, and the estimator's error is raised there),
+    and the last.
+    """
+
+    def __init__(self, plant: NativeSplitPlant, estimator: NativeBaseStateEstimator, control: NativeControlStep,
+                 block: int = 256) -> None:
+        if not (isinstance(plant, NativeSplitPlant) and isinstance(estimator, NativeBaseStateEstimator)
+                and isinstance(control, NativeControlStep)):
+            raise NativeUnavailableError("the native loop needs the native plant, estimator and control step")
+        n = plant.robot.n
+        if estimator.n != n or control.robot.n != n:
+            raise ValueError("the plant, estimator and control step are of different robots")
+        if block < 1:
+            raise ValueError(f"block must be >= 1, got {block}")
+        load()
+        assert _MODULE is not None
+        self._run = _MODULE.run
+        self.plant, self.estimator, self.control = plant, estimator, control
+        self.block = int(block)
+        self.layout = loop_layout(n)
+        self._rows = np.zeros((self.block, self.layout["size"].start))
+        self._ticks = np.zeros((self.block // plant.ratio + 1, 25))
+        self._counts = np.zeros(_LOOP_COUNTS, dtype=np.int64)
+
+    def ready(self) -> bool:
+        """True when :meth:`run` can take the next step: the estimator has an estimate and the controller targets."""
+        params = self.control.law_parameters()
+        return bool(params[1] and params[9]) and self.estimator.ready
+
+    def run(self, k0: int, contacts: np.ndarray, held: np.ndarray) -> LoopBlock:
+        """Steps ``k0, k0 + 1, ...`` (at most :attr:`block`; fewer where it stops early, see the class).
+
+        ``k0``: the plant's next step (``plant.steps``); ``contacts`` (m x 6, float64): the contact wrench of each
+        step; ``held`` (6, float64): the base wrench of the last tick, updated in place at each tick.
+        ``ValueError`` (nothing done) if not :meth:`ready` or the arguments do not fit.
+        """
+        plant = self.plant
+        if k0 != plant.steps:
+            raise ValueError(f"k0 = {k0} is not the plant's next step {plant.steps}")
+        if len(contacts) > self.block:
+            raise ValueError(f"at most {self.block} steps per call, got {len(contacts)}")
+        if not self.ready():
+            raise ValueError("the loop needs an estimate and the controller's targets (take the first step outside)")
+        est, control, counts = self.estimator, self.control, self._counts
+        done = self._run(plant._handle, est._handle, control._handle, control.law_parameters(), k0, contacts,
+                         self._rows, self._ticks, held, counts)
+        if done:
+            plant._stepped(done, int(counts[5]))
+            est._last_joint_t = (k0 + done - 1) * plant.arm_dt
+            est._read = False
+        ratio = plant.ratio
+        tick_steps = np.arange(-(-k0 // ratio) * ratio, k0 + done, ratio)
+        if tick_steps.size:
+            est._last_wrench_t = int(tick_steps[-1]) * plant.arm_dt
+        control.controller.count_steps(*(int(x) for x in counts[:5]))
+        if counts[6]:
+            what = "the estimator had no estimate" if counts[6] == _NO_ESTIMATE else \
+                f"the plant refused its inputs ({int(counts[6])})"
+            raise RuntimeError(f"native loop stopped at step {k0 + done}: {what}")  # (a bug, not bad input)
+        return LoopBlock(k0, done, self._rows[:done], self._ticks[: tick_steps.size], tick_steps)
+
+
+def make_offline_loop(plant: object, estimator: object, control: object, backend: str = "auto",
+                      block: int = 256) -> NativeOfflineLoop | None:
+    """The offline loop's core of ``backend``, or ``None`` for the step-by-step loop.
+
+    ``"native"``: a :class:`NativeOfflineLoop` (its parts must be native, else :class:`NativeUnavailableError`);
+    ``"python"``: ``None``; ``"auto"``: the native one where the three parts are native, else ``None``.
+    """
+    if backend not in ("auto", "native", "python"):
+        raise ValueError(f"backend must be 'auto', 'native' or 'python', got {backend!r}")
+    if backend == "python":
+        return None
+    native = (isinstance(plant, NativeSplitPlant) and isinstance(estimator, NativeBaseStateEstimator)
+              and isinstance(control, NativeControlStep))
+    if not native:
+        if backend == "native":
+            raise NativeUnavailableError("the native loop needs the native plant, estimator and control step")
+        return None
+    return NativeOfflineLoop(plant, estimator, control, block)  # type: ignore[arg-type]

@@ -399,16 +399,16 @@ class WorkspaceFixationController:
 
     def count_step(self, joint: bool, base_force: bool, base_torque: bool, nonfinite: bool) -> None:
         """Count one step of the law and the saturations active in it (``compute``'s, or a compiled copy's)."""
-        self.steps += 1
-        if nonfinite:
-            self.nonfinite_count += 1
+        self.count_steps(1, int(joint), int(base_force), int(base_torque), int(nonfinite))
+
+    def count_steps(self, steps: int, joint: int, base_force: int, base_torque: int, nonfinite: int) -> None:
+        """Count ``steps`` steps of the law, of which ``joint`` (...) had that saturation active (a compiled loop's)."""
+        self.steps += steps
+        self.nonfinite_count += nonfinite
         counts = self.saturation_counts
-        if joint:
-            counts["joint"] += 1
-        if base_force:
-            counts["base_force"] += 1
-        if base_torque:
-            counts["base_torque"] += 1
+        counts["joint"] += joint
+        counts["base_force"] += base_force
+        counts["base_torque"] += base_torque
 
     def law_parameters(self) -> np.ndarray:
         """The law's inputs besides the state, as the compiled law takes them (23 floats).

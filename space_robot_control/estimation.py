@@ -167,11 +167,12 @@ def check_joint_sample(q_joints: np.ndarray, qdot_joints: np.ndarray, n: int,
     return qj, vj
 
 
-def check_base_sample(position: np.ndarray, quaternion_xyzw: np.ndarray,
-                      twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def check_base_sample(position: np.ndarray, quaternion_xyzw: np.ndarray, twist: np.ndarray,
+                      normalize: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """``(pose [p; quat / |quat|] (7), twist (6))`` of a base sample, or ``ValueError`` naming what is wrong.
 
     ``position`` (world, m), ``quaternion_xyzw`` (within 1e-3 of unit norm), ``twist`` ``[v_b; w_b]`` (base_link).
+    ``normalize=False``: the quaternion as given (checked all the same), for a caller that normalises it itself.
     """
     p = np.asarray(position, dtype=float)
     quat = np.asarray(quaternion_xyzw, dtype=float)
@@ -184,7 +185,8 @@ def check_base_sample(position: np.ndarray, quaternion_xyzw: np.ndarray,
     norm = math.sqrt(quat.dot(quat))  # np.linalg.norm's arithmetic
     if abs(norm - 1.0) > 1e-3:
         raise ValueError(f"base quaternion must be unit, its norm is {norm:.6g}")
-    x[3:7] /= norm
+    if normalize:
+        x[3:7] /= norm
     return x[:7], x[7:]
 
 

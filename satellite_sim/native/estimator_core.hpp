@@ -294,9 +294,29 @@ struct EstimatorCore : ModelCore {
   }
 };
 
-// estimator(handle, op, t, a, b, c) -> int: op 0 add_joints(t, q_joints a, qdot b), 1 add_base(t, pose a (7,
-// normalised), twist b), 2 add_wrench(t, wrench a (6)), 3 read into the output block. The inputs are checked by
-// the caller; returns 0, or kConvert if one is not a float64 vector of its size.
+// A base sample [position (3), quaternion (4), twist (6)] (as the odometry holds it) checked as check_base_sample
+// checks it, its pose (7) with the quaternion normalised into `pose`; false where check_base_sample would refuse it.
+// Both the estimator's add_base and the offline loop normalise here, so the two paths agree to the bit.
+bool base_sample(const double* odom, double* pose) {
+  double sum = 0.0;
+  for (int i = 0; i < 13; ++i) sum += odom[i] * odom[i];
+  if (!std::isfinite(sum)) {
+    for (int i = 0; i < 13; ++i)
+      if (!std::isfinite(odom[i])) return false;
+  }
+  const double norm = std::sqrt(odom[3] * odom[3] + odom[4] * odom[4] + odom[5] * odom[5] + odom[6] * odom[6]);
+  if (std::abs(norm - 1.0) > 1e-3) return false;
+  for (int i = 0; i < 3; ++i) pose[i] = odom[i];
+  for (int i = 3; i < 7; ++i) pose[i] = odom[i] / norm;
+  return true;
+}
+
+constexpr int kRefused = -2;  // py_estimator: a sample the caller should have refused
+
+// estimator(handle, op, t, a, b) -> int: op 0 add_joints(t, q_joints a, qdot b), 1 add_base(t, pose a (7, the
+// quaternion normalised here, by base_sample), twist b), 2 add_wrench(t, wrench a (6)), 3 read into the output
+// block. The inputs are checked by the caller; returns 0, kConvert if one is not a float64 vector of its size, or
+// kRefused for a base sample base_sample refuses (the caller's check refuses it first).
 PyObject* py_estimator(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   auto* c = core_arg<EstimatorCore>(args, nargs, 5, "estimator(handle, op, t, a, b)");
   if (c == nullptr) return nullptr;
@@ -310,8 +330,14 @@ PyObject* py_estimator(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
       else c->add_joints(t, c->in_q, c->in_v);
       break;
     case 1:
-      if (take_input(args[3], c->in_base.data(), 7) != 1 || take_input(args[4], c->in_base.data() + 7, 6) != 1) ok = 0;
-      else c->add_base(t, c->in_base.head<7>(), c->in_base.tail<6>());
+      if (take_input(args[3], c->in_base.data(), 7) != 1 || take_input(args[4], c->in_base.data() + 7, 6) != 1) {
+        ok = 0;
+      } else {
+        double pose[7];
+        if (!base_sample(c->in_base.data(), pose)) return PyLong_FromLong(kRefused);
+        for (int i = 0; i < 7; ++i) c->in_base[i] = pose[i];
+        c->add_base(t, c->in_base.head<7>(), c->in_base.tail<6>());
+      }
       break;
     case 2: {
       double w[6];

@@ -1,5 +1,6 @@
 // The native core of offline runs: satellite_sim/plant.py's SplitPlant.step with no message latency (here), and
-// the controller's estimator and control step (estimator_core.hpp, control_core.hpp, included below); the same
+// the controller's estimator and control step (estimator_core.hpp, control_core.hpp, included below), and the
+// offline loop over the three (loop_core.hpp); the same
 // arithmetic in C++ against Pinocchio (the libpinocchio wheel that `pin` installs).
 //
 // What it is: ArmPart._step (the 13-DoF RK4 with pinocchio::aba in the WORLD convention; the three variants:
@@ -18,12 +19,12 @@
 //
 // Interface: plain C (loaded with ctypes) to create, configure and destroy the cores; the per-step calls are
 // METH_FASTCALL functions of the same library loaded as the module split_core (py_step, py_control,
-// py_estimator), which take the caller's float64 arrays. The plant's Python owns one float64 buffer that holds
+// py_estimator, py_run), which take the caller's float64 arrays. The plant's Python owns one float64 buffer that holds
 // the state it reads and the inputs it writes (the layout is BufferLayout below, mirrored by
 // satellite_sim/native.py).
 
 #define PY_SSIZE_T_CLEAN
-#include <Python.h>  // first, as Python asks; only the fast entry points (py_step, py_control, py_estimator) use it
+#include <Python.h>  // first, as Python asks; only the fast entry points (py_step, py_control, py_estimator, py_run) use it
 
 #include <algorithm>
 #include <array>
@@ -60,7 +61,7 @@ using Map = Eigen::Map<Eigen::VectorXd>;
 // code (the one Python calls) and are not compiled again here (that took most of the compile time)
 using CRef = Eigen::Ref<const Eigen::VectorXd>;
 
-constexpr int kVersion = 6;  // of this interface; satellite_sim/native.py checks it
+constexpr int kVersion = 7;  // of this interface; satellite_sim/native.py checks it
 constexpr double kRk4[4] = {1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0};
 
 std::string g_error;  // the last error, for sp_error()
@@ -678,6 +679,7 @@ PyObject* py_step(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
 
 #include "control_core.hpp"    // the controller step (uses take_input, build_model, g_error)
 #include "estimator_core.hpp"  // the base-state estimator (the same)
+#include "loop_core.hpp"       // the offline loop over the three cores
 
 namespace {
 
@@ -688,6 +690,8 @@ PyMethodDef kMethods[] = {
      "control(handle, q, v, held_base_wrench, params) -> int"},
     {"estimator", reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(py_estimator)), METH_FASTCALL,
      "estimator(handle, op, t, a, b) -> int"},
+    {"run", reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(py_run)), METH_FASTCALL,
+     "run(plant, estimator, control, params, k0, contacts, rows, ticks, held, counts) -> int"},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "split_core",
