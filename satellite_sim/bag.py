@@ -60,7 +60,7 @@ import struct
 import sys
 import time
 import zlib
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -1420,6 +1420,149 @@ def _iter_raw_indexed(path: Path, summary: Any, wanted: set[str] | None,
                 merged = [item for _, seg in heads for item in seg]
                 merged.sort(key=_log_time)
                 yield from merged
+
+
+@dataclass
+class MessageTable:
+    """The messages of one topic as arrays (:func:`read_tables`).
+
+    ``log_times`` (ns, int64, m) and ``data`` (m x size uint8, row i the CDR bytes of message i), in the order
+    :func:`read_messages` yields them (log time, ties in file order).
+    """
+
+    log_times: Any
+    data: Any
+
+
+def read_tables(path: str | os.PathLike[str], topics: Iterable[str], keep: Callable[[Any], Any] | None = None,
+                data: bool = True) -> dict[str, MessageTable | None]:
+    """The messages of each of ``topics`` as a :class:`MessageTable`, read without a Python step per message.
+
+    Through the summary's chunk indexes and each chunk's message index: the records of a topic are gathered by
+    their offsets from the memory-mapped file, all at once. So it takes a finished bag with uncompressed, indexed
+    chunks, and a topic whose messages all have one size (a fixed-layout message, as every topic of this
+    project's bags): the others map to ``None`` (read them with :func:`read_messages`), as does every topic of a
+    bag without a summary (a killed writer's) or whose records do not match their index. A topic with no message
+    is an empty table. The result is that of :func:`read_messages` with ``raw=True``, topic by topic
+    (``test/test_bag.py``). ``keep``: of a topic's log times (ns, in order), the indices of the messages to read
+    (a decimation); the others are not copied. ``data=False``: the log times only (the rows have no column).
+    """
+    import mmap
+
+    names = list(dict.fromkeys(topics))
+    parts: dict[str, list[tuple[Any, Any]]] = {t: [] for t in names}
+    failed: set[str] = set()
+    files = _mcap_files(Path(path))
+    for f in files:
+        found = _summary(f)
+        if found is None:
+            return {t: None for t in names}
+        summary = found[0]
+        cids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in parts}
+        with open(f, "rb") as fh:
+            if not cids or fh.seek(0, 2) == 0:
+                continue
+            mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+            try:
+                view = np.frombuffer(mm, dtype=np.uint8)
+                try:
+                    file_keep = keep if len(files) == 1 else None  # (several files: kept of them all, below)
+                    for topic, table in _file_tables(view, summary.chunk_indexes, cids, file_keep, data).items():
+                        if table is None:
+                            failed.add(topic)
+                        else:
+                            parts[topic].append(table)
+                finally:
+                    del view  # (the mmap cannot close while a view of it lives)
+            finally:
+                mm.close()
+    out: dict[str, MessageTable | None] = {}
+    for t in names:
+        tables = [tab for tab in parts[t] if tab[0].size]
+        if t in failed or any(d.shape[1] != tables[0][1].shape[1] for _, d in tables):
+            out[t] = None
+        elif not tables:
+            out[t] = MessageTable(np.zeros(0, dtype=np.int64), np.zeros((0, 0), dtype=np.uint8))
+        else:
+            times, rows = np.concatenate([tt for tt, _ in tables]), np.concatenate([d for _, d in tables])
+            if keep is not None and len(files) > 1:
+                chosen = keep(times)
+                times, rows = times[chosen], rows[chosen]
+            out[t] = MessageTable(times, rows)
+    return out
+
+
+def _file_tables(data: Any, chunk_indexes: Sequence[ChunkIndex], cids: Mapping[int, str],
+                 keep: Callable[[Any], Any] | None, rows: bool) -> dict[str, tuple[Any, Any] | None]:
+    """(log times, data rows) of the channels ``cids`` (id -> topic) of one MCAP file (``data``: its bytes).
+
+    In log time order (ties: file order), the rows ``keep`` chooses of them (no column unless ``rows``); None
+    for a channel the file's chunks do not give as one table.
+    """
+    offsets: dict[int, list[Any]] = {cid: [] for cid in cids}
+    times: dict[int, list[Any]] = {cid: [] for cid in cids}
+    bad: set[int] = set()
+    n = data.size
+    for ci in sorted(chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if not ci.message_index_offsets or ci.compression:
+            bad.update(cids)  # (a chunk whose content is not indexed, or compressed)
+            continue
+        start = ci.chunk_start_offset
+        if start + 9 + _CHUNK_START.size > n or data[start] != _OP_CHUNK:
+            bad.update(cids)
+            continue
+        _, _, _, _, clen = _CHUNK_START.unpack_from(data, start + 9)
+        base = start + 9 + _CHUNK_START.size + clen + 8  # the chunk's first record
+        if base > n:
+            bad.update(cids)
+            continue
+        (rlen,) = _U64.unpack_from(data, base - 8)
+        for cid, at in ci.message_index_offsets.items():
+            if cid not in cids or cid in bad:
+                continue
+            if at + 15 > n or data[at] != _OP_MESSAGE_INDEX:
+                bad.add(cid)
+                continue
+            _, _, index_cid, nbytes = _INDEX_HEAD.unpack_from(data, at)
+            if index_cid != cid or nbytes % 16 or at + 15 + nbytes > n:
+                bad.add(cid)
+                continue
+            pairs = np.frombuffer(data, dtype="<u8", count=nbytes // 8, offset=at + 15).reshape(-1, 2)
+            rel = pairs[:, 1].astype(np.int64)
+            if rel.size and (rel.min() < 0 or rel.max() + 31 > rlen):
+                bad.add(cid)
+                continue
+            offsets[cid].append(base + rel)
+            times[cid].append(pairs[:, 0])
+    window = np.lib.stride_tricks.sliding_window_view  # rows of a window at each offset: one copy per message
+    out: dict[str, tuple[Any, Any] | None] = {}
+    for cid, topic in cids.items():
+        if cid in bad:
+            out[topic] = None
+            continue
+        if not offsets[cid]:
+            out[topic] = (np.zeros(0, dtype=np.int64), np.zeros((0, 0), dtype=np.uint8))
+            continue
+        at = np.concatenate(offsets[cid])
+        index_t = np.concatenate(times[cid])
+        order = np.argsort(at, kind="stable")  # record (file) order
+        at, index_t = at[order], index_t[order]
+        heads = window(data, 31)[at]  # opcode, length, channel, sequence, log time, publish time
+        lengths = np.ascontiguousarray(heads[:, 1:9]).view("<u8")[:, 0]
+        channel = np.ascontiguousarray(heads[:, 9:11]).view("<u2")[:, 0]
+        log_t = np.ascontiguousarray(heads[:, 15:23]).view("<u8")[:, 0]
+        size = int(lengths[0]) - _MESSAGE_FIXED
+        if ((heads[:, 0] != _OP_MESSAGE).any() or (lengths != lengths[0]).any() or size < 0
+                or (channel != cid).any() or (log_t != index_t).any() or at[-1] + 31 + size > n):
+            out[topic] = None
+            continue
+        by_time = np.argsort(log_t, kind="stable")  # log time order, ties in file order (as read_messages)
+        at, log_t = at[by_time], log_t[by_time].astype(np.int64)
+        if keep is not None:
+            chosen = keep(log_t)
+            at, log_t = at[chosen], log_t[chosen]
+        out[topic] = (log_t, window(data, size)[at + 31] if size and rows else np.zeros((at.size, 0), np.uint8))
+    return out
 
 
 def reindex(path: str | os.PathLike[str]) -> dict[str, Any]:

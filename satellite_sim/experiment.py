@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from satellite_sim.bag import BagWriter, Finding, read_messages
+from satellite_sim.bag import BagWriter, Finding, read_messages, read_tables
 from satellite_sim.effects import FacilityEffects
 from satellite_sim.native import (
     TICK_LAYOUT,
@@ -638,9 +638,14 @@ COVERAGE_WARNING = 0.99
 
 def _loop_stamps(bag: str | os.PathLike[str]) -> dict[str, list[int]]:
     """The message times (ns) of the topics of :data:`LOOP_PERIODS_NS` in ``bag`` (header stamps)."""
-    stamps: dict[str, list[int]] = {name: [] for name in LOOP_PERIODS_NS}
-    for topic, _, t_ns, _ in read_messages(bag, topics=list(LOOP_PERIODS_NS), raw=True, log_time_order=False):
-        stamps[topic].append(t_ns)
+    tables = read_tables(bag, list(LOOP_PERIODS_NS), data=False)
+    stamps: dict[str, list[int]] = {name: t.log_times.tolist() for name, t in tables.items() if t is not None}
+    rest = [name for name in LOOP_PERIODS_NS if name not in stamps]
+    for name in rest:
+        stamps[name] = []
+    if rest:  # (a bag read_tables cannot read: message by message)
+        for topic, _, t_ns, _ in read_messages(bag, topics=rest, raw=True, log_time_order=False):
+            stamps[topic].append(t_ns)
     return stamps
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from satellite_sim.bag import read_messages
+from satellite_sim.bag import read_messages, read_tables
 from space_robot_control import cdr
 
 TOPICS = {
@@ -112,29 +112,66 @@ DECODERS: dict[str, tuple[Callable[[bytes], tuple[float, ...]], int]] = {
 def _decode_block(topic: str, payloads: list[bytes]) -> np.ndarray | None:
     """The values of all ``payloads`` of ``topic`` (n x k) in one numpy pass, or None if they differ in layout.
 
-    Exactly what :data:`DECODERS` gives message by message, when every message has the same length and the same
-    string lengths (:func:`~space_robot_control.cdr.stamped_doubles_layout`): then the doubles sit at the same
-    offset in each. Anything else (a frame id whose length changes, a short message) returns None and the caller
-    decodes message by message.
+    :func:`_decode_rows` of the payloads as rows, when every message has the same length.
     """
-    layout = LAYOUTS.get(topic)
-    if layout is None or not payloads:
+    if not payloads:
         return None
-    k, skip = layout
     size = len(payloads[0])
     if any(len(b) != size for b in payloads):
         return None
+    return _decode_rows(topic, np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), size))
+
+
+def _decode_rows(topic: str, rows: np.ndarray) -> np.ndarray | None:
+    """The values of the messages of ``topic`` that are the rows of ``rows`` (n x size uint8), or None.
+
+    Exactly what :data:`DECODERS` gives message by message, when every message has the same string lengths
+    (:func:`~space_robot_control.cdr.stamped_doubles_layout`): then the doubles sit at the same offset in each.
+    Anything else (a frame id whose length changes, a short message) returns None and the caller decodes message
+    by message.
+    """
+    layout = LAYOUTS.get(topic)
+    if layout is None or not rows.shape[0]:
+        return None
+    k, skip = layout
+    size = rows.shape[1]
     try:
-        offset, fields = (4, ()) if skip is None else cdr.stamped_doubles_layout(payloads[0], skip)
+        offset, fields = (4, ()) if skip is None else cdr.stamped_doubles_layout(rows[0].tobytes(), skip)
     except ValueError:
         return None
     if offset + 8 * k > size:
         return None
-    rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), size)
     for f in fields:
         if not (rows[:, f:f + 4] == rows[0, f:f + 4]).all():
             return None
     return np.ascontiguousarray(rows[:, offset:offset + 8 * k]).view("<f8").astype(float)
+
+
+def _decimated(t: np.ndarray, decimate_s: float) -> np.ndarray:
+    """The indices :func:`read_series` keeps of the sorted times ``t`` (s) when it decimates.
+
+    The first, then each next one at least ``decimate_s (1 - 1e-9)`` after the last kept: the same float
+    comparisons as message by message.
+    """
+    n = t.size
+    if not n:
+        return np.zeros(0, dtype=np.int64)
+    thr = decimate_s * (1 - 1e-9)
+    nxt = np.searchsorted(t, t + thr, side="left")  # the first j with t[j] - t[i] >= thr, up to rounding:
+    idx = np.arange(n)
+    while True:  # ... corrected both ways, so that t[nxt - 1] - t < thr <= t[nxt] - t exactly
+        up = (nxt < n) & (t[np.minimum(nxt, n - 1)] - t < thr)
+        down = (nxt - 1 > idx) & (t[np.maximum(nxt - 1, 0)] - t >= thr)
+        if not (up.any() or down.any()):
+            break
+        nxt = nxt + up - down
+    nxt = np.maximum(nxt, idx + 1).tolist()
+    keep = []
+    i = 0
+    while i < n:
+        keep.append(i)
+        i = nxt[i]
+    return np.array(keep, dtype=np.int64)
 
 
 def read_series(bag: str | os.PathLike[str], topics: list[str], decimate_s: float = 0.0,
@@ -143,12 +180,34 @@ def read_series(bag: str | os.PathLike[str], topics: list[str], decimate_s: floa
 
     Times are log times (header stamps) in seconds, absolute. ``decimate_s`` keeps at most one sample per that
     many seconds per topic (0 keeps all), except that every change of value of the topics in ``keep_changes``
-    is kept (a contact's edges). The values of each topic are decoded at once (:func:`_decode_block`) where its
-    messages share one layout, else message by message; the result is the same.
+    is kept (a contact's edges). A topic's messages are read as one table where the bag allows
+    (:func:`~satellite_sim.bag.read_tables`) and their values decoded at once (:func:`_decode_rows`), else (and
+    for ``keep_changes``) message by message; the result is the same (``test/test_figures.py``).
     """
     unknown = [t for t in topics if t not in DECODERS]
     if unknown:
         raise ValueError(f"no decoder for {unknown}")
+    out: dict[str, Series] = {}
+    keep = (lambda ns: _decimated(ns * 1e-9, decimate_s)) if decimate_s > 0.0 else None
+    for topic, table in read_tables(bag, [t for t in topics if t not in keep_changes], keep).items():
+        if table is None:
+            continue
+        t, rows = table.log_times * 1e-9, table.data
+        k = DECODERS[topic][1]
+        y = _decode_rows(topic, rows)
+        if y is None:
+            decode = DECODERS[topic][0]
+            y = np.array([decode(r.tobytes()) for r in rows], dtype=float).reshape(len(rows), k)
+        out[topic] = Series(t, y)
+    rest = [t for t in topics if t not in out]
+    if rest:
+        out.update(_read_series_messages(bag, rest, decimate_s, keep_changes))
+    return {topic: out[topic] for topic in topics}
+
+
+def _read_series_messages(bag: str | os.PathLike[str], topics: list[str], decimate_s: float,
+                          keep_changes: tuple[str, ...]) -> dict[str, Series]:
+    """:func:`read_series` of ``topics`` message by message (any bag, any layout)."""
     ts: dict[str, list[float]] = {t: [] for t in topics}
     ys: dict[str, list[tuple[float, ...]]] = {t: [] for t in keep_changes if t in ts}  # decoded as they come
     raw: dict[str, list[bytes]] = {t: [] for t in topics if t not in ys}  # the others: decoded at the end

@@ -40,6 +40,7 @@ from satellite_sim.bag import (
     has_leading_stamp,
     message_definition,
     read_messages,
+    read_tables,
     reindex,
     type_description_hash,
 )
@@ -1045,3 +1046,72 @@ def test_write_batch_refuses_bad_input(tmp_path):
     with pytest.raises(ValueError, match="closed"):
         bag.write_batch([("/a", rows, times)])
     assert bag_info(tmp_path / "b")["message_count"] == 3
+
+
+def test_read_tables_are_read_messages_topic_by_topic(bag, tmp_path):
+    """Each topic's table holds what read_messages yields of it, in its order; keep and data=False too."""
+    path, _, counts = bag
+    topics = sorted(counts)
+    tables = read_tables(path, [*topics, "/not/in/the/bag"])
+    assert tables["/not/in/the/bag"] is not None and tables["/not/in/the/bag"].log_times.size == 0
+    fixed = 0
+    for topic in topics:
+        ref = [(t, d) for _, _, t, d in read_messages(path, topics=[topic], raw=True)]
+        table = tables[topic]
+        if len({len(d) for _, d in ref}) > 1:  # (the diagnostics' strings: messages of different sizes)
+            assert table is None, topic
+            continue
+        fixed += 1
+        assert table.log_times.tolist() == [t for t, _ in ref], topic
+        assert [row.tobytes() for row in table.data] == [d for _, d in ref], topic
+    assert fixed >= 6
+    every_third = read_tables(path, ["/arm/joint_states"], keep=lambda ns: np.arange(0, ns.size, 3))
+    full = tables["/arm/joint_states"]
+    np.testing.assert_array_equal(every_third["/arm/joint_states"].log_times, full.log_times[::3])
+    np.testing.assert_array_equal(every_third["/arm/joint_states"].data, full.data[::3])
+    times = read_tables(path, ["/arm/joint_states"], data=False)["/arm/joint_states"]
+    np.testing.assert_array_equal(times.log_times, full.log_times)
+    assert times.data.shape == (full.log_times.size, 0)
+
+
+def test_read_tables_of_the_reference_writer_and_out_of_order_times(tmp_path):
+    """The mcap library's layout (schemas and channels inside chunks), and times that go back within a topic
+    (read in log time order, ties in file order, as read_messages): fixed-size messages of it read as tables."""
+    from satellite_sim.bag import _McapLibraryBagWriter
+
+    path = tmp_path / "tables_ref"
+    rng = np.random.default_rng(5)
+    with _McapLibraryBagWriter(path, chunk_size=2048) as bag:
+        bag.add_topic("/fixed", "std_msgs/msg/Float64")
+        for k in rng.permutation(400):
+            bag.write("/fixed", serialize_message(Float64(data=float(k))), int(k // 2) * 1_000_000)
+    table = read_tables(path, ["/fixed"])["/fixed"]
+    ref = [(t, d) for _, _, t, d in read_messages(path, topics=["/fixed"], raw=True)]
+    assert table.log_times.tolist() == [t for t, _ in ref]
+    assert [row.tobytes() for row in table.data] == [d for _, d in ref]
+    assert (np.diff(table.log_times) >= 0).all()
+
+
+def test_read_tables_leaves_what_it_cannot_read_to_read_messages(bag, tmp_path):
+    path, _, _ = bag
+    # a writer that has not finished: no summary
+    w = BagWriter(tmp_path / "open", chunk_size=1024)
+    w.add_topic("/x", "std_msgs/msg/Float64")
+    for k in range(300):
+        w.write("/x", serialize_message(Float64(data=float(k))), k)
+    w.flush()
+    assert read_tables(tmp_path / "open", ["/x"]) == {"/x": None}
+    w.close()
+    assert read_tables(tmp_path / "open", ["/x"])["/x"].log_times.size == 300
+    # a record whose log time does not match its chunk's message index: that topic is refused, the others read
+    copy = tmp_path / "corrupt"
+    shutil.copytree(path, copy)
+    mcap = next(copy.glob("*.mcap"))
+    blob = bytearray(mcap.read_bytes())
+    man = [d for _, _, _, d in read_messages(path, topics=["/controller/manipulability"], raw=True)]
+    at = blob.index(man[5]) - 31 + 15  # the log time of the 6th manipulability message's record
+    blob[at] ^= 0x01
+    mcap.write_bytes(bytes(blob))
+    tables = read_tables(copy, ["/controller/manipulability", "/arm/joint_states"])
+    assert tables["/controller/manipulability"] is None
+    assert tables["/arm/joint_states"] is not None and tables["/arm/joint_states"].log_times.size == 60

@@ -127,3 +127,23 @@ def test_one_layout_is_read_at_once_and_a_changing_one_is_not(bag):
     assert _decode_block("/satellite/wrench_cmd", raw["/satellite/wrench_cmd"][:10]) is not None
     assert _decode_block("/controller/com", []) is None
     assert _decode_block("/controller/com", [raw["/controller/com"][0][:20]]) is None  # too short
+
+
+def test_decimation_at_once_keeps_what_message_by_message_keeps():
+    """_decimated (the table path's decimation) against the greedy rule on times that are not on a grid: jittered,
+    with ties, bursts and gaps, and periods that are and are not multiples of the sampling."""
+    from satellite_sim.figures import _decimated
+
+    rng = np.random.default_rng(11)
+    ns = np.sort(np.concatenate([np.arange(0, 2_000_000_000, 1_000_000) + rng.integers(-300_000, 300_000, 2000),
+                                 rng.integers(0, 2_000_000_000, 300), np.full(5, 700_000_000)]))
+    t = ns * 1e-9
+    for d in (0.001, 0.0037, 0.01, 0.0999999, 0.25, 5.0):
+        keep, last = [], -math.inf
+        for i, ti in enumerate(t.tolist()):
+            if ti - last < d * (1 - 1e-9):
+                continue
+            keep.append(i)
+            last = ti
+        np.testing.assert_array_equal(_decimated(t, d), keep, err_msg=str(d))
+    assert _decimated(np.zeros(0), 0.01).size == 0
