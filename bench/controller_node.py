@@ -1,6 +1,8 @@
 """Benchmark: microseconds per control step of the controller node's whole callback, per strategy.
 
-Run: ``python bench/controller_node.py [--steps 4000]``. The node runs in this process.
+Run: ``python bench/controller_node.py [--steps 4000] [--compute-backends python,native]``. The node runs in this
+process; the callback is timed for each ``compute_backend`` (the estimator, model state and laws in Python, or
+their C++ twins).
 
 Two measurements:
 
@@ -100,8 +102,10 @@ def wrap(obj: object, name: str, acc: dict[str, float]) -> None:
 
 
 def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown: bool,
-                   sleep: float = 0.0) -> dict[str, np.ndarray]:
-    node = ControllerNode(robot=robot, parameter_overrides=[rclpy.parameter.Parameter("strategy", value=strategy)])
+                   sleep: float = 0.0, backend: str = "python") -> dict[str, np.ndarray]:
+    overrides = [rclpy.parameter.Parameter("strategy", value=strategy),
+                 rclpy.parameter.Parameter("compute_backend", value=backend)]
+    node = ControllerNode(robot=robot, parameter_overrides=overrides)
     try:
         msgs = messages(robot, steps + 200)
         acc: dict[str, float] = defaultdict(float)
@@ -143,12 +147,17 @@ def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown:
         node.destroy_node()
 
 
-def report_callbacks(robot: SpaceRobotModel, steps: int, sleep: float = 0.0) -> None:
-    """Print the callback's medians and p99 per strategy (commands out, telemetry out)."""
+def report_callbacks(robot: SpaceRobotModel, steps: int, sleep: float = 0.0,
+                     backends: tuple[str, ...] = ("python",)) -> None:
+    """Print the callback's medians and p99 per strategy (commands out, telemetry out), per compute_backend.
+
+    The backends strategy by strategy in turn, so that a load that comes and goes meets them alike.
+    """
     for strategy in STRATEGIES:
-        r = bench_callback(robot, strategy, steps, breakdown=False, sleep=sleep)
-        print(f"  {strategy:17s} in -> commands out: {stats(r['commands'])}   in -> telemetry out: "
-              f"{stats(r['total'])}")
+        for backend in backends:
+            r = bench_callback(robot, strategy, steps, breakdown=False, sleep=sleep, backend=backend)
+            print(f"  {strategy:17s} {backend:6s} in -> commands out: {stats(r['commands'])}   in -> telemetry "
+                  f"out: {stats(r['total'])}")
 
 
 def bench_round_trip(robot: SpaceRobotModel, strategy: str, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -201,6 +210,8 @@ def main() -> None:
     parser.add_argument("--round-trip-steps", type=int, default=2000)
     parser.add_argument("--sleep-us", type=float, default=500.0, help="also time the callback with this sleep "
                         "before each message (0: skip)")
+    parser.add_argument("--compute-backends", default="python,native", help="the node's compute_backend values "
+                        "the callback is timed with (native: skipped where the native core cannot be had)")
     args = parser.parse_args()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))  # do not disturb other ROS processes
@@ -208,13 +219,21 @@ def main() -> None:
     robot = SpaceRobotModel.default()
     check = os.environ.get('ROS_PYTHON_CHECK_FIELDS')
     print(f"load average before: {os.getloadavg()}; ROS_PYTHON_CHECK_FIELDS={check}")
+    backends = tuple(args.compute_backends.split(","))
+    if "native" in backends:
+        from satellite_sim import native
+
+        ok, why = native.available()
+        if not ok:
+            print(f"native core unavailable ({why.splitlines()[0]}): python only")
+            backends = tuple(b for b in backends if b != "native")
     try:
         print("callback (perf_counter inside the node, callbacks called directly, lockstep order):")
-        report_callbacks(robot, args.steps)
+        report_callbacks(robot, args.steps, backends=backends)
         if args.sleep_us > 0:
             print(f"callback after a {args.sleep_us:g} us sleep before each message (a lockstep node waits for its "
                   "next state between steps):")
-            report_callbacks(robot, args.steps, sleep=args.sleep_us * 1e-6)
+            report_callbacks(robot, args.steps, sleep=args.sleep_us * 1e-6, backends=backends)
         print("breakdown per 1 ms step, com_control (wrapped calls; sum over the step, incl. 0 where not called):")
         r = bench_callback(robot, "com_control", args.steps, breakdown=True)
         for key in PARTS:

@@ -14,7 +14,8 @@ Modes (each repeated ``--repeats`` times; the median and the spread are printed)
   satellite's advance and its odometry/wrench round trip are in them) and for the others, and the tick steps'
   share of the wall time.
 * ``suite``: the whole suite as the main job runs it (:func:`satellite_sim.suite.run_suite`: recorder_node,
-  controller_node, contact_node, satellite_node, arm_node and the runner), on ``config/scenarios/quick.yaml``
+  controller_node, contact_node, satellite_node, arm_node and the runner; ``--controller-backends python,auto``
+  compares the controller node's ``compute_backend`` values, run in turn), on ``config/scenarios/quick.yaml``
   cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
   the recorded ``/clock`` samples against their DDS source timestamps (MCAP publish time, system clock), from
   t = 0.5 s to the end; also the wall time of the whole run_suite() call (start-up and bag finalisation included),
@@ -214,7 +215,7 @@ def run_sim(sim_seconds: float, profile: Path | None, client_kind: str = "rclpy"
             **{f"rss_{k}": v for k, v in rss.items()}}
 
 
-def run_suite_once(suite_seconds: float, profile: Path | None) -> dict[str, float]:
+def run_suite_once(suite_seconds: float, profile: Path | None, controller_backend: str = "auto") -> dict[str, float]:
     """One run of the whole suite (run_suite, as the main job); rate from the bag's /clock samples."""
     import dataclasses
     import threading
@@ -260,7 +261,7 @@ def run_suite_once(suite_seconds: float, profile: Path | None) -> dict[str, floa
 
     r0s, r0c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.monotonic()
-    run_suite(scenario, "com_control", bag)
+    run_suite(scenario, "com_control", bag, controller_backend=controller_backend)
     total_wall = time.monotonic() - w0
     r1s, r1c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_runner = (r1s.ru_utime + r1s.ru_stime) - (r0s.ru_utime + r0s.ru_stime)
@@ -361,6 +362,8 @@ def _main() -> None:
                     "(SingleThreadedExecutor) and/or lean (ros_util.LeanExecutor)")
     ap.add_argument("--pyspy", type=Path, default=None, help="py-spy the nodes of the first sim run into DIR")
     ap.add_argument("--pyspy-suite", type=Path, default=None, help="py-spy the nodes of the first suite run")
+    ap.add_argument("--controller-backends", default="auto", help="suite mode: the controller node's "
+                    "compute_backend, or several (e.g. python,auto) taken in turn in each repeat")
     a = ap.parse_args()
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -375,9 +378,14 @@ def _main() -> None:
             for f in sorted(a.pyspy.glob("*/*.txt")):
                 print(summarize_pyspy(f))
     if "suite" in modes:
-        runs = [run_suite_once(a.suite_seconds, a.pyspy_suite if i == 0 else None) for i in range(a.repeats)]
-        _report(f"lockstep, full suite (recorder, controller, contact, satellite, arm), {a.suite_seconds:g} sim s",
-                runs)
+        backends = a.controller_backends.split(",")
+        by_backend: dict[str, list[dict[str, float]]] = {b: [] for b in backends}
+        for i in range(a.repeats):
+            for b in backends:  # in turn: only numbers taken side by side compare
+                by_backend[b].append(run_suite_once(a.suite_seconds, a.pyspy_suite if i == 0 else None, b))
+        for b, runs in by_backend.items():
+            _report(f"lockstep, full suite (recorder, controller, contact, satellite, arm), {a.suite_seconds:g} "
+                    f"sim s, controller compute_backend {b}", runs)
         if a.pyspy_suite is not None:
             for f in sorted(a.pyspy_suite.glob("*.txt")):
                 print(summarize_pyspy(f))

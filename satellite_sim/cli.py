@@ -186,7 +186,11 @@ def _default_scenario() -> str:
 
 
 def _prepare_native_core() -> None:
-    """Build the native core ahead of an offline run (once per machine), saying so, or why it cannot be."""
+    """Build the native core ahead of a run (once per machine), saying so, or why it cannot be.
+
+    Offline runs step the plant, the estimator, the controller and the loop there; over ROS the controller
+    node computes its step there (``compute_backend`` ``auto``).
+    """
     from satellite_sim import native
 
     if os.environ.get("SPACE_ROBOT_NATIVE", "1") != "0" and not native.library_path().is_file():
@@ -236,8 +240,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     except ValueError as exc:  # before anything is written
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.mode == "offline":
-        _prepare_native_core()
+    _prepare_native_core()
     out.mkdir(parents=True, exist_ok=True)
     print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
           f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)

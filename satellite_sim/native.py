@@ -236,10 +236,16 @@ def _load() -> tuple[ctypes.CDLL, ModuleType, Path]:
     return lib, module, path
 
 
-def available() -> tuple[bool, str]:
-    """``(True, library path)`` if the native plant can be used (building it if needed), else ``(False, why)``."""
+def available(build: bool = True) -> tuple[bool, str]:
+    """``(True, library path)`` if the native core can be used (building it if needed), else ``(False, why)``.
+
+    ``build=False``: only if it is built already (in the cache, or loaded): a node's start-up does not wait for a
+    compile of minutes (``space-robot build-native`` does it ahead).
+    """
     if os.environ.get("SPACE_ROBOT_NATIVE", "1") == "0":
         return False, "SPACE_ROBOT_NATIVE=0"
+    if not build and _LIB is None and _FAILURE is None and not library_path().is_file():
+        return False, "the native core is not built yet (`space-robot build-native` builds it)"
     try:
         load()
     except NativeUnavailableError as exc:

@@ -186,7 +186,7 @@ class _Child:
 
 def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str], mode: str = "lockstep",
               progress: bool | ProgressSink = False, startup_timeout: float = 60.0, stall_timeout: float = 60.0,
-              domain_id: int | None = None, settle: float = 2.0) -> Path:
+              domain_id: int | None = None, settle: float = 2.0, controller_backend: str = "auto") -> Path:
     """Run ``scenario`` on the node suite and return the finalised bag folder (see the module docstring).
 
     ``settle``: wall seconds between the controller being up and the simulator starting (discovery matches the
@@ -194,9 +194,16 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     after which the run is ended as failed
     (``RuntimeError``, with the tail of each node's log); the bag recorded so far is still finalised.
     ``progress``: draw a bar, or a callable that takes the simulated time (s) (a parallel run's report).
+    ``controller_backend``: the controller node's ``compute_backend``; with ``"auto"`` (or ``"native"``) the
+    native core is built here first if it is not yet (once per machine, 2-3.5 minutes; the controller node does
+    not compile it), and the bag's ``run.control`` and ``run.estimator`` say which ran.
     """
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
+    from space_robot_control.controller_node import COMPUTE_BACKENDS
+
+    if controller_backend not in COMPUTE_BACKENDS:
+        raise ValueError(f"controller_backend must be one of {COMPUTE_BACKENDS}, got {controller_backend!r}")
     from satellite_sim.experiment import make_progress
 
     bag = Path(bag_dir).resolve()
@@ -204,13 +211,20 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
         raise ValueError(f"{bag} exists; choose another output folder")
     root = bag.parent
     params = scenario_parameters(scenario, strategy, mode, bag)
+    params["controller_node"]["compute_backend"] = controller_backend
+    core = "python"
+    if controller_backend != "python":
+        from satellite_sim import native
+
+        core = "native" if native.available()[0] else "python"  # (built here if need be: the node does not)
     cfg = config_dir()
     # the bag records what produced it (rosbag2 custom data): the run, and the gains the controller runs with
     from satellite_sim.experiment import configured_controller_gains, run_custom_data
 
     gains = configured_controller_gains(params["controller_node"])
-    params["recorder_node"]["custom_data"] = [
-        f"{k}={v}" for k, v in run_custom_data(scenario, strategy, mode, gains).items()]
+    custom = run_custom_data(scenario, strategy, mode, gains)
+    custom["run.control"] = custom["run.estimator"] = core  # the controller node's compute_backend
+    params["recorder_node"]["custom_data"] = [f"{k}={v}" for k, v in custom.items()]
     # a domain no other run of the project holds (space_robot_control.domains), held until the end of the run
     from space_robot_control.domains import reserve_domain
 

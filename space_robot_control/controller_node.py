@@ -70,7 +70,14 @@ Gains and limits (``k_e_trans``, ``k_e_rot``, ``damping_ratio``, ``k_c``, ``d_c`
 changed at run time through the standard parameter services; a change is validated as a whole (ROS-side type,
 range, finiteness, then the core's all-or-nothing gain validation) and used from the next control step; a
 refused change gives the reason and leaves every old value in place. ``mode``, ``base_period``,
-``control_period`` are read-only.
+``control_period`` and ``compute_backend`` are read-only.
+
+``compute_backend``: where the estimator, the model state and the laws are computed. ``python`` (the default,
+the reference), ``native`` (their C++ twins of ``satellite_sim/native``, the same arithmetic to rounding,
+``test/test_native_control.py``; the start-up is refused if they cannot be had) or ``auto`` (native if the
+native core is built already, else Python: a node does not compile it). The first step of a run (it captures
+the targets) is always Python's. Diagnostics: ``compute_backend``, the one in use. The suite runner asks for
+``auto``: over ROS the controller's step is on the lockstep's critical path.
 """
 
 from __future__ import annotations
@@ -155,6 +162,10 @@ def _check_unit_quaternion(values: list[float]) -> str | None:
     return None
 
 
+COMPUTE_BACKENDS = ("python", "native", "auto")
+"""Values of the ``compute_backend`` parameter."""
+
+
 def param_specs() -> list[ParamSpec]:
     """The controller node's parameters (defaults: the paper's gains, Sec. V-B; FACTS.md)."""
     d = ControllerGains()
@@ -199,6 +210,9 @@ def param_specs() -> list[ParamSpec]:
                   read_only=True, unit="s"),
         ParamSpec("telemetry_every", 1, "publish the telemetry every this many control steps (1: every step, "
                   "the DESIGN.md contract)", lo=1, hi=1000),
+        ParamSpec("compute_backend", "python", "estimator, model state and laws: python (the reference), native "
+                  "(their C++ twins; refused if they cannot be had) or auto (native if built already, else "
+                  "python)", choices=COMPUTE_BACKENDS, read_only=True),
     ]
 
 
@@ -242,6 +256,8 @@ class ControllerNode(Node):
         self._telemetry_every = int(p["telemetry_every"])
         self._start_pose: tuple[np.ndarray, np.ndarray] | None = None
         self._start_com: np.ndarray | None = None
+        self.compute_backend = self._choose_backend(p["compute_backend"])
+        """``python`` or ``native``: where the estimator, the model state and the laws are computed."""
 
         # ---- publishers and reusable messages (one allocation, fields overwritten each step)
         self._effort_pub = self.create_publisher(JointState, "/arm/effort_cmd", QOS_PUB)
@@ -309,9 +325,34 @@ class ControllerNode(Node):
             self._clock_ns = t
             self._clock_feed.set(stamp)
 
+    def _choose_backend(self, requested: str) -> str:
+        """The ``compute_backend`` in use for ``requested`` (``ValueError``: native requested, not to be had)."""
+        if requested == "python":
+            return "python"
+        from satellite_sim import native  # (the C++ twins live with the simulator's native core)
+
+        ok, why = native.available(build=requested == "native")
+        if ok:
+            try:  # (the model must be one the core covers)
+                native.NativeControlStep(self.robot, self.ctl)  # (freed at once)
+                return "native"
+            except native.NativeUnavailableError as exc:
+                ok, why = False, str(exc)
+        if requested == "native":
+            raise ValueError(f"compute_backend native refused: {why.splitlines()[0]}")
+        self.get_logger().info(f"compute_backend auto: python ({why.splitlines()[0]})")
+        return "python"
+
     def _reset_run_state(self) -> None:
         """Forget every sample and the estimate (start-up, or a stamp that went backwards: a new run)."""
-        self.est = BaseStateEstimator(self.robot)
+        self._step_core: Any = None  # the native control step (compute_backend native), else robot.state + compute
+        if self.compute_backend == "native":
+            from satellite_sim.native import NativeBaseStateEstimator, NativeControlStep
+
+            self.est: Any = NativeBaseStateEstimator(self.robot)
+            self._step_core = NativeControlStep(self.robot, self.ctl)
+        else:
+            self.est = BaseStateEstimator(self.robot)
         self._clock_ns = -1  # lockstep: the newest stamp the ROS time was set to (see _advance_clock)
         self._joints: dict[int, _Sample] = {}
         self._odoms: dict[int, _Sample] = {}
@@ -711,6 +752,9 @@ class ControllerNode(Node):
                  held: np.ndarray | None = None) -> tuple[SpaceRobotState, Any] | None:
         """Model state and control law; ``held``: the base wrench the satellite holds over this step (or None)."""
         try:
+            if self._step_core is not None and self._start_pose is not None:  # (the telemetry of the state)
+                out, telemetry = self._step_core(q, v, held)
+                return telemetry, out
             state = self.robot.state(q, v, check=False)
             if self._start_pose is None:
                 self._capture(state, stamp)
@@ -866,6 +910,7 @@ class ControllerNode(Node):
         """Put the current values (strategy, watchdog, saturation, timing ...) into the diagnostics."""
         d = self.diag
         d.set("mode", self.mode)
+        d.set("compute_backend", self.compute_backend)
         d.set("strategy", self.ctl.strategy)
         d.set("watchdog", self.watchdog)
         d.set("control_steps", self._steps)

@@ -217,11 +217,12 @@ def _decoded(bag: Path, topic: str) -> dict[int, np.ndarray]:
     return {t: np.array(flat(m)) for _, _, t, m in read_messages(bag, [topic])}
 
 
-def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path):
+def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path, native_built):
     """A scenario's own effects mapping runs on the node suite too (each effect a node parameter), and the offline
     mode gives the same run: every joint state, command and odometry of the lockstep bag (covariances included)
     to rounding (measured 2e-13 with the Python plant offline, 2.6e-13 with the native one, 2.5e-13 with the native
-    estimator and control step as well), the facility's noise streams and delays included."""
+    estimator and control step as well), the facility's noise streams and delays included. The suite's controller
+    node computes natively (compute_backend auto, the core built), the bag says so."""
     from satellite_sim.experiment import run_offline
     from satellite_sim.suite import run_suite
 
@@ -236,6 +237,12 @@ def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path):
     suite = run_suite(scenario, "com_control", tmp_path / "lockstep" / "bag")
     params = (tmp_path / "lockstep" / "params" / "com_control" / "arm_node.yaml").read_text()
     assert "torque_delay: 0.002" in params and "effects: ideal" in params
+    assert bag_info(suite)["custom_data"]["run.control"] == "native"
+    from space_robot_control.ros_util import parse_diagnostics
+
+    reports = [kv for _, _, _, msg in read_messages(suite, ["/diagnostics"])
+               if (kv := parse_diagnostics(msg, "controller_node")) is not None]
+    assert reports and all(kv["compute_backend"] == "native" for kv in reports)
     for topic in ("/arm/joint_states", "/arm/effort_cmd", "/satellite/odom", "/satellite/wrench_cmd",
                   "/satellite/wrench_applied"):
         a, b = _decoded(offline, topic), _decoded(suite, topic)
