@@ -579,9 +579,13 @@ def _native_or_none(what: str, backend: str, make: Callable[[], _T]) -> _T | Non
 # ---------------------------------------------------------------------------------------------------------- control
 def control_layout(n: int) -> dict[str, slice]:
     """The controller core's output block for an ``n``-joint arm (``ControlLayout`` of control_core.hpp)."""
-    sizes = {"com": 3, "h": 6, "ee_p": 3, "ee_quat": 4, "manip": 1, "f_b": 3, "tau_b": 3, "tau": n, "f_c": 3,
-             "tau_c": 3, "f_c_app": 3, "tau_c_app": 3, "w_e": 6, "tau_null": n, "x_e": 6, "com_err": 3, "lyap": 1,
-             "p": 6, "w": 36, "p_reg": 6, "gain": 6, "p_t": 3, "q_t": 4, "p_cd": 3}
+    return _layout({"com": 3, "h": 6, "ee_p": 3, "ee_quat": 4, "manip": 1, "f_b": 3, "tau_b": 3, "tau": n,
+                    "f_c": 3, "tau_c": 3, "f_c_app": 3, "tau_c_app": 3, "w_e": 6, "tau_null": n, "x_e": 6,
+                    "com_err": 3, "lyap": 1, "p": 6, "w": 36, "p_reg": 6, "gain": 6, "p_t": 3, "q_t": 4, "p_cd": 3})
+
+
+def _layout(sizes: dict[str, int]) -> dict[str, slice]:
+    """Consecutive fields of these sizes: name -> its slice, and ``"size"`` -> the empty slice at the end."""
     out: dict[str, slice] = {}
     i = 0
     for name, size in sizes.items():
@@ -846,14 +850,7 @@ def loop_layout(n: int) -> dict[str, slice]:
     ``q``, ``qd``, ``effort``: the joint state the arm measured (``/arm/joint_states``); ``tau``: the command;
     ``com``, ``h`` (``[h_t; h_r]``), ``ee_p``, ``ee_quat``, ``manip``: the state the control step evaluated.
     """
-    sizes = {"q": n, "qd": n, "effort": n, "tau": n, "com": 3, "h": 6, "ee_p": 3, "ee_quat": 4, "manip": 1}
-    out: dict[str, slice] = {}
-    i = 0
-    for name, size in sizes.items():
-        out[name] = slice(i, i + size)
-        i += size
-    out["size"] = slice(i, i)
-    return out
+    return _layout({"q": n, "qd": n, "effort": n, "tau": n, "com": 3, "h": 6, "ee_p": 3, "ee_quat": 4, "manip": 1})
 
 
 TICK_LAYOUT = {"odom": slice(0, 13), "wrench_cmd": slice(13, 19), "wrench_applied": slice(19, 25)}

@@ -206,12 +206,11 @@ class Sim:
 
 
 
-@pytest.fixture(scope="module")
-def lockstep(ros, robot):
-    """One lockstep node for the module; the test process is the simulator."""
+def lockstep_node(ros, robot, *ros_args: str):
+    """A lockstep node started with ``ros_args`` and its Sim (``sim.proc``), stopped at the end (a generator)."""
     node, ex = ros
     sim = Sim(node, ex, robot)
-    proc = _start()
+    proc = _start(*ros_args)
     sim.wait_ready(proc)
     sim.proc = proc
     yield sim
@@ -219,6 +218,12 @@ def lockstep(ros, robot):
     sim.close()
     assert code in (0, -15), err
     assert "Traceback" not in err, err
+
+
+@pytest.fixture(scope="module")
+def lockstep(ros, robot):
+    """One lockstep node for the module; the test process is the simulator."""
+    yield from lockstep_node(ros, robot)
 
 
 @pytest.fixture(scope="module")

@@ -12,21 +12,26 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_controller_node import BASE_POS, BASE_QUAT, HOME, MS, NODE, RTOL, Sim, _expected, _gains, _start, _stop
+from test_controller_node import (
+    BASE_POS,
+    BASE_QUAT,
+    HOME,
+    MS,
+    NODE,
+    RTOL,
+    Sim,
+    _expected,
+    _gains,
+    _start,
+    _stop,
+    lockstep_node,
+)
 
 
 @pytest.fixture(scope="module")
 def native_node(ros, robot, native_built):
-    node, ex = ros
-    sim = Sim(node, ex, robot)
-    proc = _start("-p", "compute_backend:=native")
-    sim.wait_ready(proc)
-    sim.proc = proc
-    yield sim
-    code, err = _stop(proc)
-    sim.close()
-    assert code in (0, -15), err
-    assert "Traceback" not in err, err
+    """A lockstep node computing natively; the test process is the simulator."""
+    yield from lockstep_node(ros, robot, "-p", "compute_backend:=native")
 
 
 def test_native_node_commands_equal_the_python_core(native_node, robot, rng):

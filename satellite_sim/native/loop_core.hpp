@@ -39,9 +39,11 @@ int run_steps(Core& p, EstimatorCore& e, StateCore& c, long k0, Py_ssize_t count
     const double t = static_cast<double>(k) * p.adt;
     const bool tick = k % p.ratio == 0;
     // 1-2: the samples, refused as the estimator's checks refuse them (nothing of this step done yet)
-    double sum = 0.0;
+    double sum = 0.0;  // (check_joint_sample: the sum of squares, then each entry if it overflowed)
     for (int i = 0; i < n; ++i) sum += p.meas_q[i] * p.meas_q[i] + p.meas_qd[i] * p.meas_qd[i];
-    if (!std::isfinite(sum)) return static_cast<int>(j);
+    if (!std::isfinite(sum))
+      for (int i = 0; i < n; ++i)
+        if (!std::isfinite(p.meas_q[i]) || !std::isfinite(p.meas_qd[i])) return static_cast<int>(j);
     double pose[7];
     if (tick && !base_sample(p.odom.data(), pose)) return static_cast<int>(j);
     double* r = rows + j * row;
