@@ -1,6 +1,7 @@
 """Benchmark of the main job: wall time of ``space-robot experiment``, strategies one after the other or side by side.
 
-Run: ``python bench/experiment.py [--modes offline,lockstep] [--seconds 20] [--repeats 1]``.
+Run: ``python bench/experiment.py [--modes offline,lockstep] [--seconds 20] [--repeats 1] [--jobs 1,2]
+[--controller-backends auto]``.
 
 For each mode, the paper's two strategies (``--strategy paper``) on ``config/scenarios/repeated_impulses.yaml``
 cut to ``--seconds`` simulated seconds (its first contacts included), run through the CLI as a user runs it,
@@ -8,6 +9,8 @@ once with ``--jobs 1`` and once with ``--jobs 2``, interleaved (the machine is s
 by side are comparable). Prints the wall time of each, the simulated seconds per wall second (both runs
 together), the ratio, and an estimate of the default main job (2 x 250 s) from the measured rate. The whole
 main job is measured by running it: ``time space-robot experiment`` (README, Performance).
+``--controller-backends python,auto`` also takes each lockstep or real-time run with the controller node's
+``compute_backend`` python and auto, in turn (``--jobs 2`` to take only the side-by-side runs).
 """
 
 from __future__ import annotations
@@ -37,11 +40,12 @@ def cut_scenario(seconds: float, folder: Path) -> Path:
     return path
 
 
-def run(scenario: Path, mode: str, jobs: int, out: Path) -> float:
+def run(scenario: Path, mode: str, jobs: int, out: Path, controller_backend: str = "auto") -> float:
     """Wall seconds of one ``space-robot experiment`` (both strategies, figures and summary included)."""
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(scenario),
-                           "--mode", mode, "--jobs", str(jobs), "--out", str(out)],
+                           "--mode", mode, "--jobs", str(jobs), "--out", str(out),
+                           "--controller-backend", controller_backend],
                           capture_output=True, text=True, timeout=3600)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -54,23 +58,39 @@ def main() -> None:
     ap.add_argument("--modes", default="offline,lockstep")
     ap.add_argument("--seconds", type=float, default=30.0, help="simulated seconds per strategy (first push at 20 s)")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--jobs", default="1,2", help="the --jobs values taken (in turn)")
+    ap.add_argument("--controller-backends", default="auto", help="over ROS: the controller's compute_backend "
+                    "values taken (in turn), e.g. python,auto")
     a = ap.parse_args()
+    jobs_list = [int(j) for j in a.jobs.split(",")]
     print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
     with tempfile.TemporaryDirectory(prefix="bench_experiment_") as tmp:
         folder = Path(tmp)
         scenario = cut_scenario(a.seconds, folder)
         for mode in a.modes.split(","):
-            walls: dict[int, list[float]] = {1: [], 2: []}
+            backends = a.controller_backends.split(",") if mode != "offline" else ["auto"]
+            cases = [(jobs, b) for jobs in jobs_list for b in backends]
+            walls: dict[tuple[int, str], list[float]] = {c: [] for c in cases}
             for r in range(a.repeats):
-                for jobs in (1, 2):
-                    walls[jobs].append(run(scenario, mode, jobs, folder / f"{mode}_{jobs}_{r}"))
+                for jobs, b in cases:
+                    walls[jobs, b].append(run(scenario, mode, jobs, folder / f"{mode}_{jobs}_{b}_{r}", b))
             sim = 2 * a.seconds
-            med = {j: statistics.median(w) for j, w in walls.items()}
-            for jobs in (1, 2):
-                print(f"{mode:9s} jobs {jobs}: {med[jobs]:7.1f} s wall (median of {a.repeats}; each "
-                      f"{', '.join(f'{w:.1f}' for w in walls[jobs])}), {sim / med[jobs]:5.2f} sim s / wall s")
-            print(f"{mode:9s} side by side / one after the other: {med[1] / med[2]:.2f}x faster; the default main "
-                  f"job (2 x 250 s) at this rate: ~{500.0 / (sim / med[2]) / 60:.1f} min")
+            med = {c: statistics.median(w) for c, w in walls.items()}
+            for jobs, b in cases:
+                print(f"{mode:9s} jobs {jobs} controller {b:6s}: {med[jobs, b]:7.1f} s wall (median of "
+                      f"{a.repeats}; each {', '.join(f'{w:.1f}' for w in walls[jobs, b])}), "
+                      f"{sim / med[jobs, b]:5.2f} sim s / wall s")
+            for b in backends:
+                if 1 in jobs_list and 2 in jobs_list:
+                    print(f"{mode:9s} controller {b}: side by side / one after the other: "
+                          f"{med[1, b] / med[2, b]:.2f}x faster")
+                if 2 in jobs_list:
+                    print(f"{mode:9s} controller {b}: the default main job (2 x 250 s) at this rate: "
+                          f"~{500.0 / (sim / med[2, b]) / 60:.1f} min")
+            if len(backends) > 1:
+                j = max(jobs_list)
+                print(f"{mode:9s} jobs {j}: " + ", ".join(f"{b} {med[j, backends[0]] / med[j, b]:.2f}x"
+                                                          for b in backends[1:]) + f" of {backends[0]}'s rate")
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
 
 

@@ -5,8 +5,9 @@ Subcommands:
 * ``space-robot model [--urdf PATH] [--joints q1 ... q7] [--json]``: masses, CoM, reach and manipulability
   (eq. 29) of the robot model at a pose (default: the home pose of the experiments).
 * ``space-robot experiment [--scenario PATH] [--strategy com_control|momentum_dumping|free_floating|paper]
-  [--out DIR] [--mode lockstep|realtime|offline]``: the paper's experiments (satellite_sim.experiment): one bag
-  per strategy under ``DIR/<strategy>/``, the figures ``DIR/*.png``, ``DIR/summary.json`` and a table.
+  [--out DIR] [--mode lockstep|realtime|offline] [--jobs N] [--controller-backend python|native|auto]``: the
+  paper's experiments (satellite_sim.experiment): one bag per strategy under ``DIR/<strategy>/``, the figures
+  ``DIR/*.png``, ``DIR/summary.json`` and a table.
 * ``space-robot info BAG [--check] [--json]``: what ``ros2 bag info`` shows (from ``metadata.yaml`` or, without
   one, from the MCAP summary or a scan); ``--check`` also reports an unfinished, corrupt or empty bag, gaps and
   rate drops per topic, topics logged on another clock, and the fault counters the nodes recorded in
@@ -240,13 +241,15 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     except ValueError as exc:  # before anything is written
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    _prepare_native_core()
+    if args.mode == "offline" or args.controller_backend != "python":
+        _prepare_native_core()
     out.mkdir(parents=True, exist_ok=True)
     print(f"scenario {scenario.source}: {scenario.duration:g} s, {len(scenario.contacts)} contacts, effects "
           f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)
     if len(strategies) > 1:
         print(f"{len(strategies)} runs, {min(jobs, len(strategies))} at a time", flush=True)
-    results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True, analyse=True)
+    results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True, analyse=True,
+                             controller_backend=args.controller_backend)
     bags = results.bags
     interrupted = results.interrupted
     if interrupted:
@@ -289,6 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=None,
                    help="strategies run side by side, each in its own process (default: one per core; real "
                         "time: 1)")
+    p.add_argument("--controller-backend", default="auto", choices=["python", "native", "auto"],
+                   help="over ROS: the controller node's compute_backend (auto, the default: its C++ step where "
+                        "the native core can be built; python: the reference)")
     p.set_defaults(func=_cmd_experiment)
     p = sub.add_parser("info", help="summarise a bag like `ros2 bag info`")
     p.add_argument("bag", help="bag folder (with metadata.yaml) or .mcap file")

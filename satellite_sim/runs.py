@@ -96,7 +96,7 @@ def check_jobs(mode: str, jobs: int) -> None:
 
 
 def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progress: Any,
-             domain_id: int | None) -> Path:
+             domain_id: int | None, controller_backend: str = "auto") -> Path:
     if mode == "offline":
         from satellite_sim.experiment import configured_controller_gains, run_offline
 
@@ -104,7 +104,8 @@ def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progre
         return run_offline(scenario, strategy, bag_dir, gains=configured_controller_gains(), progress=progress)
     from satellite_sim.suite import run_suite
 
-    return run_suite(scenario, strategy, bag_dir, mode=mode, progress=progress, domain_id=domain_id)
+    return run_suite(scenario, strategy, bag_dir, mode=mode, progress=progress, domain_id=domain_id,
+                     controller_backend=controller_backend)
 
 
 def _analyse(scenario: Scenario, strategy: str, path: Path) -> tuple[dict[str, Any], Any] | None:
@@ -119,11 +120,11 @@ def _analyse(scenario: Scenario, strategy: str, path: Path) -> tuple[dict[str, A
 
 
 def _worker(scenario: Scenario, strategy: str, bag_dir: str, mode: str, domain_id: int | None,
-            reports: Any, analyse: bool = False) -> None:
+            reports: Any, analyse: bool = False, controller_backend: str = "auto") -> None:
     """A worker process: run one strategy, report progress and the outcome on ``reports``."""
     try:
         path = _run_one(scenario, strategy, Path(bag_dir), mode, lambda t: reports.put(("t", strategy, t)),
-                        domain_id)
+                        domain_id, controller_backend)
         reports.put(("done", strategy, (str(path), _analyse(scenario, strategy, path) if analyse else None)))
     except KeyboardInterrupt:
         reports.put(("interrupted", strategy, bag_dir))
@@ -170,8 +171,11 @@ class _Board:
 
 def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: str = "lockstep",
                    jobs: int | None = None, progress: bool = True, finalise_timeout: float = 300.0,
-                   analyse: bool = False) -> RunResults:
+                   analyse: bool = False, controller_backend: str = "auto") -> RunResults:
     """Run ``scenario`` once per strategy into ``out/<strategy>/``; see the module docstring.
+
+    ``controller_backend``: the suite's controller node's ``compute_backend`` (:func:`~satellite_sim.suite.run_suite`;
+    offline runs take their parts where the native core has them).
 
     ``jobs``: runs at the same time (``None``: :func:`default_jobs`). ``finalise_timeout``: wall seconds a worker
     is given after Ctrl-C to finalise its bag before it is terminated. ``analyse``: workers also return each
@@ -184,7 +188,8 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
     if jobs == 1 or len(strategies) == 1:
         for strategy in strategies:
             try:
-                results.bags[strategy] = _run_one(scenario, strategy, out / strategy, mode, progress, None)
+                results.bags[strategy] = _run_one(scenario, strategy, out / strategy, mode, progress, None,
+                                                  controller_backend)
             except KeyboardInterrupt:
                 results.interrupted = True
                 if (out / strategy).exists():
@@ -206,7 +211,8 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
         while pending and len(running) < jobs and interrupt_at is None:
             strategy = pending.pop(0)
             proc = ctx.Process(target=_worker, name=f"run-{strategy}",
-                               args=(scenario, strategy, str(out / strategy), mode, None, reports, analyse))
+                               args=(scenario, strategy, str(out / strategy), mode, None, reports, analyse,
+                                     controller_backend))
             proc.start()
             running[strategy] = proc
 
