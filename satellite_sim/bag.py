@@ -51,7 +51,6 @@ import bisect
 import importlib
 import importlib.util
 import io
-import itertools
 import json
 import operator
 import os
@@ -1658,9 +1657,28 @@ class Finding:
         return f"{self.topic}: {self.kind} {self.start_ns / NS:.3f}..{self.end_ns / NS:.3f} s: {self.detail}"
 
 
-def _time_base_findings(times: Mapping[str, list[int]]) -> list[Finding]:
-    """``time_base`` findings: the topics whose log times are on the other clock than most of the bag's messages."""
-    wall = {name: sum(t >= WALL_CLOCK_NS for t in ts) for name, ts in times.items()}
+def _log_times(path: str | os.PathLike[str], topics: list[str]) -> dict[str, Any]:
+    """The log times (ns, int64 arrays) of each topic of ``topics`` that has messages in the bag, any order.
+
+    As tables (:func:`read_tables`) where the bag allows, else message by message (and every topic so found).
+    """
+    tables = read_tables(path, topics, data=False) if topics else {}
+    times = {name: t.log_times for name, t in tables.items() if t is not None and t.log_times.size}
+    if not tables or any(t is None for t in tables.values()):
+        found: dict[str, list[int]] = {}
+        wanted = None if not tables else [name for name, t in tables.items() if t is None]
+        for topic, _, t_ns, _ in read_messages(path, topics=wanted, raw=True, log_time_order=False):
+            found.setdefault(topic, []).append(t_ns)
+        times.update({name: np.array(ts, dtype=np.int64) for name, ts in found.items()})
+    return times
+
+
+def _time_base_findings(times: Mapping[str, Any]) -> list[Finding]:
+    """``time_base`` findings: the topics whose log times are on the other clock than most of the bag's messages.
+
+    ``times``: topic -> its log times (ns, an int64 array, not empty).
+    """
+    wall = {name: int((ts >= WALL_CLOCK_NS).sum()) for name, ts in times.items()}
     n_wall = sum(wall.values())
     n_sim = sum(len(ts) for ts in times.values()) - n_wall
     if not n_wall or not n_sim:
@@ -1670,9 +1688,9 @@ def _time_base_findings(times: Mapping[str, list[int]]) -> list[Finding]:
     for name, ts in sorted(times.items()):
         odd = wall[name] if sim_majority else len(ts) - wall[name]
         if odd:
-            odd_ts = [t for t in ts if (t >= WALL_CLOCK_NS) == sim_majority]
+            odd_ts = ts[(ts >= WALL_CLOCK_NS) == sim_majority]
             clock, other = ("wall-clock", "simulated") if sim_majority else ("simulated", "wall-clock")
-            found.append(Finding(name, "time_base", min(odd_ts), max(odd_ts),
+            found.append(Finding(name, "time_base", int(odd_ts.min()), int(odd_ts.max()),
                                  f"{odd} of {len(ts)} log times are {clock} times in a bag of {other} time: a "
                                  "recorder or a node ran without use_sim_time in lockstep"))
     return found
@@ -1718,44 +1736,40 @@ def check_bag(path: str | os.PathLike[str], expected_rates: Mapping[str, float |
             findings.append(Finding("(bag)", "unreadable", info["end_ns"], info["end_ns"], warning))
     if info["message_count"] == 0:
         findings.append(Finding("(bag)", "empty", 0, 0, "no messages"))
-    times: dict[str, list[int]] = {}
-    for topic, _, t, _ in read_messages(path, raw=True, log_time_order=False):
-        times.setdefault(topic, []).append(t)
+    times = _log_times(path, list(info["topics"]))
     for name, rate in expected.items():
-        if rate is not None and not times.get(name):
+        if rate is not None and name not in times:
             findings.append(Finding(name, "missing", 0, 0, f"no messages (expected {rate:g} Hz)"))
     findings += _time_base_findings(times)
     for name, ts in sorted(times.items()):
         if name in expected and expected[name] is None:
             continue
-        ts.sort()
+        ts = np.sort(ts)
         if ts[0] < WALL_CLOCK_NS <= ts[-1]:  # this topic's own times on both clocks: no period to check
             continue
         if len(ts) < 2:
             continue
-        dts = [b - a for a, b in itertools.pairwise(ts)]
-        positive = sorted(d for d in dts if d > 0)
+        dts = np.diff(ts)
+        positive = np.sort(dts[dts > 0])
         if name in expected:
             period = NS / float(expected[name])  # type: ignore[arg-type]
-        elif positive:
-            period = float(positive[len(positive) // 2])
+        elif positive.size:
+            period = float(positive[positive.size // 2])
         else:
             continue
         rate = NS / period
-        for a, d in zip(ts, dts, strict=False):
-            if d > gap_factor * period:
-                findings.append(Finding(name, "gap", a, a + d,
-                                        f"{d / NS:.4f} s without a message (nominal period {period / NS:.4f} s)"))
+        for i in np.flatnonzero(dts > gap_factor * period).tolist():
+            a, d = int(ts[i]), int(dts[i])
+            findings.append(Finding(name, "gap", a, a + d,
+                                    f"{d / NS:.4f} s without a message (nominal period {period / NS:.4f} s)"))
         win = int(window_s * NS)
         need = rate_tolerance * rate * window_s
-        start, end = ts[0], ts[-1]
+        start, end = int(ts[0]), int(ts[-1])
         nwin = max(1, int((end - start) // win))
         # sparse window counts: a topic may span a huge range (e.g. one wall-clock stamp among simulated ones);
         # windows without any message lie inside a gap, which is reported above
-        counts: dict[int, int] = {}
-        for t in ts:
-            k = min(int((t - start) // win), nwin - 1)
-            counts[k] = counts.get(k, 0) + 1
+        windows, sizes = np.unique(np.minimum((ts - start) // win, nwin - 1), return_counts=True)
+        counts: dict[int, int] = dict(zip(windows.tolist(), sizes.tolist(), strict=True))
         keys = sorted(counts)
         i = 0
         while i < len(keys):

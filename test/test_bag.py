@@ -1115,3 +1115,43 @@ def test_read_tables_leaves_what_it_cannot_read_to_read_messages(bag, tmp_path):
     tables = read_tables(copy, ["/controller/manipulability", "/arm/joint_states"])
     assert tables["/controller/manipulability"] is None
     assert tables["/arm/joint_states"] is not None and tables["/arm/joint_states"].log_times.size == 60
+
+
+def test_check_bag_finds_the_same_reading_tables_or_messages(tmp_path):
+    """check_bag reads a finished bag's times as tables, an unfinished one's message by message: the same
+    findings (gaps, rate drops, the other clock, a topic of changing size read message by message in both)."""
+    from std_msgs.msg import String
+
+    from satellite_sim.bag import WALL_CLOCK_NS
+
+    def write(path: Path) -> BagWriter:
+        w = BagWriter(path, chunk_size=4096, flush_period=60.0)
+        for topic in ("/a", "/b", "/wall"):
+            w.add_topic(topic, "std_msgs/msg/Float64")
+        w.add_topic("/text", "std_msgs/msg/String")
+        data = serialize_message(Float64(data=1.0))
+        rng = np.random.default_rng(2)
+        for k in range(6000):
+            t = k * 1_000_000
+            if not (1000 < k < 1300) and not (3000 < k < 4500 and k % 3):  # a gap, then a rate drop
+                w.write("/a", data, t)
+            if k % 4 == 0 and rng.random() > 0.02:
+                w.write("/b", data, t)
+            if k % 100 == 0:  # every other one on the wall clock
+                w.write("/wall", data, t + (WALL_CLOCK_NS if k % 200 == 0 else 0))
+            if k % 10 == 0 and not 2000 < k < 2500:
+                w.write("/text", serialize_message(String(data="x" * (k % 7))), t)
+        w.flush()
+        return w
+
+    write(tmp_path / "finished").close()
+    unfinished = write(tmp_path / "unfinished")
+    try:
+        for rates in (None, {"/a": 1000.0, "/b": None, "/missing": 5.0}):
+            a = check_bag(tmp_path / "finished", expected_rates=rates)
+            b = [f for f in check_bag(tmp_path / "unfinished", expected_rates=rates) if f.topic != "(bag)"]
+            assert [f.kind for f in a].count("gap") >= 2 and "rate_drop" in {f.kind for f in a}
+            assert "time_base" in {f.kind for f in a} and any(f.topic == "/text" for f in a)
+            assert a == b
+    finally:
+        unfinished.close()
