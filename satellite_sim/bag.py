@@ -1458,6 +1458,9 @@ def read_tables(path: str | os.PathLike[str], topics: Iterable[str], keep: Calla
             return {t: None for t in names}
         summary = found[0]
         cids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in parts}
+        shared = {t for t in cids.values() if list(cids.values()).count(t) > 1}  # a topic of several channels:
+        failed |= shared  # message by message (read_messages merges them)
+        cids = {cid: t for cid, t in cids.items() if t not in shared}
         with open(f, "rb") as fh:
             if not cids or fh.seek(0, 2) == 0:
                 continue

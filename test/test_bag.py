@@ -1155,3 +1155,27 @@ def test_check_bag_finds_the_same_reading_tables_or_messages(tmp_path):
             assert a == b
     finally:
         unfinished.close()
+
+
+def test_read_tables_leaves_a_topic_of_two_channels_to_read_messages(tmp_path):
+    """A topic recorded on two channels (another type, as a bag of another recorder may hold): None, and the
+    others read as tables."""
+    from std_msgs.msg import Int64
+
+    path = tmp_path / "two"
+    with BagWriter(path) as bag:
+        bag.add_topic("/x", "std_msgs/msg/Float64")
+        bag.add_topic("/y", "std_msgs/msg/Float64")
+        for k in range(10):
+            bag.write("/x", serialize_message(Float64(data=float(k))), k)
+            bag.write("/y", serialize_message(Float64(data=float(k))), k)
+        # a second channel of /x, of another type (written as mcap would: a new channel record)
+        t = bag._topics["/x"]
+        text = message_definition("std_msgs/msg/Int64").encode()
+        schema = bag._register_schema("std_msgs/msg/Int64", "ros2msg", text)
+        cid = bag._register_channel("/x", schema, {"offered_qos_profiles": "", "topic_type_hash": ""})
+        bag._topics["/x_int"] = type(t)("/x_int", "std_msgs/msg/Int64", cid, [], "cdr")
+        bag.write("/x_int", serialize_message(Int64(data=7)), 20)
+    assert len([1 for topic, *_ in read_messages(path, topics=["/x"], raw=True)]) == 11
+    tables = read_tables(path, ["/x", "/y"])
+    assert tables["/x"] is None and tables["/y"].log_times.size == 10
