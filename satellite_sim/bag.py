@@ -48,6 +48,7 @@ with ``mcap``'s readers (tested in test/test_bag.py).
 from __future__ import annotations
 
 import bisect
+import collections
 import importlib
 import importlib.util
 import io
@@ -1458,7 +1459,7 @@ def read_tables(path: str | os.PathLike[str], topics: Iterable[str], keep: Calla
             return {t: None for t in names}
         summary = found[0]
         cids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in parts}
-        shared = {t for t in cids.values() if list(cids.values()).count(t) > 1}  # a topic of several channels:
+        shared = {t for t, k in collections.Counter(cids.values()).items() if k > 1}  # a topic of several channels:
         failed |= shared  # message by message (read_messages merges them)
         cids = {cid: t for cid, t in cids.items() if t not in shared}
         with open(f, "rb") as fh:

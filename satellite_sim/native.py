@@ -791,6 +791,13 @@ class NativeBaseStateEstimator(_CoreOwner):
         if self._call(self._handle, 1, float(t), pose, tw) == REFUSED:
             raise RuntimeError("the estimator core refused a base sample check_base_sample took")  # (a bug)
 
+    def _stepped(self, last_joint_t: float, last_wrench_t: float | None) -> None:
+        """After the offline loop's core fed samples up to ``last_joint_t`` and wrenches up to ``last_wrench_t``."""
+        self._last_joint_t = last_joint_t
+        if last_wrench_t is not None:
+            self._last_wrench_t = last_wrench_t
+        self._read = False
+
     # ------------------------------------------------------------------ output
     def _block(self) -> np.ndarray:
         if not self._read:
@@ -936,14 +943,12 @@ class NativeOfflineLoop:
         est, control, counts = self.estimator, self.control, self._counts
         done = self._run(plant._handle, est._handle, control._handle, control.law_parameters(), k0, contacts,
                          self._rows, self._ticks, held, counts)
-        if done:
-            plant._stepped(done, int(counts[5]))
-            est._last_joint_t = (k0 + done - 1) * plant.arm_dt
-            est._read = False
         ratio = plant.ratio
         tick_steps = np.arange(-(-k0 // ratio) * ratio, k0 + done, ratio)
-        if tick_steps.size:
-            est._last_wrench_t = int(tick_steps[-1]) * plant.arm_dt
+        if done:
+            plant._stepped(done, int(counts[5]))
+            est._stepped((k0 + done - 1) * plant.arm_dt,
+                         int(tick_steps[-1]) * plant.arm_dt if tick_steps.size else None)
         control.controller.count_steps(*(int(x) for x in counts[:5]))
         if counts[6]:
             what = "the estimator had no estimate" if counts[6] == _NO_ESTIMATE else \
@@ -963,10 +968,9 @@ def make_offline_loop(plant: object, estimator: object, control: object, backend
         raise ValueError(f"backend must be 'auto', 'native' or 'python', got {backend!r}")
     if backend == "python":
         return None
-    native = (isinstance(plant, NativeSplitPlant) and isinstance(estimator, NativeBaseStateEstimator)
-              and isinstance(control, NativeControlStep))
-    if not native:
+    try:
+        return NativeOfflineLoop(plant, estimator, control, block)  # type: ignore[arg-type]
+    except NativeUnavailableError:  # (not every part native)
         if backend == "native":
-            raise NativeUnavailableError("the native loop needs the native plant, estimator and control step")
+            raise
         return None
-    return NativeOfflineLoop(plant, estimator, control, block)  # type: ignore[arg-type]
