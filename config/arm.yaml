@@ -1,5 +1,5 @@
 # arm_node defaults (DESIGN.md "Parameters"). Floats are written with a decimal point (a YAML 5 is an int).
-# mode, rate, initial_*, effects, wait_for and contact_source are read-only (start-up).
+# mode, rate, initial_*, effects, wait_for, contact_source and clock_period are read-only (start-up).
 /**:
   ros__parameters:
     use_sim_time: false         # the clock master: it publishes /clock in lockstep and runs on the wall clock
@@ -22,3 +22,4 @@
     startup_timeout: 10.0
     start_delay: 0.5
     contact_source: auto        # auto | schedule | topic
+    clock_period: 0.004         # lockstep: s between two /clock samples, a whole number of steps (250 Hz)

@@ -7,16 +7,17 @@ satellite's coupling messages (the ``/sim/`` topics are listed in :mod:`satellit
 facility effect the arm applies is a read-only parameter (:data:`satellite_sim.effects.ARM_FIELDS`), defaulting to
 the ``effects`` preset's value.
 
-Lockstep (DESIGN.md protocol; this node is the clock master and publishes ``/clock`` after every step): at step
-``t`` (1 ms grid)
+Lockstep (DESIGN.md protocol; this node is the clock master and publishes ``/clock``, every ``clock_period``):
+at step ``t`` (1 ms grid)
 
 1. at a satellite tick (``t`` a multiple of the satellite period, when a satellite node takes part) wait for
    ``/sim/satellite_to_arm`` stamped ``t`` and re-anchor on it (``coupling_timeout``, for ``t = 0``
    ``startup_timeout`` if longer: then go on without it, counted);
 2. wait up to ``lockstep_timeout`` wall seconds for ``/arm/effort_cmd`` stamped ``t`` (a miss: zero torque,
    counted; no wait when nobody publishes effort commands, so the simulation advances without a controller);
-3. ``ArmPart.step(tau, contact(t))``, then publish ``/arm/joint_states`` and ``/clock`` stamped ``t + 1 ms``
-   (in that order: the joint state is what the controller waits for); the coupling sample of ``t + 1 ms`` goes
+3. ``ArmPart.step(tau, contact(t))``, then publish ``/arm/joint_states`` and, at a multiple of ``clock_period``
+   (every 4 ms by default), ``/clock`` stamped ``t + 1 ms`` (in that order: the joint state is what the
+   controller waits for); the coupling sample of ``t + 1 ms`` goes
    to ``/sim/arm_to_satellite`` with the other samples of the satellite period, in one message at the satellite
    tick (the satellite needs them only then; see ``_publish``).
 
@@ -71,6 +72,7 @@ from satellite_sim.satellite_node import (
     wait_for_graph,
     wrench_of,
 )
+from satellite_sim.topics import CLOCK_PERIOD, clock_steps
 from space_robot_control.cdr import JointStateCdr, serialize_clock, serialize_float64_multiarray
 from space_robot_control.ros_util import (
     QOS_CLOCK,
@@ -120,6 +122,9 @@ def _arm_specs() -> list[ParamSpec]:
         ParamSpec("contact_source", "auto", "auto (schedule in lockstep, topic in real time), schedule (the "
                   "latched /sim/contact_schedule evaluated at the plant time) or topic (newest /contact/wrench)",
                   choices=("auto", "schedule", "topic"), read_only=True),
+        ParamSpec("clock_period", CLOCK_PERIOD, "lockstep: publish /clock every this many simulated seconds, a "
+                  "whole number of steps (1 / rate); the ROS time of the nodes on /clock advances in these steps",
+                  lo=1e-6, hi=1.0, read_only=True, unit="s"),
     ]
 
 
@@ -132,6 +137,7 @@ class ArmNode(Node):
         p = self.params
         self.lockstep = p["mode"] == "lockstep"
         self.dt_ns = round(1e9 / p["rate"])
+        self.clock_every = clock_steps(p["clock_period"], 1.0 / p["rate"])
         self.effects, effects_text = declare_effects(self, p["effects"], p["effects_seed"], ARM_FIELDS)
         self.effects.delay_steps("torque_delay", self.dt_ns * 1e-9)
         source = p["contact_source"]
@@ -318,7 +324,7 @@ class ArmNode(Node):
                 self.js_pub.publish(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
             if not (self.lockstep and self.satellite_present):
                 self._publish_coupling()
-            if self.clock_pub is not None:  # last: nobody in the lockstep loop waits for it
+            if self.clock_pub is not None and part.steps % self.clock_every == 0:  # last: nobody here waits for it
                 self.clock_pub.publish(serialize_clock(stamp_ns))
             if step:  # with its messages: the final report counts the last step published
                 self.diag.tick()

@@ -20,11 +20,11 @@ plant applies (stamped with sim time, one per 1 ms step of a contact, each exact
 simulated seconds since the start (t = 0).
 
 Sim time costs little: the record need not be published at the instant of its step (the plant does not wait
-for it), so instead of waking for every ``/clock`` sample (1 kHz, two callbacks each: rclpy's time source and a
-ROS-time timer) the node sleeps :data:`SIM_POLL_PERIOD` wall seconds, takes the newest ``/clock`` sample (its own
-best-effort, depth-1 reader; rclpy's is dropped, :class:`~space_robot_control.ros_util.ClockFeed`) and publishes
-every grid step from the last one it published up to that time. Measured with ``bench/lockstep.py --modes
-suite``: see the README.
+for it), so instead of waking for every ``/clock`` sample (the arm node's ``clock_period``; two callbacks each:
+rclpy's time source and a ROS-time timer) the node sleeps :data:`SIM_POLL_PERIOD` wall seconds, takes the newest
+``/clock`` sample (its own best-effort, depth-1 reader; rclpy's is dropped,
+:class:`~space_robot_control.ros_util.ClockFeed`) and publishes every grid step from the last one it published up
+to that time. Measured with ``bench/lockstep.py --modes suite``: see the README.
 
 In real-time mode (``use_sim_time: false``) the schedule times count from the run's start: the header stamp of
 the first ``/arm/joint_states`` this node receives (``origin: run_start``; start this node before the arm, as

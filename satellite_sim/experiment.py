@@ -47,7 +47,7 @@ from satellite_sim.native import (
 )
 from satellite_sim.runs import SimRate, eta_text
 from satellite_sim.scenario import Scenario
-from satellite_sim.topics import TOPIC_TYPES
+from satellite_sim.topics import CLOCK_PERIOD, TOPIC_TYPES, clock_steps
 from space_robot_control.cdr import (
     JointStateCdr,
     StampedCdr,
@@ -197,6 +197,18 @@ def configured_controller_gains(overrides: dict[str, Any] | None = None) -> Cont
                                             str(path))
 
 
+def configured_clock_period() -> float:
+    """The ``clock_period`` the node suite's arm node runs with: the packaged ``config/arm.yaml``'s (s)."""
+    from satellite_sim.suite import CONFIG_FILES, config_dir
+
+    path = config_dir() / CONFIG_FILES["arm_node"]
+    value = controller_parameters_from_file(path, node="/arm_node").get("clock_period", CLOCK_PERIOD)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{path}: clock_period must be a number of seconds, got {value!r}")
+    clock_steps(float(value), ARM_DT)
+    return float(value)
+
+
 def run_custom_data(scenario: Scenario, strategy: str, mode: str, gains: ControllerGains) -> dict[str, str]:
     """The rosbag2 ``custom_data`` a run of this project writes into its bag: what produced it.
 
@@ -295,7 +307,8 @@ def _stamp(t_ns: int) -> tuple[int, int]:
 def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str],
                 robot: SpaceRobotModel | None = None, gains: ControllerGains | None = None,
                 progress: bool | ProgressSink = False, stop: Callable[[], bool] | None = None,
-                plant_backend: str = "auto", control_backend: str = "auto", loop_backend: str = "auto") -> Path:
+                plant_backend: str = "auto", control_backend: str = "auto", loop_backend: str = "auto",
+                clock_period: float = CLOCK_PERIOD) -> Path:
     """Run ``scenario`` under ``strategy`` without ROS and record the bag into ``bag_dir``; return its path.
 
     The same objects as the node suite, in the same order per 1 ms step: the arm's joint state stamped t (and
@@ -314,7 +327,9 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     ``loop_backend``: the loop's (:func:`satellite_sim.native.make_offline_loop`: ``"auto"`` takes the steps in
     blocks in C++ where the plant, estimator and control step are all native, and packs and writes each block's
     messages at once; ``"python"`` one step at a time; the bags hold the same messages, byte for byte,
-    ``test/test_native_loop.py``); the bag's ``run.loop`` says which ran.
+    ``test/test_native_loop.py``); the bag's ``run.loop`` says which ran. ``clock_period``: ``/clock`` is written
+    every this many simulated seconds, as the arm node publishes it (its parameter of that name; the CLI passes
+    ``config/arm.yaml``'s, :func:`configured_clock_period`).
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
@@ -330,6 +345,7 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
     # the nodes' own packers: the bag holds the bytes the nodes publish (zeroed CDR padding; rclpy's
     # serialize_message leaves the padding uninitialised, and the bag would differ from run to run)
     packers = _OfflinePackers(names, *plant.effects.odometry_covariances())  # (covariances as the satellite node's)
+    clock_every = packers.clock_every = clock_steps(clock_period, ARM_DT)
     js_cdr, odom_cdr, effort_cdr, wrench_cdr = packers.js, packers.odom, packers.effort, packers.wrench
     contact_cdr, vec3_cdr, pose_cdr = packers.contact, packers.vec3, packers.pose
     pose_cov, twist_cov = packers.pose_cov, packers.twist_cov
@@ -377,7 +393,8 @@ def run_offline(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[st
             t = k * ARM_DT
             sec, nsec = _stamp(t_ns)
             tick = k % ratio == 0
-            write("/clock", serialize_clock(t_ns), t_ns)
+            if k % clock_every == 0:
+                write("/clock", serialize_clock(t_ns), t_ns)
             js = plant.joint_state
             write("/arm/joint_states", js_cdr.pack(t_ns, js.position, js.velocity, js.effort), t_ns)
             estimator.add_joints(t, js.position, js.velocity)
@@ -444,6 +461,7 @@ class _OfflinePackers:
         self.pose = StampedCdr("world", 7)
         self.pose_cov = np.asarray(pose_cov, dtype=float)
         self.twist_cov = np.asarray(twist_cov, dtype=float)
+        self.clock_every = 1  # /clock at the steps that are a multiple of this
 
 
 def _active_contacts(scenario: Scenario, t: np.ndarray) -> np.ndarray:
@@ -474,8 +492,9 @@ def _record_block(writer: BagWriter, packers: _OfflinePackers, loop: NativeOffli
     was = np.concatenate(([in_contact], on[:-1]))
     sent = on | was  # while a contact lasts, and one zero wrench when it ends
     vec3 = packers.vec3
+    clock = stamps % (packers.clock_every * 1_000_000) == 0
     writer.write_batch([
-        ("/clock", clock_rows(stamps), stamps),
+        ("/clock", clock_rows(stamps[clock]), stamps[clock]),
         ("/arm/joint_states", packers.js.pack_rows(stamps, rows[:, lay["q"]], rows[:, lay["qd"]],
                                                    rows[:, lay["effort"]]), stamps),
         ("/satellite/odom", packers.odom.pack_rows(tick_stamps, odom), tick_stamps),

@@ -93,7 +93,15 @@ from satellite_sim.bag import (
 )
 from satellite_sim.topics import TOPIC_TYPES
 from space_robot_control.paths import use_dds_profile
-from space_robot_control.ros_util import LeanExecutor, ParamSpec, StopSignals, declare_parameters, drain, init_ros
+from space_robot_control.ros_util import (
+    ClockFeed,
+    LeanExecutor,
+    ParamSpec,
+    StopSignals,
+    declare_parameters,
+    drain,
+    init_ros,
+)
 
 #: Topics logged at the recorder's receive time (its ROS time: simulated time in lockstep) although they carry a
 #: header: every node stamps its ``/diagnostics`` with its own clock, and the simulator's clock master runs on the
@@ -213,6 +221,9 @@ class RecorderNode(Node):
         for name, mtype in self._explicit.items():
             if mtype is not None and name not in self._exclude:
                 self._subscribe(name, mtype, self._base_qos())
+        # Under use_sim_time, with /clock recorded: the ROS time from the /clock samples recorded, instead of rclpy's
+        # own /clock reader (a second reader of the same samples in this process, each one a second wake-up)
+        self._clock_feed = ClockFeed.detach(self) if "/clock" in self._subs else None
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -267,6 +278,7 @@ class RecorderNode(Node):
 
         first = [True]
         newest = self._newest_stamp
+        is_clock = topic == "/clock"
 
         def callback(data: bytes, info: dict[str, Any]) -> None:
             if first[0]:  # once per topic: store the publishers' offers before the MCAP channel is created
@@ -292,6 +304,8 @@ class RecorderNode(Node):
                     t = -1
                 if t > newest[0]:
                     newest[0] = t
+                if is_clock and t >= 0 and self._clock_feed is not None:
+                    self._clock_feed.set_ns(t)  # this node's ROS time, as rclpy's /clock reader would set it
             if t < 0:
                 t = max(clock.now().nanoseconds, newest[0])
             try:

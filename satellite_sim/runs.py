@@ -98,10 +98,11 @@ def check_jobs(mode: str, jobs: int) -> None:
 def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progress: Any,
              domain_id: int | None, controller_backend: str = "auto") -> Path:
     if mode == "offline":
-        from satellite_sim.experiment import configured_controller_gains, run_offline
+        from satellite_sim.experiment import configured_clock_period, configured_controller_gains, run_offline
 
-        # the gains of config/controller.yaml, as the suite's controller node runs with
-        return run_offline(scenario, strategy, bag_dir, gains=configured_controller_gains(), progress=progress)
+        # the gains of config/controller.yaml and the /clock period of config/arm.yaml, as the suite runs with
+        return run_offline(scenario, strategy, bag_dir, gains=configured_controller_gains(), progress=progress,
+                           clock_period=configured_clock_period())
     from satellite_sim.suite import run_suite
 
     return run_suite(scenario, strategy, bag_dir, mode=mode, progress=progress, domain_id=domain_id,

@@ -282,8 +282,8 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     def on_odom(msg: Odometry) -> None:  # real time: the first odometry marks the start of the run
         sim_time[0] = max(sim_time[0], 0.0)
 
-    # Lockstep: follow /clock (the arm node's, every 1 ms). Real time: no /clock; the 250 Hz odometry marks the
-    # start. Best effort, depth 1: the runner only needs the newest sample and must not slow the publishers.
+    # Lockstep: follow /clock (the arm node's, every clock_period: 4 ms). Real time: no /clock; the 250 Hz odometry
+    # marks the start. Best effort, depth 1: the runner only needs the newest sample and must not slow the publishers.
     best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
     if mode == "lockstep":
         node.create_subscription(Clock, "/clock", on_clock, best_effort)

@@ -23,3 +23,22 @@ TOPIC_TYPES: dict[str, str] = {
 """Topic -> type of every topic of DESIGN.md (plus ``/controller/target``, the controller's active target,
 latched, and ``/satellite/wrench_applied``, the base wrench the satellite applies: the command after its delay
 and saturation). The ``/sim/`` coupling topics are internal to the simulator and not listed."""
+
+CLOCK_PERIOD = 0.004
+"""s: how often the lockstep clock master (the arm node, its ``clock_period`` parameter; the offline runs alike)
+publishes ``/clock``: every satellite step (250 Hz, the facility's slowest loop), every 4th step of the arm. The
+nodes on ``/clock`` take their finer times from the stamps of what they handle (the controller and the satellite
+node do not read ``/clock`` at all; the recorder logs a stamped message at its stamp, the contact node publishes
+every 1 ms step up to the newest ``/clock``), and each sample wakes every reader (four in the suite):
+``bench/lockstep.py --clock-periods`` measures it."""
+
+
+def clock_steps(clock_period: float, dt: float) -> int:
+    """The steps of ``dt`` seconds from one ``/clock`` sample to the next, ``clock_period`` seconds apart.
+
+    Raises ``ValueError`` naming ``clock_period`` unless it is a positive whole number of steps.
+    """
+    n = round(clock_period / dt)
+    if n < 1 or abs(n * dt - clock_period) > 1e-9 * max(1.0, clock_period):
+        raise ValueError(f"clock_period {clock_period!r} s is not a whole number of steps of {dt!r} s (1 / rate)")
+    return n

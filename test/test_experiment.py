@@ -254,6 +254,11 @@ def test_offline_is_the_node_suite_with_a_scenario_of_its_own_effects(tmp_path, 
             assert len(a) >= 150 and set(a) <= set(b), topic  # the suite runs on a few steps after the duration
             worst = max(float(np.max(np.abs(a[t] - b[t]))) for t in a)
             assert worst <= 1e-11, (topic, run, worst)
+    # /clock every clock_period (config/arm.yaml: 4 ms), the offline runs as the arm node
+    clock = {name: [t for _, _, t, _ in read_messages(bag, topics=["/clock"], raw=True)]
+             for name, bag in (("offline", offline), ("suite", suite))}
+    assert clock["offline"] == list(range(0, 600_000_001, 4_000_000))
+    assert set(clock["offline"]) <= set(clock["suite"]) and all(t % 4_000_000 == 0 for t in clock["suite"])
     # the base got the command of one satellite step before (the facility's 4 ms delay), clipped to 100 N and to
     # this scenario's 5 N m per axis; the summary's base impulse is of that
     cmd, applied = _decoded(offline, "/satellite/wrench_cmd"), _decoded(offline, "/satellite/wrench_applied")

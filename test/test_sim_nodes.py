@@ -613,6 +613,8 @@ def test_bad_commands_are_dropped_counted_and_replaced_by_zero(ros):
         ("arm_node", "arm.yaml", ("-p", "initial_joint_positions:=[0.0, 2.5, 0.0, 0.0, 0.0, 0.0, 0.0]"),
          "joint limits"),
         ("arm_node", "arm.yaml", ("-p", "lockstep_timeout:=.inf"), "lockstep_timeout"),
+        ("arm_node", "arm.yaml", ("-p", "clock_period:=0.0025"), "clock_period 0.0025 s is not a whole number"),
+        ("arm_node", "arm.yaml", ("-p", "clock_period:=0.0"), "clock_period"),
         # the facility effects, each a parameter
         ("arm_node", "arm.yaml", ("-p", "torque_limit:=[1.0, 2.0]"), "torque_limit must have 7 values"),
         ("arm_node", "arm.yaml", ("-p", "torque_delay:=0.0015"), "not a whole multiple"),
@@ -643,7 +645,8 @@ RUN_TIME_CASES = {
                   ("coupling_timeout", float("inf"), "coupling_timeout"),
                   ("command_timeout", "soon", "type"),
                   ("initial_joint_positions", [0.0] * 7, "read-only"),
-                  ("contact_source", "topic", "read-only")],
+                  ("contact_source", "topic", "read-only"),
+                  ("clock_period", 0.001, "read-only")],
                  ("coupling_timeout", 3.0), ("command_timeout", 0.1)),
 }
 
