@@ -1,7 +1,8 @@
 """Lockstep and real-time speed of the node suite over ROS (run by hand; numbers in its output).
 
     python bench/lockstep.py [--modes sim,suite,realtime] [--sim-seconds 4] [--suite-seconds 6]
-                                           [--repeats 3] [--pyspy DIR]
+                             [--repeats 3] [--pyspy DIR] [--controller-backends auto] [--clock-periods ...]
+                             [--decodes fast]
 
 Modes (each repeated ``--repeats`` times; the median and the spread are printed):
 
@@ -15,12 +16,16 @@ Modes (each repeated ``--repeats`` times; the median and the spread are printed)
   share of the wall time.
 * ``suite``: the whole suite as the main job runs it (:func:`satellite_sim.suite.run_suite`: recorder_node,
   controller_node, contact_node, satellite_node, arm_node and the runner; ``--controller-backends python,auto``
-  compares the controller node's ``compute_backend`` values, run in turn), on ``config/scenarios/quick.yaml``
+  compares the controller node's ``compute_backend`` values, ``--clock-periods 0.001,0.004`` the arm node's
+  ``/clock`` period, ``--decodes full,fast`` the nodes' reading of their inputs (deserialized, or the simulator's
+  own layouts read without a message object: ``space_robot_control.cdr.TemplateDecoder``); every combination
+  is run in turn in each repeat), on ``config/scenarios/quick.yaml``
   cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
   the recorded ``/clock`` samples against their DDS source timestamps (MCAP publish time, system clock), from
   t = 0.5 s to the end; also the wall time of the whole run_suite() call (start-up and bag finalisation included),
   the CPU seconds per simulated second of the node processes (all five, start-up included), of the runner (this
-  process, which follows ``/clock``) and of each node in the steady state (4 wall s, 8 s after the start), and
+  process, which follows ``/clock``) and of each node in the steady state (4 wall s, 8 s after the start; and
+  ``steady_*``: from simulated 1 s to the end, sampled as the runner follows the simulated time), and
   the message counts of a few topics in the bag (one per simulated
   ms, one odometry per 4 ms: fewer means the recorder lost samples).
 * ``realtime``: arm_node and satellite_node alone in real-time mode: the achieved step rate, misses, and the
@@ -215,13 +220,38 @@ def run_sim(sim_seconds: float, profile: Path | None, client_kind: str = "rclpy"
             **{f"rss_{k}": v for k, v in rss.items()}}
 
 
-def run_suite_once(suite_seconds: float, profile: Path | None, controller_backend: str = "auto") -> dict[str, float]:
-    """One run of the whole suite (run_suite, as the main job); rate from the bag's /clock samples."""
+def _node_pids(tmp: Path) -> dict[str, int]:
+    """The suite's node processes (found by their command lines, which name the run's folder ``tmp``)."""
+    pids: dict[str, int] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if str(tmp) in cmd:
+            for n in ("recorder_node", "controller_node", "contact_node", "satellite_node", "arm_node"):
+                if f"__node:={n}" in cmd:
+                    pids[n] = int(d.name)
+    return pids
+
+
+def run_suite_once(suite_seconds: float, profile: Path | None, controller_backend: str = "auto",
+                   clock_period: float | None = None, decode: str = "fast") -> dict[str, float]:
+    """One run of the whole suite (run_suite, as the main job); rate from the bag's /clock samples.
+
+    ``clock_period``: the arm node's (None: its default); ``decode``: ``fast`` (the nodes read the simulator's own
+    layouts without a message object) or ``full`` (``SPACE_ROBOT_FAST_DECODE=0``: every input deserialized).
+    Besides the fixed window below, the CPU of each node from simulated 1 s to the end, sampled as the runner
+    follows the simulated time (``steady_*``, CPU s per simulated s, and their sum ``steady_total``).
+    """
     import dataclasses
     import threading
 
     from mcap.reader import make_reader
 
+    import satellite_sim.suite as suite_module
     from satellite_sim.scenario import load_scenario
     from satellite_sim.suite import run_suite
 
@@ -233,18 +263,7 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
 
     def watch() -> None:  # py-spy the node processes once they run (found by their command lines)
         time.sleep(8.0)
-        pids: dict[str, int] = {}
-        for d in Path("/proc").iterdir():
-            if not d.name.isdigit():
-                continue
-            try:
-                cmd = (d / "cmdline").read_bytes().decode(errors="replace")
-            except OSError:
-                continue
-            if str(tmp) in cmd:
-                for n in ("recorder_node", "controller_node", "contact_node", "satellite_node", "arm_node"):
-                    if f"__node:={n}" in cmd:
-                        pids[n] = int(d.name)
+        pids = _node_pids(tmp)
         if profile is not None and not stop_watch.is_set():
             print(f"py-spy on {sorted(pids)}", flush=True)
             spies.extend(pyspy(pids, profile))
@@ -259,9 +278,42 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
     th.start()
     import resource
 
+    steady: dict[str, tuple[float, dict[str, float]]] = {}
+    steady_pids: dict[str, int] = {}
+
+    def progress(t: float) -> None:  # the runner's report of the simulated time: sample the nodes' CPU
+        if t < 1.0:
+            return
+        if not steady_pids:
+            steady_pids.update(_node_pids(tmp))
+        try:
+            snap = (t, {n: cpu_s(p) for n, p in steady_pids.items()})
+        except OSError:  # a node already gone (the end)
+            return
+        steady.setdefault("first", snap)
+        steady["last"] = snap
+
+    original = suite_module.scenario_parameters
+
+    def parameters(*args: object, **kwargs: object) -> dict:
+        params = original(*args, **kwargs)  # type: ignore[arg-type]
+        if clock_period is not None:
+            params["arm_node"]["clock_period"] = float(clock_period)
+        return params
+
+    old_decode = os.environ.get("SPACE_ROBOT_FAST_DECODE")
+    os.environ["SPACE_ROBOT_FAST_DECODE"] = "0" if decode == "full" else "1"  # the nodes inherit it
+    suite_module.scenario_parameters = parameters
     r0s, r0c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.monotonic()
-    run_suite(scenario, "com_control", bag, controller_backend=controller_backend)
+    try:
+        run_suite(scenario, "com_control", bag, controller_backend=controller_backend, progress=progress)
+    finally:
+        suite_module.scenario_parameters = original
+        if old_decode is None:
+            os.environ.pop("SPACE_ROBOT_FAST_DECODE", None)
+        else:
+            os.environ["SPACE_ROBOT_FAST_DECODE"] = old_decode
     total_wall = time.monotonic() - w0
     r1s, r1c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_runner = (r1s.ru_utime + r1s.ru_stime) - (r0s.ru_utime + r0s.ru_stime)
@@ -288,7 +340,10 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
     last_ms = int(sim[-1] // 1_000_000)
     # in the bag: one joint state, effort command and telemetry sample per simulated ms (t = 0 .. last), one
     # odometry per 4 ms; fewer means the recorder lost samples (a reader that fell more than a history behind)
+    (t0, c0), (t1, c1) = steady.get("first", (0.0, {})), steady.get("last", (0.0, {}))
+    per_node = {n: (c1[n] - c0[n]) / (t1 - t0) for n in c0 if n in c1} if t1 > t0 else {}
     return {"rate": float(rate), "sim": float(sim[-1]) * 1e-9, "wall_total": total_wall,
+            "steady_total": sum(per_node.values()), **{f"steady_{n}": v for n, v in sorted(per_node.items())},
             "cpu_s_per_sim_s_nodes": cpu_nodes / (sim[-1] * 1e-9),
             "cpu_s_per_sim_s_runner": cpu_runner / (sim[-1] * 1e-9),
             **{f"cpu_s_per_sim_s_{n}": v / rate for n, v in sorted(busy.items())}, "expected_per_ms": last_ms + 1,
@@ -364,6 +419,10 @@ def _main() -> None:
     ap.add_argument("--pyspy-suite", type=Path, default=None, help="py-spy the nodes of the first suite run")
     ap.add_argument("--controller-backends", default="auto", help="suite mode: the controller node's "
                     "compute_backend, or several (e.g. python,auto) taken in turn in each repeat")
+    ap.add_argument("--clock-periods", default=None, help="suite mode: the arm node's clock_period (s), or "
+                    "several (e.g. 0.001,0.004) taken in turn; default: the node's")
+    ap.add_argument("--decodes", default="fast", help="suite mode: fast (the nodes read the simulator's own "
+                    "layouts without a message object) and/or full (SPACE_ROBOT_FAST_DECODE=0), in turn")
     a = ap.parse_args()
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -378,14 +437,19 @@ def _main() -> None:
             for f in sorted(a.pyspy.glob("*/*.txt")):
                 print(summarize_pyspy(f))
     if "suite" in modes:
-        backends = a.controller_backends.split(",")
-        by_backend: dict[str, list[dict[str, float]]] = {b: [] for b in backends}
+        variants = [(b, c, d) for b in a.controller_backends.split(",")
+                    for c in ([None] if a.clock_periods is None else [float(x) for x in a.clock_periods.split(",")])
+                    for d in a.decodes.split(",")]
+        by_variant: dict[tuple, list[dict[str, float]]] = {v: [] for v in variants}
         for i in range(a.repeats):
-            for b in backends:  # in turn: only numbers taken side by side compare
-                by_backend[b].append(run_suite_once(a.suite_seconds, a.pyspy_suite if i == 0 else None, b))
-        for b, runs in by_backend.items():
+            for v in variants:  # in turn: only numbers taken side by side compare
+                by_variant[v].append(run_suite_once(a.suite_seconds, a.pyspy_suite if i == 0 else None, *v))
+        for (b, c, d), runs in by_variant.items():
+            steady = sorted(r["steady_total"] for r in runs)
             _report(f"lockstep, full suite (recorder, controller, contact, satellite, arm), {a.suite_seconds:g} "
-                    f"sim s, controller compute_backend {b}", runs)
+                    f"sim s, controller compute_backend {b}, clock_period {c if c is not None else 'default'}, "
+                    f"decode {d}; all nodes from 1 s on, CPU s per sim s: median {statistics.median(steady):.3f} "
+                    f"(each: {', '.join(f'{x:.3f}' for x in steady)})", runs)
         if a.pyspy_suite is not None:
             for f in sorted(a.pyspy_suite.glob("*.txt")):
                 print(summarize_pyspy(f))

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -73,7 +74,14 @@ from satellite_sim.satellite_node import (
     wrench_of,
 )
 from satellite_sim.topics import CLOCK_PERIOD, clock_steps
-from space_robot_control.cdr import JointStateCdr, serialize_clock, serialize_float64_multiarray
+from space_robot_control.cdr import (
+    JointStateCdr,
+    effort_command_cdr,
+    float64_multiarray_values,
+    serialize_clock,
+    serialize_float64_multiarray,
+    template_decoder,
+)
 from space_robot_control.ros_util import (
     QOS_CLOCK,
     QOS_COUPLING,
@@ -160,9 +168,9 @@ class ArmNode(Node):
         self.js_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, QOS_PUB)
         self.a2s_pub = self.create_publisher(Float64MultiArray, ARM_TO_SAT_TOPIC, QOS_COUPLING)
         self.clock_pub = self.create_publisher(Clock, "/clock", QOS_CLOCK) if self.lockstep else None
-        self.effort_sub = self.create_subscription(JointState, EFFORT_CMD_TOPIC, self._on_effort, QOS_SUB)
+        self.effort_sub = self.create_subscription(JointState, EFFORT_CMD_TOPIC, self._on_effort, QOS_SUB, raw=True)
         self.s2a_sub = self.create_subscription(Float64MultiArray, SAT_TO_ARM_TOPIC, self._on_satellite,
-                                                QOS_COUPLING)
+                                                QOS_COUPLING, raw=True)
         self.create_subscription(Float64MultiArray, SAT_CONFIG_TOPIC, self._on_config, QOS_LATCHED)
         self.create_subscription(Float64MultiArray, SCHEDULE_TOPIC, self._on_schedule, QOS_LATCHED)
         self.create_subscription(WrenchStamped, CONTACT_TOPIC, self._on_contact, QOS_SUB)
@@ -179,6 +187,10 @@ class ArmNode(Node):
         self.executor_ = LeanExecutor()
         self.executor_.add_node(self)
         self._js_cdr = JointStateCdr("", self.joint_names)
+        # the commands of a controller that publishes as ours does (names in model order, no positions or
+        # velocities) are read without a message object; any other well-formed command is deserialized
+        effort = effort_command_cdr(self.joint_names)
+        self._effort_decoder = template_decoder(lambda v: effort.pack_array(0, 0, v), len(self.joint_names))
         self._a2s_batch: list[np.ndarray] = []  # lockstep: the samples since the last satellite tick
         self._was_timed_out = False
         self.stamp_base_ns = 0
@@ -215,9 +227,19 @@ class ArmNode(Node):
             out[self._index[name]] = value
         return out, ""
 
-    def _on_effort(self, msg: JointState) -> None:
+    def _on_effort(self, data: bytes) -> None:
+        """An effort command (raw CDR): the fast path for our controller's layout, else deserialized and parsed."""
         self.received += 1
         try:
+            fast = self._effort_decoder.decode(data)
+            if fast is not None:  # the names are the model's, in its order (see TemplateDecoder)
+                sec, nanosec, tau = fast
+                if not np.isfinite(tau).all():
+                    self._drop("dropped_effort_cmd", "effort_cmd with NaN/inf")
+                    return
+                self.cmd_inbox.put(sec * 1_000_000_000 + nanosec, tau)
+                return
+            msg = deserialize_message(data, JointState)
             tau, reason = self.parse_effort(msg)
             if tau is None:
                 self._drop("dropped_effort_cmd", reason)
@@ -226,10 +248,13 @@ class ArmNode(Node):
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_effort_cmd", f"malformed effort_cmd ({exc})")
 
-    def _on_satellite(self, msg: Float64MultiArray) -> None:
+    def _on_satellite(self, raw: bytes) -> None:
         self.received += 1
         try:
-            m = SatelliteToArm.from_array(np.asarray(msg.data, dtype=float))
+            data = float64_multiarray_values(raw)  # the satellite node's own layout, else deserialized
+            if data is None:
+                data = np.asarray(deserialize_message(raw, Float64MultiArray).data, dtype=float)
+            m = SatelliteToArm.from_array(data)
             self.sat_inbox.put(round(m.t * 1e9), m)
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_coupling", f"bad {SAT_TO_ARM_TOPIC} message ({exc})")

@@ -63,6 +63,7 @@ import pinocchio as pin
 from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray
 
 from satellite_sim.effects import (
@@ -76,7 +77,13 @@ from satellite_sim.effects import (
     with_parameter_values,
 )
 from satellite_sim.plant import ArmPart, ArmToSatellite, SatellitePart
-from space_robot_control.cdr import StampedCdr, odometry_cdr, serialize_float64_multiarray
+from space_robot_control.cdr import (
+    StampedCdr,
+    float64_multiarray_values,
+    odometry_cdr,
+    serialize_float64_multiarray,
+    template_decoder,
+)
 from space_robot_control.model import SpaceRobotModel
 from space_robot_control.ros_util import (
     QOS_COUPLING,
@@ -301,8 +308,12 @@ class SatelliteNode(Node):
         self._applied_cdr = StampedCdr("base_link", 6)
         self.s2a_pub = self.create_publisher(Float64MultiArray, SAT_TO_ARM_TOPIC, QOS_COUPLING)
         self.config_pub = self.create_publisher(Float64MultiArray, SAT_CONFIG_TOPIC, QOS_LATCHED)
-        self.create_subscription(WrenchStamped, WRENCH_CMD_TOPIC, self._on_wrench, QOS_SUB)
-        self.create_subscription(Float64MultiArray, ARM_TO_SAT_TOPIC, self._on_arm, QOS_COUPLING)
+        # raw CDR: the layouts of our controller and arm node are read without a message object (the fast path of
+        # cdr.TemplateDecoder and cdr.float64_multiarray_values); anything else is deserialized and checked
+        wrench = StampedCdr("base_link", 6)
+        self._wrench_decoder = template_decoder(lambda v: wrench.pack_array(0, 0, v), 6)
+        self.create_subscription(WrenchStamped, WRENCH_CMD_TOPIC, self._on_wrench, QOS_SUB, raw=True)
+        self.create_subscription(Float64MultiArray, ARM_TO_SAT_TOPIC, self._on_arm, QOS_COUPLING, raw=True)
         self.cmd_inbox = StampedInbox()
         self.cmd_publishers = PublisherCount(self, WRENCH_CMD_TOPIC)
         self.received = 0  # messages taken by the callbacks (for drain())
@@ -345,9 +356,19 @@ class SatelliteNode(Node):
         self.diag.count(key)
         self.get_logger().warning(f"dropped: {reason}", throttle_duration_sec=1.0)
 
-    def _on_wrench(self, msg: WrenchStamped) -> None:
+    def _on_wrench(self, data: bytes) -> None:
+        """A base wrench command (raw CDR): the fast path for our controller's layout, else deserialized."""
         self.received += 1
         try:
+            fast = self._wrench_decoder.decode(data)
+            if fast is not None:  # frame base_link (see cdr.TemplateDecoder)
+                sec, nanosec, w = fast
+                if not np.isfinite(w).all():
+                    self._drop("dropped_wrench_cmd", "wrench_cmd with NaN/inf")
+                    return
+                self.cmd_inbox.put(sec * 1_000_000_000 + nanosec, w)
+                return
+            msg = deserialize_message(data, WrenchStamped)
             if msg.header.frame_id not in ("base_link", ""):
                 self._drop("dropped_wrench_cmd", f"wrench_cmd in frame '{msg.header.frame_id}', expected base_link")
                 return
@@ -359,11 +380,13 @@ class SatelliteNode(Node):
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_wrench_cmd", f"malformed wrench_cmd ({exc})")
 
-    def _on_arm(self, msg: Float64MultiArray, info: dict[str, Any]) -> None:
-        """One /sim/arm_to_satellite message; ``info``: its MessageInfo (two arguments: rclpy passes it)."""
+    def _on_arm(self, raw: bytes, info: dict[str, Any]) -> None:
+        """One /sim/arm_to_satellite message (raw CDR); ``info``: its MessageInfo (two arguments: rclpy passes it)."""
         self.received += 1
         try:
-            data = np.asarray(msg.data, dtype=float)
+            data = float64_multiarray_values(raw)
+            if data is None:  # not the arm node's own layout
+                data = np.asarray(deserialize_message(raw, Float64MultiArray).data, dtype=float)
             size = ArmToSatellite.SIZE
             if data.size == 0 or data.size % size:
                 raise ValueError(f"{data.size} values, expected a multiple of {size}")

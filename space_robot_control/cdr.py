@@ -19,13 +19,15 @@ PoseStamped, WrenchStamped, Odometry, a JointState command) and :class:`JointSta
 as :class:`CdrWriter` with only the stamp and the doubles written per message (their ``pack_rows``,
 :func:`clock_rows` and :func:`float64_rows` pack many messages at once, into the rows of a byte table);
 decoders of the stamped layouts (``stamped_doubles_decoder``, ``float64_decoder``) that read bag payloads without
-a message object.
+a message object; and the nodes' fast path for their inputs, :class:`TemplateDecoder` (a message laid out as one
+of the packers lays it out: its stamp and doubles) and :func:`float64_multiarray_values`.
 ``test/test_cdr.py`` checks every packer byte for byte against :class:`CdrWriter` and field by field against
 rclpy's ``serialize_message``/``deserialize_message``. No rclpy import: the offline runner uses it too.
 """
 
 from __future__ import annotations
 
+import os
 import struct
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -143,6 +145,7 @@ def serialize_wrench_stamped(stamp_ns: int, frame_id: str, wrench: Any) -> bytes
 
 
 _CDR_LE = b"\x00\x01\x00\x00"
+_MULTIARRAY_HEAD = _CDR_LE + b"\x00" * 8  # no dimension, data_offset 0
 _STAMP = struct.Struct("<iI")
 _SEQ_HEAD = struct.Struct("<III")
 
@@ -380,3 +383,86 @@ def float64_decoder(data: bytes) -> float:
         return struct.unpack_from("<d", data, 4)[0]
     except struct.error as exc:
         raise ValueError(f"CDR bytes too short for a Float64: {exc}") from exc
+
+
+FAST_DECODE = os.environ.get("SPACE_ROBOT_FAST_DECODE", "1") != "0"
+"""The nodes' fast path for inputs in the simulator's own layouts (:class:`TemplateDecoder`,
+:func:`float64_multiarray_values`); ``SPACE_ROBOT_FAST_DECODE=0`` turns it off: every input is deserialized and
+checked field by field (the reference path; ``bench/lockstep.py --decodes fast,full`` compares the two)."""
+
+
+class TemplateDecoder:
+    """The stamp and the doubles of a message whose other bytes are those of a template, or None: a node's fast path.
+
+    A node's inputs come from the project's own packers (a fixed layout: one type, fixed strings, zeroed padding).
+    ``template`` is one such message and ``value_offsets`` the byte offsets of its doubles (see
+    :func:`template_decoder`). A message *matches* when it has the template's size and every byte but the stamp's
+    (bytes 4-12) and the doubles' is the template's: the encapsulation (little endian), ``frame_id``, names,
+    sequence lengths and padding. Its fields are then the template's, but for the stamp and those doubles, so
+    :meth:`decode` gives what a full deserialization gives, in about 3 us instead of 100-120 us (a JointState
+    here, ``rclpy.serialization.deserialize_message``). Anything else (another frame or joint order, big endian,
+    padding that is not zero, another publisher's extra fields) gives None: the caller deserializes the message
+    and checks it field by field. ``test/test_cdr.py`` checks both.
+    """
+
+    def __init__(self, template: bytes, value_offsets: Sequence[int]) -> None:
+        size = len(template)
+        offsets = np.asarray(value_offsets, dtype=np.int64)
+        if offsets.size == 0 or np.any((offsets - 4) % 8) or offsets.min() < 12 or offsets.max() + 8 > size:
+            raise ValueError(f"value offsets {offsets.tolist()} are not 8-aligned doubles after the stamp in "
+                             f"{size} bytes")
+        fixed = np.ones(size, dtype=bool)
+        fixed[4:12] = False  # the stamp
+        for at in offsets.tolist():
+            fixed[at : at + 8] = False
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], fixed.astype(np.int8), [0]))))
+        self._segments = [(int(a), int(b), bytes(template[a:b])) for a, b in zip(edges[::2], edges[1::2],
+                                                                                 strict=True)]
+        self.size = size
+        self._words = (size - 4) // 8
+        self._index = (offsets - 4) // 8
+
+    def decode(self, data: bytes) -> tuple[int, int, np.ndarray] | None:
+        """``(sec, nanosec, doubles)`` of a matching message (a new float64 array, in ``value_offsets`` order)."""
+        if len(data) != self.size or not FAST_DECODE:
+            return None
+        for a, b, ref in self._segments:
+            if data[a:b] != ref:
+                return None
+        sec, nanosec = _STAMP.unpack_from(data, 4)
+        return sec, nanosec, np.frombuffer(data, dtype="<f8", count=self._words, offset=4)[self._index]
+
+
+def template_decoder(pack: Callable[[np.ndarray], bytes], n: int) -> TemplateDecoder:
+    """A :class:`TemplateDecoder` for what ``pack(values)`` makes of ``n`` doubles.
+
+    E.g. ``pack = lambda v: StampedCdr(...).pack_array(0, 0, v)``. The doubles are found by packing marker values,
+    each of which must appear exactly once.
+    """
+    markers = np.array([(1.0 + (i + 1) * 2.0**-30) * 2.0**600 for i in range(n)])
+    data = pack(markers)
+    offsets = []
+    for m in markers.tolist():
+        b = struct.pack("<d", m)
+        at = data.find(b)
+        if at < 0 or data.find(b, at + 1) >= 0:
+            raise ValueError(f"marker {m!r} found {'not' if at < 0 else 'more than once'} in the packed template")
+        offsets.append(at)
+    return TemplateDecoder(data, offsets)
+
+
+def float64_multiarray_values(data: bytes) -> np.ndarray | None:
+    """The data of a std_msgs/Float64MultiArray laid out as :func:`serialize_float64_multiarray` writes it, or None.
+
+    That layout: little endian, an empty ``layout`` (no dimension, ``data_offset`` 0), zeroed padding, nothing after
+    the data. Anything else (dimensions, big endian, another serializer's padding) gives None: the caller
+    deserializes the message. The nodes' fast path for the ``/sim/`` coupling messages (a new float64 array).
+    """
+    if len(data) < 16 or data[:12] != _MULTIARRAY_HEAD or not FAST_DECODE:
+        return None
+    (n,) = struct.unpack_from("<I", data, 12)
+    if n == 0:
+        return np.empty(0) if len(data) == 16 else None
+    if len(data) != 20 + 8 * n or data[16:20] != b"\x00\x00\x00\x00":
+        return None
+    return np.frombuffer(data, dtype="<f8", count=n, offset=20).copy()

@@ -89,14 +89,23 @@ from dataclasses import asdict, fields
 from typing import Any
 
 import numpy as np
+from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from space_robot_control.cdr import StampedCdr, effort_command_cdr, serialize_float64
+from space_robot_control.cdr import (
+    JointStateCdr,
+    StampedCdr,
+    effort_command_cdr,
+    odometry_cdr,
+    serialize_float64,
+    template_decoder,
+)
 from space_robot_control.control import QUAT_TOLERANCE, STRATEGIES, ControllerGains, WorkspaceFixationController
 from space_robot_control.estimation import BaseStateEstimator
 from space_robot_control.model import SpaceRobotModel, SpaceRobotState
@@ -297,8 +306,15 @@ class ControllerNode(Node):
 
         for key in COUNTERS:  # every counter is in the diagnostics from the start, at 0
             self.diag.count(key, 0)
-        self.create_subscription(JointState, "/arm/joint_states", self._on_joint_state, QOS_SUB)
-        self.create_subscription(Odometry, "/satellite/odom", self._on_odom, QOS_SUB)
+        # raw CDR: the simulator's own layouts are read without a message object (cdr.TemplateDecoder, ~3 us
+        # instead of 100-150 us per message here); any other well-formed message is deserialized and checked
+        js = JointStateCdr("", self._names)
+        self._js_decoder = template_decoder(lambda v: js.pack(0, v[:self.n], v[self.n:2 * self.n], v[2 * self.n:]),
+                                            3 * self.n)
+        odom = odometry_cdr(WORLD_FRAME, BASE_FRAME)
+        self._odom_decoder = template_decoder(lambda v: odom.pack_array(0, 0, v), 85)
+        self.create_subscription(JointState, "/arm/joint_states", self._on_joint_state, QOS_SUB, raw=True)
+        self.create_subscription(Odometry, "/satellite/odom", self._on_odom, QOS_SUB, raw=True)
         self.create_subscription(PoseStamped, "/controller/target_pose", self._on_target_pose, QOS_SUB)
         # lockstep with use_sim_time: the ROS time is the newest state's stamp, not /clock (see _advance_clock)
         self._clock_feed = ClockFeed.detach(self) if self.mode == "lockstep" else None
@@ -408,13 +424,47 @@ class ControllerNode(Node):
         pos, vel = msg.position, msg.velocity
         if len(pos) != n or len(vel) != n:
             return f"{len(pos)} positions and {len(vel)} velocities, expected {n} of each"
-        if not math.isfinite(sum(pos) + sum(vel)):  # NaN and inf propagate into the sum
-            return "non-finite joint position or velocity"
         q = np.array(pos, dtype=float)
         qd = np.array(vel, dtype=float)
         if perm is not None:
             q, qd = q[perm], qd[perm]
+        return self._joint_arrays(q, qd)
+
+    @staticmethod
+    def _joint_arrays(q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray] | str:
+        if not (np.isfinite(q).all() and np.isfinite(qd).all()):
+            return "non-finite joint position or velocity"
         return q, qd
+
+    def _decode_joint_state(self, data: bytes) -> tuple[Any, tuple[np.ndarray, np.ndarray] | str] | None:
+        """``(stamp, parsed)`` of a joint state's raw CDR (parsed: the arrays, or why they are refused).
+
+        None (counted as dropped) for bytes that are no JointState at all.
+        """
+        fast = self._js_decoder.decode(data)
+        if fast is not None:  # the model's names in its order, no frame (see cdr.TemplateDecoder)
+            sec, nanosec, v = fast
+            n = self.n
+            return TimeMsg(sec=sec, nanosec=nanosec), self._joint_arrays(v[:n], v[n : 2 * n])
+        try:
+            msg = deserialize_message(data, JointState)
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("joint_states", f"not a sensor_msgs/JointState ({exc})")
+            return None
+        return msg.header.stamp, self._parse_joints(msg)
+
+    def _decode_odom(self, data: bytes) -> tuple[Any, tuple[np.ndarray, np.ndarray, np.ndarray] | str] | None:
+        """``(stamp, parsed)`` of an odometry's raw CDR, as :meth:`_decode_joint_state`."""
+        fast = self._odom_decoder.decode(data)
+        if fast is not None:  # frames world and base_link (see cdr.TemplateDecoder)
+            sec, nanosec, v = fast
+            return TimeMsg(sec=sec, nanosec=nanosec), self._odom_values((*v[:7].tolist(), *v[43:49].tolist()))
+        try:
+            msg = deserialize_message(data, Odometry)
+        except Exception as exc:  # noqa: BLE001 - no message may crash the node
+            self._drop("odom", f"not a nav_msgs/Odometry ({exc})")
+            return None
+        return msg.header.stamp, self._parse_odom(msg)
 
     @staticmethod
     def _parse_odom(msg: Odometry) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str:
@@ -426,24 +476,32 @@ class ControllerNode(Node):
         p, o = pose.position, pose.orientation
         tw = msg.twist.twist
         lin, ang = tw.linear, tw.angular
-        vals = (p.x, p.y, p.z, o.x, o.y, o.z, o.w, lin.x, lin.y, lin.z, ang.x, ang.y, ang.z)
+        return ControllerNode._odom_values((p.x, p.y, p.z, o.x, o.y, o.z, o.w, lin.x, lin.y, lin.z, ang.x, ang.y,
+                                            ang.z))
+
+    @staticmethod
+    def _odom_values(vals: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str:
+        """Position, unit quaternion and twist from the 13 floats ``p, quat (x, y, z, w), [v; w]``, or why not."""
         if not math.isfinite(sum(vals)):
             return "non-finite odometry"
-        norm = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
+        x, y, z, w = vals[3:7]
+        norm = math.sqrt(x * x + y * y + z * z + w * w)
         if abs(norm - 1.0) > QUAT_TOLERANCE:
             return f"odometry quaternion norm {norm:.6g}, expected 1"
         inv = 1.0 / norm
-        return (np.array(vals[:3]), np.array((o.x * inv, o.y * inv, o.z * inv, o.w * inv)),
-                np.array(vals[7:]))
+        return np.array(vals[:3]), np.array((x * inv, y * inv, z * inv, w * inv)), np.array(vals[7:])
 
     def _drop(self, topic: str, reason: str) -> None:
         self.diag.count(f"dropped_{topic}")
         self.get_logger().warning(f"dropped a malformed /{topic} message: {reason}", throttle_duration_sec=1.0)
 
     # ================================================================== callbacks
-    def _on_joint_state(self, msg: JointState) -> None:
+    def _on_joint_state(self, data: bytes) -> None:
         t_in = self._perf()
-        stamp = msg.header.stamp
+        decoded = self._decode_joint_state(data)
+        if decoded is None:
+            return
+        stamp, parsed = decoded
         t = stamp.sec * 1_000_000_000 + stamp.nanosec
         if self._seen_joint_ns is not None and t <= self._seen_joint_ns:
             if t == self._seen_joint_ns:
@@ -454,7 +512,6 @@ class ControllerNode(Node):
         self._advance_clock(t, stamp)
         if self._first_ns is None:
             self._first_ns = t
-        parsed = self._parse_joints(msg)
         if isinstance(parsed, str):
             self._drop("joint_states", parsed)
             if self.mode == "realtime":
@@ -481,9 +538,12 @@ class ControllerNode(Node):
             self._feed_joints(waiting)
         self._step(t, t_in)
 
-    def _on_odom(self, msg: Odometry) -> None:
+    def _on_odom(self, data: bytes) -> None:
         t_in = self._perf()
-        stamp = msg.header.stamp
+        decoded = self._decode_odom(data)
+        if decoded is None:
+            return
+        stamp, parsed = decoded
         t = stamp.sec * 1_000_000_000 + stamp.nanosec
         if self._seen_odom_ns is not None and t <= self._seen_odom_ns:
             if t == self._seen_odom_ns:
@@ -494,7 +554,6 @@ class ControllerNode(Node):
         self._advance_clock(t, stamp)
         if self._first_ns is None:
             self._first_ns = t
-        parsed = self._parse_odom(msg)
         if isinstance(parsed, str):
             self._drop("odom", parsed)
             if self.mode == "realtime":

@@ -175,3 +175,78 @@ def test_rows_refuse_what_does_not_fit():
         cdr.JointStateCdr("", ["a", "b"]).pack_rows(np.arange(3), np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 2)))
     with pytest.raises(ValueError, match="vector"):
         cdr.float64_rows(np.zeros((2, 2)))
+
+
+def test_template_decoders_read_the_packers_bytes_as_a_deserialization_does(rng):
+    """cdr.TemplateDecoder, the nodes' fast path: for the packers' bytes it gives the stamp and the doubles that
+    deserialize_message gives; for anything laid out otherwise it gives None (the node then deserializes)."""
+    js = cdr.JointStateCdr("", NAMES)
+    js_dec = cdr.template_decoder(lambda v: js.pack(0, v[:7], v[7:14], v[14:]), 21)
+    p, v, e = rng.normal(size=(3, 7))
+    data = js.pack(1_234 * 1_000_000_000 + 5_678, p, v, e)
+    sec, nsec, values = js_dec.decode(data)
+    m = deserialize_message(data, JointState)
+    assert (sec, nsec) == (m.header.stamp.sec, m.header.stamp.nanosec) == (1_234, 5_678)
+    assert values.tolist() == [*m.position, *m.velocity, *m.effort]
+
+    effort = cdr.effort_command_cdr(NAMES)
+    eff_dec = cdr.template_decoder(lambda x: effort.pack_array(0, 0, x), 7)
+    tau = rng.normal(size=7)
+    sec, nsec, values = eff_dec.decode(effort.pack_array(-3, 999_999_999, tau))  # a negative stamp as well
+    assert (sec, nsec) == (-3, 999_999_999) and values.tolist() == tau.tolist()
+
+    odom = cdr.odometry_cdr("world", "base_link")
+    od_dec = cdr.template_decoder(lambda x: odom.pack_array(0, 0, x), 85)
+    x = rng.normal(size=85)
+    data = odom.pack_array(7, 8, x)
+    m = deserialize_message(data, Odometry)
+    values = od_dec.decode(data)[2]
+    assert values[:7].tolist() == [m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z,
+                                   m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
+                                   m.pose.pose.orientation.w]
+    assert values[7:43].tolist() == list(m.pose.covariance) and values[49:].tolist() == list(m.twist.covariance)
+    assert values[43:49].tolist() == [m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z,
+                                      m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z]
+
+    # other layouts: None
+    assert js_dec.decode(cdr.JointStateCdr("", NAMES[::-1]).pack(0, p, v, e)) is None  # another joint order
+    assert js_dec.decode(cdr.JointStateCdr("arm", NAMES).pack(0, p, v, e)) is None  # a frame_id
+    assert js_dec.decode(effort.pack_array(0, 0, tau)) is None  # no positions and velocities
+    assert od_dec.decode(cdr.odometry_cdr("world", "body").pack_array(7, 8, x)) is None  # another twist frame
+    good = js.pack(0, p, v, e)
+    assert js_dec.decode(good + b"\x00" * 4) is None  # trailing bytes (another serializer's padding)
+    big_endian = bytearray(good)
+    big_endian[1] = 0x00
+    assert js_dec.decode(bytes(big_endian)) is None
+    for at in (0, 12, 40, len(good) - 8 * 7 - 1):  # any byte outside the stamp and the doubles
+        bad = bytearray(good)
+        bad[at] ^= 0x01
+        assert js_dec.decode(bytes(bad)) is None, at
+    assert js_dec.decode(good[:-1]) is None
+    # NaN and inf are values like any other: the node checks them (as its slow path does)
+    sec, nsec, values = eff_dec.decode(effort.pack_array(0, 0, np.array([np.nan, np.inf, 0, 0, 0, 0, 0])))
+    assert np.isnan(values[0]) and np.isinf(values[1])
+
+
+def test_template_decoder_refuses_a_template_it_cannot_locate():
+    with pytest.raises(ValueError, match="found not"):
+        cdr.template_decoder(lambda v: cdr.StampedCdr("world", 3).pack_array(0, 0, v[:3]), 4)  # one value dropped
+    with pytest.raises(ValueError, match="8-aligned"):
+        cdr.TemplateDecoder(bytes(40), [13])
+
+
+def test_float64_multiarray_values_reads_the_packers_layout_only(rng):
+    """The /sim/ coupling's fast path: the data of serialize_float64_multiarray's bytes; None for another layout."""
+    for n in (0, 1, 44):
+        v = rng.normal(size=n)
+        data = cdr.serialize_float64_multiarray(v)
+        assert cdr.float64_multiarray_values(data).tolist() == v.tolist() == list(
+            deserialize_message(data, Float64MultiArray).data)
+    m = Float64MultiArray(data=[1.0, 2.0])
+    m.layout.data_offset = 1
+    assert cdr.float64_multiarray_values(serialize_message(m)) is None  # a layout
+    good = cdr.serialize_float64_multiarray([1.0, 2.0])
+    assert cdr.float64_multiarray_values(good + b"\x00" * 4) is None
+    assert cdr.float64_multiarray_values(good[:-1]) is None
+    assert cdr.float64_multiarray_values(b"\x00\x00" + good[2:]) is None  # big endian
+    assert cdr.float64_multiarray_values(b"") is None

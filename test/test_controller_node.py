@@ -176,8 +176,25 @@ class Sim:
         tl.x, tl.y, tl.z, ta.x, ta.y, ta.z = (float(x) for x in v[:6])
         return m
 
-    def step(self, q, v, *, odom: bool = True, odom_first: bool = False, joint=None, timeout: float = 3.0) -> int:
-        """One 1 ms step at stamp t = k ms: /clock, the joint state, the odometry at 4 ms boundaries."""
+    def packed_joint(self, t: int, q: np.ndarray, v: np.ndarray) -> bytes:
+        """The joint state as the arm node publishes it: its own CDR bytes (the controller's fast path)."""
+        from space_robot_control.cdr import JointStateCdr
+
+        return JointStateCdr("", self.robot.joint_names).pack(t, q[7:], v[6:], np.zeros(7))
+
+    def packed_odom(self, t: int, q: np.ndarray, v: np.ndarray) -> bytes:
+        """The odometry as the satellite node publishes it (any covariances: the controller does not read them)."""
+        from space_robot_control.cdr import odometry_cdr
+
+        values = np.concatenate((q[:7], np.full(36, 1e-6), v[:6], np.full(36, 2e-6)))
+        return odometry_cdr("world", "base_link").pack_array(t // 1_000_000_000, t % 1_000_000_000, values)
+
+    def step(self, q, v, *, odom: bool = True, odom_first: bool = False, joint=None, timeout: float = 3.0,
+             packed: bool = False) -> int:
+        """One 1 ms step at stamp t = k ms: /clock, the joint state, the odometry at 4 ms boundaries.
+
+        ``packed``: the states as the simulator nodes' CDR bytes, else message objects serialized by rclpy.
+        """
         from space_robot_control.ros_util import ns_to_stamp
 
         t = self.k * MS
@@ -185,11 +202,13 @@ class Sim:
         boundary = t % (4 * MS) == 0
         self.clock_pub.publish(self.Clock(clock=ns_to_stamp(t)))
         send_odom = boundary and odom
+        odom_of = self.packed_odom if packed else self.odom_msg
         if send_odom and odom_first:
-            self.odom_pub.publish(self.odom_msg(t, q, v))
-        self.joint_pub.publish(joint(t) if joint is not None else self.joint_msg(t, q, v))
+            self.odom_pub.publish(odom_of(t, q, v))
+        self.joint_pub.publish(joint(t) if joint is not None else (self.packed_joint if packed else self.joint_msg)(
+            t, q, v))
         if send_odom and not odom_first:
-            self.odom_pub.publish(self.odom_msg(t, q, v))
+            self.odom_pub.publish(odom_of(t, q, v))
         self.spin(timeout, until=lambda: t in self.effort and (not send_odom or t in self.wrench))
         return t
 
@@ -310,14 +329,17 @@ def test_lockstep_at_rest_one_answer_per_state_nominal_wrench_zero_and_telemetry
     np.testing.assert_allclose(abs(sim.targets[-1][3:] @ s0.ee_quaternion), 1.0, atol=1e-12)
 
 
-def test_lockstep_boundary_commands_and_telemetry_equal_the_core_in_motion(lockstep, robot, ref, rng):
+@pytest.mark.parametrize("packed", [False, True], ids=["rclpy_messages", "simulator_bytes"])
+def test_lockstep_boundary_commands_and_telemetry_equal_the_core_in_motion(lockstep, robot, ref, rng, packed):
+    """The same commands whether the states come as rclpy's serialization (deserialized and checked field by
+    field) or as the simulator nodes' own bytes (read by cdr.TemplateDecoder without a message object)."""
     sim = lockstep
     ctl, q0 = ref
     v1 = rng.normal(scale=0.05, size=robot.nv)
     s1 = robot.state(q0, v1)
     tau_exp, w_exp = _expected(ctl, robot, q0, v1)
     assert np.linalg.norm(w_exp) > 1.0, "a test that could fail: the base wrench is not zero here"
-    stamps = [sim.step(q0, v1, odom_first=i % 8 == 0) for i in range(12)]
+    stamps = [sim.step(q0, v1, odom_first=i % 8 == 0, packed=packed) for i in range(12)]
     boundaries = [t for t in stamps if t % (4 * MS) == 0]
     assert len(boundaries) == 3
     for t in boundaries:
