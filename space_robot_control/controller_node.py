@@ -85,6 +85,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, fields
 from typing import Any
 
@@ -101,6 +102,7 @@ from std_msgs.msg import Float64
 from space_robot_control.cdr import (
     JointStateCdr,
     StampedCdr,
+    TemplateDecoder,
     effort_command_cdr,
     odometry_cdr,
     serialize_float64,
@@ -436,35 +438,34 @@ class ControllerNode(Node):
             return "non-finite joint position or velocity"
         return q, qd
 
-    def _decode_joint_state(self, data: bytes) -> tuple[Any, tuple[np.ndarray, np.ndarray] | str] | None:
-        """``(stamp, parsed)`` of a joint state's raw CDR (parsed: the arrays, or why they are refused).
+    def _decode(self, data: bytes, decoder: TemplateDecoder, msg_type: type, topic: str,
+                from_values: Callable[[np.ndarray], Any], from_msg: Callable[[Any], Any]) -> tuple[Any, Any] | None:
+        """``(stamp, parsed)`` of an input's raw CDR; None (counted as dropped) for bytes that are no ``msg_type``.
 
-        None (counted as dropped) for bytes that are no JointState at all.
+        The simulator's own layout is read by ``decoder`` (``from_values`` of its doubles; see
+        cdr.TemplateDecoder), anything else is deserialized and checked field by field (``from_msg``). ``parsed``:
+        the arrays, or why they are refused.
         """
-        fast = self._js_decoder.decode(data)
-        if fast is not None:  # the model's names in its order, no frame (see cdr.TemplateDecoder)
+        fast = decoder.decode(data)
+        if fast is not None:
             sec, nanosec, v = fast
-            n = self.n
-            return TimeMsg(sec=sec, nanosec=nanosec), self._joint_arrays(v[:n], v[n : 2 * n])
+            return TimeMsg(sec=sec, nanosec=nanosec), from_values(v)
         try:
-            msg = deserialize_message(data, JointState)
+            msg = deserialize_message(data, msg_type)
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
-            self._drop("joint_states", f"not a sensor_msgs/JointState ({exc})")
+            self._drop(topic, f"not a {msg_type.__name__} message ({exc})")
             return None
-        return msg.header.stamp, self._parse_joints(msg)
+        return msg.header.stamp, from_msg(msg)
 
-    def _decode_odom(self, data: bytes) -> tuple[Any, tuple[np.ndarray, np.ndarray, np.ndarray] | str] | None:
-        """``(stamp, parsed)`` of an odometry's raw CDR, as :meth:`_decode_joint_state`."""
-        fast = self._odom_decoder.decode(data)
-        if fast is not None:  # frames world and base_link (see cdr.TemplateDecoder)
-            sec, nanosec, v = fast
-            return TimeMsg(sec=sec, nanosec=nanosec), self._odom_values((*v[:7].tolist(), *v[43:49].tolist()))
-        try:
-            msg = deserialize_message(data, Odometry)
-        except Exception as exc:  # noqa: BLE001 - no message may crash the node
-            self._drop("odom", f"not a nav_msgs/Odometry ({exc})")
-            return None
-        return msg.header.stamp, self._parse_odom(msg)
+    def _joints_from_values(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray] | str:
+        """The fast path's joint state (the model's names in its order): positions, then velocities, then efforts."""
+        n = self.n
+        return self._joint_arrays(v[:n], v[n : 2 * n])
+
+    @staticmethod
+    def _odom_from_values(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str:
+        """The fast path's odometry (frames world and base_link): pose 0-7, covariance, twist 43-49, covariance."""
+        return ControllerNode._odom_values((*v[:7].tolist(), *v[43:49].tolist()))
 
     @staticmethod
     def _parse_odom(msg: Odometry) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str:
@@ -498,7 +499,8 @@ class ControllerNode(Node):
     # ================================================================== callbacks
     def _on_joint_state(self, data: bytes) -> None:
         t_in = self._perf()
-        decoded = self._decode_joint_state(data)
+        decoded = self._decode(data, self._js_decoder, JointState, "joint_states", self._joints_from_values,
+                               self._parse_joints)
         if decoded is None:
             return
         stamp, parsed = decoded
@@ -540,7 +542,7 @@ class ControllerNode(Node):
 
     def _on_odom(self, data: bytes) -> None:
         t_in = self._perf()
-        decoded = self._decode_odom(data)
+        decoded = self._decode(data, self._odom_decoder, Odometry, "odom", self._odom_from_values, self._parse_odom)
         if decoded is None:
             return
         stamp, parsed = decoded

@@ -519,6 +519,7 @@ def test_malformed_joint_states_are_dropped_counted_and_answered_with_zero(locks
         lambda t: sim.joint_msg(t, q0, v0, names=names[:6], position=HOME[:6], velocity=np.zeros(6)),
         lambda t: sim.joint_msg(t, q0, v0, names=[*names[:6], "elbow"]),
         lambda t: sim.joint_msg(t, q0, v0, velocity=[0.0] * 6),
+        lambda t: sim.packed_joint(t, np.concatenate((q0[:7], [math.nan], q0[8:])), v0),  # the fast path's check
     ]
     while sim.k % 4 != 3:
         sim.step(q0, v0)
@@ -527,8 +528,10 @@ def test_malformed_joint_states_are_dropped_counted_and_answered_with_zero(locks
         assert len(sim.effort[t]) == 1 and np.all(sim.effort[t][0][1] == 0.0), t
     boundary = stamps[1]
     assert boundary % (4 * MS) == 0 and np.all(sim.wrench[boundary][0][1] == 0.0)
-    kv = sim.diag_after(until=lambda kv: int(kv.get("dropped_joint_states", 0)) >= dropped0 + 4)
-    assert int(kv["dropped_joint_states"]) == dropped0 + 4
+    # and bytes that are no JointState at all: dropped and counted (there is no stamp to answer)
+    sim.joint_pub.publish(b"\x00\x01\x00\x00\x05\x00")
+    kv = sim.diag_after(until=lambda kv: int(kv.get("dropped_joint_states", 0)) >= dropped0 + 6)
+    assert int(kv["dropped_joint_states"]) == dropped0 + 6
     # good input again (joint names in another order are fine): control resumes
     perm = [3, 0, 6, 1, 5, 2, 4]
 
@@ -540,7 +543,7 @@ def test_malformed_joint_states_are_dropped_counted_and_answered_with_zero(locks
     t = sim.step(q0, v0, joint=permuted)
     np.testing.assert_allclose(sim.effort[t][0][1], tau_exp, rtol=RTOL, atol=ATOL)
     kv = sim.diag_after(until=lambda kv: kv.get("watchdog") == "ok")
-    assert int(kv["dropped_joint_states"]) == dropped0 + 4
+    assert int(kv["dropped_joint_states"]) == dropped0 + 6
     assert _set(sim, client, target_position=[])[0].successful
     ctl.set_target(s0.ee_position, s0.ee_quaternion)
 
