@@ -2,7 +2,7 @@
 
     python bench/lockstep.py [--modes sim,suite,realtime] [--sim-seconds 4] [--suite-seconds 6]
                              [--repeats 3] [--pyspy DIR] [--controller-backends auto] [--clock-periods ...]
-                             [--decodes fast]
+                             [--decodes fast] [--telemetry-every 1,4]
 
 Modes (each repeated ``--repeats`` times; the median and the spread are printed):
 
@@ -18,7 +18,8 @@ Modes (each repeated ``--repeats`` times; the median and the spread are printed)
   controller_node, contact_node, satellite_node, arm_node and the runner; ``--controller-backends python,auto``
   compares the controller node's ``compute_backend`` values, ``--clock-periods 0.001,0.004`` the arm node's
   ``/clock`` period, ``--decodes full,fast`` the nodes' reading of their inputs (deserialized, or the simulator's
-  own layouts read without a message object: ``space_robot_control.cdr.TemplateDecoder``); every combination
+  own layouts read without a message object: ``space_robot_control.cdr.TemplateDecoder``), ``--telemetry-every
+  1,4`` the controller node's telemetry rate (every step, or every 4th); every combination
   is run in turn in each repeat), on ``config/scenarios/quick.yaml``
   cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
   the recorded ``/clock`` samples against their DDS source timestamps (MCAP publish time, system clock), from
@@ -238,11 +239,13 @@ def _node_pids(tmp: Path) -> dict[str, int]:
 
 
 def run_suite_once(suite_seconds: float, profile: Path | None, controller_backend: str = "auto",
-                   clock_period: float | None = None, decode: str = "fast") -> dict[str, float]:
+                   clock_period: float | None = None, decode: str = "fast",
+                   telemetry_every: int | None = None) -> dict[str, float]:
     """One run of the whole suite (run_suite, as the main job); rate from the bag's /clock samples.
 
     ``clock_period``: the arm node's (None: its default); ``decode``: ``fast`` (the nodes read the simulator's own
-    layouts without a message object) or ``full`` (``SPACE_ROBOT_FAST_DECODE=0``: every input deserialized).
+    layouts without a message object) or ``full`` (``SPACE_ROBOT_FAST_DECODE=0``: every input deserialized);
+    ``telemetry_every``: the controller node's (None: the suite's).
     Besides the fixed window below, the CPU of each node from simulated 1 s to the end, sampled as the runner
     follows the simulated time (``steady_*``, CPU s per simulated s, and their sum ``steady_total``).
     """
@@ -299,6 +302,8 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
         params = original(*args, **kwargs)  # type: ignore[arg-type]
         if clock_period is not None:
             params["arm_node"]["clock_period"] = float(clock_period)
+        if telemetry_every is not None:
+            params["controller_node"]["telemetry_every"] = int(telemetry_every)
         return params
 
     old_decode = os.environ.get("SPACE_ROBOT_FAST_DECODE")
@@ -423,6 +428,8 @@ def _main() -> None:
                     "several (e.g. 0.001,0.004) taken in turn; default: the node's")
     ap.add_argument("--decodes", default="fast", help="suite mode: fast (the nodes read the simulator's own "
                     "layouts without a message object) and/or full (SPACE_ROBOT_FAST_DECODE=0), in turn")
+    ap.add_argument("--telemetry-every", default=None, help="suite mode: the controller node's telemetry_every, "
+                    "or several (e.g. 1,4) taken in turn; default: the suite's")
     a = ap.parse_args()
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -437,18 +444,20 @@ def _main() -> None:
             for f in sorted(a.pyspy.glob("*/*.txt")):
                 print(summarize_pyspy(f))
     if "suite" in modes:
-        variants = [(b, c, d) for b in a.controller_backends.split(",")
+        variants = [(b, c, d, t) for b in a.controller_backends.split(",")
                     for c in ([None] if a.clock_periods is None else [float(x) for x in a.clock_periods.split(",")])
-                    for d in a.decodes.split(",")]
+                    for d in a.decodes.split(",")
+                    for t in ([None] if a.telemetry_every is None else [int(x) for x in a.telemetry_every.split(",")])]
         by_variant: dict[tuple, list[dict[str, float]]] = {v: [] for v in variants}
         for i in range(a.repeats):
             for v in variants:  # in turn: only numbers taken side by side compare
                 by_variant[v].append(run_suite_once(a.suite_seconds, a.pyspy_suite if i == 0 else None, *v))
-        for (b, c, d), runs in by_variant.items():
+        for (b, c, d, t), runs in by_variant.items():
             steady = sorted(r["steady_total"] for r in runs)
             _report(f"lockstep, full suite (recorder, controller, contact, satellite, arm), {a.suite_seconds:g} "
                     f"sim s, controller compute_backend {b}, clock_period {c if c is not None else 'default'}, "
-                    f"decode {d}; all nodes from 1 s on, CPU s per sim s: median {statistics.median(steady):.3f} "
+                    f"decode {d}, telemetry_every {t if t is not None else 'default'}; all nodes from 1 s on, "
+                    f"CPU s per sim s: median {statistics.median(steady):.3f} "
                     f"(each: {', '.join(f'{x:.3f}' for x in steady)})", runs)
         if a.pyspy_suite is not None:
             for f in sorted(a.pyspy_suite.glob("*.txt")):
