@@ -73,8 +73,12 @@ CATCH_UP_STEPS = 10_000
 CONTACT_TOPIC = "/contact/wrench"
 JOINT_STATES_TOPIC = "/arm/joint_states"
 ORIGINS = ("run_start", "startup")
-SIM_POLL_PERIOD = 0.01
-"""Sim time: wall seconds between two looks at ``/clock`` (each publishes the steps since the last one)."""
+SIM_POLL_PERIOD = 0.05
+"""Sim time: wall seconds between two looks at ``/clock`` (each publishes the steps since the last one; the
+parameter services and the diagnostics are served then too). Each look costs a few executor passes: at 0.01 s
+the node took 0.19 CPU s per simulated s in the lockstep suite, at 0.05 s 0.07-0.08 (``bench/lockstep.py
+--modes suite``, 2026-12-22, two pairs in turn). The record is stamped with the steps' own times, so it does not
+matter when it goes out; a parameter change waits at most this long."""
 
 
 @dataclass(frozen=True)
