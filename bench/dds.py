@@ -26,10 +26,12 @@ this, times the messages per simulated millisecond.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -169,18 +171,9 @@ def ack_waits(bursts: int = 6) -> list[float]:
 
     The messages 1 ms apart, 0.37 s between bursts (so the waits fall at different phases of the heartbeat).
     """
-    import rclpy
     from rclpy.duration import Duration
 
-    rclpy.init()
-    node = rclpy.create_node(f"bench_acks_{os.getpid()}")
-    pub = node.create_publisher(_sensor_joint_state(), "/bench_dds_0", _qos())  # the reader's first topic
-    proc = subprocess.Popen([sys.executable, __file__, "--reader", "1", "--seconds", "30", "--quiet"],
-                            stdout=subprocess.DEVNULL)
-    try:
-        while pub.get_subscription_count() < 1:
-            time.sleep(0.05)
-        time.sleep(0.5)
+    with _publisher_and_reader("bench_acks") as pub:
         payload = _payload()
         waits = []
         for _ in range(bursts):
@@ -192,6 +185,23 @@ def ack_waits(bursts: int = 6) -> list[float]:
             waits.append(time.perf_counter() - t0)
             time.sleep(0.37)
         return waits
+
+
+@contextlib.contextmanager
+def _publisher_and_reader(name: str) -> Iterator[Any]:
+    """A joint-state publisher of this process (``rclpy.init`` here) matched with one reader process, settled."""
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node(f"{name}_{os.getpid()}")
+    pub = node.create_publisher(_sensor_joint_state(), "/bench_dds_0", _qos())  # the reader's first topic
+    proc = subprocess.Popen([sys.executable, __file__, "--reader", "1", "--seconds", "30", "--quiet"],
+                            stdout=subprocess.DEVNULL)
+    try:
+        while pub.get_subscription_count() < 1:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        yield pub
     finally:
         proc.kill()
         proc.wait()
@@ -215,17 +225,7 @@ def _thread_counts() -> tuple[float, int]:
 
 def event_wakes(messages: int = 2000) -> tuple[float, float]:
     """(publisher CPU us per message, event-thread context switches per message), one reader process."""
-    import rclpy
-
-    rclpy.init()
-    node = rclpy.create_node(f"bench_wakes_{os.getpid()}")
-    pub = node.create_publisher(_sensor_joint_state(), "/bench_dds_0", _qos())
-    proc = subprocess.Popen([sys.executable, __file__, "--reader", "1", "--seconds", "30", "--quiet"],
-                            stdout=subprocess.DEVNULL)
-    try:
-        while pub.get_subscription_count() < 1:
-            time.sleep(0.05)
-        time.sleep(0.5)
+    with _publisher_and_reader("bench_wakes") as pub:
         payload = _payload()
         cpu0, sw0 = _thread_counts()
         for _ in range(messages):
@@ -233,10 +233,6 @@ def event_wakes(messages: int = 2000) -> tuple[float, float]:
             time.sleep(0.001)
         cpu1, sw1 = _thread_counts()
         return 1e6 * (cpu1 - cpu0) / messages, (sw1 - sw0) / messages
-    finally:
-        proc.kill()
-        proc.wait()
-        rclpy.try_shutdown()
 
 
 def _without_nack_suppression(profile: str) -> str:
