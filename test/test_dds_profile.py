@@ -56,16 +56,17 @@ while pub.get_subscription_count() < 1:
 time.sleep(0.3)
 data = serialize_message(JointState(position=[0.1] * 7, velocity=[0.2] * 7, effort=[0.3] * 7))
 n = 500
-before = event_thread_switches()
+before, t0 = event_thread_switches(), time.monotonic()
 for _ in range(n):
     pub.publish(data)
     time.sleep(0.001)
-print(f"SWITCHES_PER_MESSAGE {(event_thread_switches() - before) / n:.4f}", flush=True)
+print(f"SWITCHES {event_thread_switches() - before} MESSAGES {n} SECONDS {time.monotonic() - t0:.4f}", flush=True)
 '''
 
 
-def _switches_per_message(profile: str) -> float:
-    """Event-thread context switches per reliable publish of a fresh process loading ``profile``, one reader."""
+def _publish_and_count(profile: str) -> tuple[int, int, float]:
+    """(event-thread context switches, messages, seconds) of reliable publishes from a fresh process loading
+    ``profile``, 1 ms apart, to one reader process."""
     env = dict(os.environ, **{DDS_PROFILE_ENV: profile})
     reader = subprocess.Popen([sys.executable, "-c", READER, "40"], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
@@ -75,24 +76,28 @@ def _switches_per_message(profile: str) -> float:
     finally:
         reader.kill()
         reader.wait()
-    found = re.findall(r"SWITCHES_PER_MESSAGE ([0-9.]+)", out.stdout)
+    found = re.findall(r"SWITCHES (\d+) MESSAGES (\d+) SECONDS ([0-9.]+)", out.stdout)
     assert out.returncode == 0 and found, (out.returncode, out.stdout[-2000:], out.stderr[-2000:])
-    return float(found[-1])
+    switches, messages, seconds = found[-1]
+    return int(switches), int(messages), float(seconds)
 
 
 def test_a_reliable_publish_does_not_wake_the_event_thread_each_time(tmp_path: Path) -> None:
-    """500 reliable publishes 1 ms apart to one reader process: with the project's profile the publisher's event
-    thread switches well under once per two messages (its 20 ms suppression covers about 20 writes; measured
-    0.17-0.19 per message); with the same profile but Fast DDS's default suppression (0) it switches at least
-    twice as often (measured 2.5 per message: each write arms the timer). The second run is what makes the
-    first one mean something: it shows that the element, not the load of the machine, makes the difference."""
+    """500 reliable publishes 1 ms apart to one reader process. With the project's profile the timer is armed at
+    most once per 20 ms, so the event thread switches a few times per 20 ms of publishing, however the machine
+    paces the loop (the bound below allows 3 switches per 20 ms and per 100 ms heartbeat, and 20 more; measured
+    0.16-0.19 switches per message, about 90 in 0.6-1 s). With the same profile but Fast DDS's default
+    suppression (0) each write arms it: measured 2.1-2.5 per message. That second run is what makes the first
+    mean something: the element, not the load of the machine, makes the difference."""
     project = str(find_config_file("fastdds.xml"))
     text = Path(project).read_text()
     without, n = re.subn(r"\s*<nackSupressionDuration>.*?</nackSupressionDuration>", "", text, flags=re.S)
     assert n == 1, f"{project}: expected one nackSupressionDuration element, found {n}"
     default = tmp_path / "fastdds_default_nack_suppression.xml"
     default.write_text(without)
-    with_profile = _switches_per_message(project)
-    with_default = _switches_per_message(str(default))
-    assert with_profile < 0.5, (with_profile, with_default)
-    assert with_default > 2.0 * with_profile, (with_profile, with_default)
+    switches, messages, seconds = _publish_and_count(project)
+    base_switches, base_messages, base_seconds = _publish_and_count(str(default))
+    report = (switches, messages, seconds, base_switches, base_messages, base_seconds)
+    assert switches <= 3 * (seconds / 0.020 + seconds / 0.100) + 20, report
+    assert base_switches >= 0.5 * base_messages, report
+    assert base_switches / base_messages >= 2.0 * switches / messages, report

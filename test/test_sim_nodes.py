@@ -509,11 +509,28 @@ def test_realtime_command_timeout_gives_zero(ros):
                 "joint states": len(client.js), "satellite messages": len(client.s2a),
                 "alive": [p.poll() is None for p in procs], "arm": client.last_diag("arm_node"),
                 "satellite": client.last_diag("satellite_node")})
-        t_end = time.monotonic() + 0.6
-        while time.monotonic() < t_end:
+        wrench = [1.0, 2.0, 3.0, 0.1, 0.2, 0.3]
+
+        def held_now() -> bool:
+            return (list(client.js[max(client.js)].effort) == [7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0]
+                    and SatelliteToArm.from_array(client.s2a[-1]).base_wrench.tolist() == wrench)
+
+        def skip_if_satellite_starved(since_s2a: int, since: float) -> None:
+            # real time on a loaded 2-core host: a satellite node descheduled for seconds publishes a few messages
+            # where 250 Hz were due (seen in CI at a slow hour: 26 in 10 s); what its command timeout does then
+            # cannot be seen. The timeout itself is what is tested
+            rate = (len(client.s2a) - since_s2a) / (time.monotonic() - since)
+            if rate < 25.0:
+                pytest.skip(f"this host runs the real-time satellite node at {rate:.0f} messages/s now, not 250")
+
+        # the valid command until both nodes apply it (0.6 s on an idle machine; a loaded one takes longer)
+        t_go, n_go = time.monotonic(), len(client.s2a)
+        while time.monotonic() - t_go < 0.6 or (not held_now() and time.monotonic() - t_go < 15.0):
             client.send_effort(0, list(reversed(NAMES)), [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0])
-            client.send_wrench(0, [1.0, 2.0, 3.0, 0.1, 0.2, 0.3])
+            client.send_wrench(0, wrench)
             spin(ex, 0.01)
+        if not held_now():
+            skip_if_satellite_starved(n_go, t_go)
         held = client.js[max(client.js)]
         held_s2a = client.s2a[-1]
 
@@ -524,11 +541,13 @@ def test_realtime_command_timeout_gives_zero(ros):
         # command_timeout is 0.2 s of wall time: zero by 0.6 s on an idle machine; a loaded one (a node's
         # process descheduled, its queue taken late) can take longer, so wait for it, but not for ever. Meanwhile
         # only invalid commands come (NaN): they are dropped, so they do not keep the last valid one alive
-        t_stop = time.monotonic()
-        while time.monotonic() - t_stop < 10.0 and not (time.monotonic() - t_stop > 0.6 and zero_after_timeout()):
+        t_stop, n_stop = time.monotonic(), len(client.s2a)
+        while time.monotonic() - t_stop < 15.0 and not (time.monotonic() - t_stop > 0.6 and zero_after_timeout()):
             client.send_effort(0, NAMES, [math.nan] * 7)
             client.send_wrench(0, [math.nan] * 6)
             spin(ex, 0.01)
+        if not zero_after_timeout():
+            skip_if_satellite_starved(n_stop, t_stop)
         assert zero_after_timeout(), (
             "the held command outlived command_timeout under a stream of invalid ones",
             {"arm effort": list(client.js[max(client.js)].effort), "joint states": len(client.js),
