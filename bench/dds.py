@@ -1,6 +1,6 @@
 """Benchmark of one message's cost over rclpy + Fast DDS on this machine: the publish, and the receiving side.
 
-Run: ``python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4] [--acks] [--wakes]``.
+Run: ``python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4] [--acks]``.
 
 * ``publish``: a sensor_msgs/JointState of 7 joints (pre-serialized bytes, as the nodes publish them) from this
   process with 0, 1 or 2 reader processes matched (RELIABLE, KEEP_LAST 1000, the project's QoS), paced at
@@ -13,10 +13,6 @@ Run: ``python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4] [-
 * ``--acks`` (only this): how long ``wait_for_all_acked`` takes after a burst of 200 joint states to one reader
   process, the wait of a node stopped with Ctrl-C (``ros_util.flush_publishers``): with the project's Fast DDS
   profile (``config/fastdds.xml``, heartbeats every 100 ms) and with Fast DDS's defaults (3 s); median of 6.
-* ``--wakes`` (only this): what one reliable publish costs the publishing process beyond its own thread: 2000
-  joint states 1 ms apart to one reader process, the publisher's CPU (all its threads) per message and the
-  context switches of Fast DDS's event thread (``dds.ev``) per message, with the project's profile and with the
-  same profile without its ``nackSupressionDuration`` (Fast DDS's 0), in turn; medians of 3.
 
 Each for the Fast DDS built-in transports named (``FASTDDS_BUILTIN_TRANSPORTS``: default = UDPv4 + SHM). The
 numbers explain where the lockstep suite's CPU goes (README, Performance): a node's per-message cost is about
@@ -26,13 +22,10 @@ this, times the messages per simulated millisecond.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 DURATION = 6.0
@@ -171,9 +164,18 @@ def ack_waits(bursts: int = 6) -> list[float]:
 
     The messages 1 ms apart, 0.37 s between bursts (so the waits fall at different phases of the heartbeat).
     """
+    import rclpy
     from rclpy.duration import Duration
 
-    with _publisher_and_reader("bench_acks") as pub:
+    rclpy.init()
+    node = rclpy.create_node(f"bench_acks_{os.getpid()}")
+    pub = node.create_publisher(_sensor_joint_state(), "/bench_dds_0", _qos())  # the reader's first topic
+    proc = subprocess.Popen([sys.executable, __file__, "--reader", "1", "--seconds", "30", "--quiet"],
+                            stdout=subprocess.DEVNULL)
+    try:
+        while pub.get_subscription_count() < 1:
+            time.sleep(0.05)
+        time.sleep(0.5)
         payload = _payload()
         waits = []
         for _ in range(bursts):
@@ -185,101 +187,16 @@ def ack_waits(bursts: int = 6) -> list[float]:
             waits.append(time.perf_counter() - t0)
             time.sleep(0.37)
         return waits
-
-
-@contextlib.contextmanager
-def _publisher_and_reader(name: str) -> Iterator[Any]:
-    """A joint-state publisher of this process (``rclpy.init`` here) matched with one reader process, settled."""
-    import rclpy
-
-    rclpy.init()
-    node = rclpy.create_node(f"{name}_{os.getpid()}")
-    pub = node.create_publisher(_sensor_joint_state(), "/bench_dds_0", _qos())  # the reader's first topic
-    proc = subprocess.Popen([sys.executable, __file__, "--reader", "1", "--seconds", "30", "--quiet"],
-                            stdout=subprocess.DEVNULL)
-    try:
-        while pub.get_subscription_count() < 1:
-            time.sleep(0.05)
-        time.sleep(0.5)
-        yield pub
     finally:
         proc.kill()
         proc.wait()
         rclpy.try_shutdown()
 
 
-def _thread_counts() -> tuple[float, int]:
-    """(CPU seconds of this process, all threads; voluntary context switches of its Fast DDS event threads)."""
-    fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
-    cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    switches = 0
-    for task in Path("/proc/self/task").iterdir():
-        try:
-            if task.joinpath("comm").read_text().startswith("dds.ev"):
-                status = task.joinpath("status").read_text()
-                switches += int(status.split("voluntary_ctxt_switches:")[1].split()[0])
-        except (OSError, IndexError):  # a thread that ended meanwhile
-            continue
-    return cpu, switches
-
-
-def event_wakes(messages: int = 2000) -> tuple[float, float]:
-    """(publisher CPU us per message, event-thread context switches per message), one reader process."""
-    with _publisher_and_reader("bench_wakes") as pub:
-        payload = _payload()
-        cpu0, sw0 = _thread_counts()
-        for _ in range(messages):
-            pub.publish(payload)
-            time.sleep(0.001)
-        cpu1, sw1 = _thread_counts()
-        return 1e6 * (cpu1 - cpu0) / messages, (sw1 - sw0) / messages
-
-
-def _without_nack_suppression(profile: str) -> str:
-    """The profile's text without its ``nackSupressionDuration`` element (Fast DDS's default, 0, instead)."""
-    import re
-
-    text = Path(profile).read_text()
-    out, n = re.subn(r"\s*<nackSupressionDuration>.*?</nackSupressionDuration>", "", text, flags=re.S)
-    if n != 1:
-        raise SystemExit(f"{profile}: expected one nackSupressionDuration element, found {n}")
-    return out
-
-
 def _sensor_joint_state() -> Any:
     from sensor_msgs.msg import JointState
 
     return JointState
-
-
-def _wakes(repeats: int = 3) -> None:
-    """``--wakes``: the project's profile against the same without ``nackSupressionDuration``, in turn."""
-    import statistics
-    import tempfile
-
-    from space_robot_control.paths import DDS_PROFILE_ENV, find_config_file
-
-    project = str(find_config_file("fastdds.xml"))
-    with tempfile.NamedTemporaryFile("w", suffix=".xml", delete=False) as f:
-        f.write(_without_nack_suppression(project))
-    variants = {"project profile (config/fastdds.xml)": project, "the same, nackSupressionDuration 0": f.name}
-    results: dict[str, list[tuple[float, float]]] = {label: [] for label in variants}
-    print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
-    try:
-        for _ in range(repeats):
-            for label, profile in variants.items():  # in turn: only numbers taken side by side compare
-                env = dict(os.environ, **{DDS_PROFILE_ENV: profile})
-                out = subprocess.run([sys.executable, __file__, "--only", "wakes"], env=env, check=True,
-                                     capture_output=True, text=True).stdout.splitlines()
-                cpu, wakes = (float(x) for x in out[-1].split())  # the last line (Fast DDS may log before it)
-                results[label].append((cpu, wakes))
-    finally:
-        os.unlink(f.name)
-    for label, runs in results.items():
-        print(f"  2000 reliable publishes 1 ms apart, {label}: publisher CPU (all threads) median "
-              f"{statistics.median(r[0] for r in runs):6.1f} us per message, event-thread context switches "
-              f"{statistics.median(r[1] for r in runs):5.2f} per message (each: "
-              f"{', '.join(f'{r[0]:.1f} us / {r[1]:.2f}' for r in runs)})", flush=True)
 
 
 def main() -> None:
@@ -297,17 +214,9 @@ def _main() -> None:
     ap.add_argument("--reader", type=int, default=0, help=argparse.SUPPRESS)  # internal: run as a reader
     ap.add_argument("--seconds", type=float, default=DURATION, help=argparse.SUPPRESS)
     ap.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--only", choices=("publish", "receive", "acks", "wakes"), help=argparse.SUPPRESS)
+    ap.add_argument("--only", choices=("publish", "receive", "acks"), help=argparse.SUPPRESS)
     ap.add_argument("--acks", action="store_true", help="measure the wait for acknowledgements (see above)")
-    ap.add_argument("--wakes", action="store_true", help="measure the event thread's wake-ups per reliable "
-                    "publish, with and without the profile's nackSupressionDuration (see above)")
     a = ap.parse_args()
-    if a.wakes:
-        _wakes()
-        return
-    if a.only == "wakes":
-        print(" ".join(f"{x:.6f}" for x in event_wakes()), flush=True)
-        return
     if a.acks:
         import statistics
         import tempfile

@@ -6,14 +6,7 @@
      heartbeatPeriod 100 ms (Fast DDS default: 3 s). A reliable writer knows that its readers hold a sample only
      from their acknowledgements, sent in reply to its heartbeats: with 3 s a node stopped with Ctrl-C waited
      2.4-3 s for the recorder's acknowledgement of its last messages, and a sample lost on the way was resent up
-     to 3 s later. With 100 ms: 0.06 s.
-
-     nackSupressionDuration 20 ms (Fast DDS default: 0). A reliable writer ignores a reader's negative
-     acknowledgement of a sample for this long after sending it. With 0, every reliable write arms that timer
-     anew, and arming it wakes Fast DDS's event thread ("dds.ev"): about two context switches per message
-     (bench/dds.py, its "wakes" option). With 20 ms one arming covers the writes of the next 20 ms. A lost sample is
-     still resent on the reader's answer to a heartbeat: at the latest one heartbeat period later than before,
-     since 20 ms < 100 ms. The ROS QoS (reliability, history, depth, durability) are still the ones
+     to 3 s later. With 100 ms: 0.06 s. The ROS QoS (reliability, history, depth, durability) are still the ones
      each node asks for in code (RMW_FASTRTPS_USE_QOS_FROM_XML is not set). -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -23,10 +16,6 @@
           <sec>0</sec>
           <nanosec>100000000</nanosec>
         </heartbeatPeriod>
-        <nackSupressionDuration>
-          <sec>0</sec>
-          <nanosec>20000000</nanosec>
-        </nackSupressionDuration>
       </times>
     </data_writer>
   </profiles>
