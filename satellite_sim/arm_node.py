@@ -68,8 +68,10 @@ from satellite_sim.satellite_node import (
     PublisherCount,
     build_robot,
     common_param_specs,
+    coupling_values,
     declare_effects,
     finite_vector,
+    put_fast_command,
     wait_for_graph,
     wrench_of,
 )
@@ -77,7 +79,6 @@ from satellite_sim.topics import CLOCK_PERIOD, clock_steps
 from space_robot_control.cdr import (
     JointStateCdr,
     effort_command_cdr,
-    float64_multiarray_values,
     serialize_clock,
     serialize_float64_multiarray,
     template_decoder,
@@ -230,14 +231,9 @@ class ArmNode(Node):
     def _on_effort(self, data: bytes) -> None:
         """An effort command (raw CDR): the fast path for our controller's layout, else deserialized and parsed."""
         self.received += 1
-        try:
-            fast = self._effort_decoder.decode(data)
-            if fast is not None:  # the names are the model's, in its order (see TemplateDecoder)
-                sec, nanosec, tau = fast
-                if not np.isfinite(tau).all():
-                    self._drop("dropped_effort_cmd", "effort_cmd with NaN/inf")
-                    return
-                self.cmd_inbox.put(sec * 1_000_000_000 + nanosec, tau)
+        try:  # the fast path: the names are the model's, in its order (see TemplateDecoder)
+            if put_fast_command(self._effort_decoder, data, self.cmd_inbox, self._drop, "dropped_effort_cmd",
+                                "effort_cmd"):
                 return
             msg = deserialize_message(data, JointState)
             tau, reason = self.parse_effort(msg)
@@ -251,10 +247,7 @@ class ArmNode(Node):
     def _on_satellite(self, raw: bytes) -> None:
         self.received += 1
         try:
-            data = float64_multiarray_values(raw)  # the satellite node's own layout, else deserialized
-            if data is None:
-                data = np.asarray(deserialize_message(raw, Float64MultiArray).data, dtype=float)
-            m = SatelliteToArm.from_array(data)
+            m = SatelliteToArm.from_array(coupling_values(raw))
             self.sat_inbox.put(round(m.t * 1e9), m)
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_coupling", f"bad {SAT_TO_ARM_TOPIC} message ({exc})")

@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -79,6 +79,7 @@ from satellite_sim.effects import (
 from satellite_sim.plant import ArmPart, ArmToSatellite, SatellitePart
 from space_robot_control.cdr import (
     StampedCdr,
+    TemplateDecoder,
     float64_multiarray_values,
     odometry_cdr,
     serialize_float64_multiarray,
@@ -208,6 +209,36 @@ def finite_vector(values: Sequence[float]) -> np.ndarray | None:
     """``values`` as a float array, or ``None`` if any entry is NaN/inf."""
     a = np.asarray(values, dtype=float)
     return a if bool(np.all(np.isfinite(a))) else None
+
+
+def coupling_values(raw: bytes) -> np.ndarray:
+    """The values of a raw ``/sim/`` coupling message (Float64MultiArray CDR).
+
+    Read in place when laid out as the simulator nodes write it
+    (:func:`~space_robot_control.cdr.float64_multiarray_values`), else deserialized.
+    """
+    data = float64_multiarray_values(raw)
+    if data is None:
+        data = np.asarray(deserialize_message(raw, Float64MultiArray).data, dtype=float)
+    return data
+
+
+def put_fast_command(decoder: TemplateDecoder, data: bytes, inbox: StampedInbox,
+                     drop: Callable[[str, str], None], key: str, topic: str) -> bool:
+    """The fast path of a stamped command: raw CDR in our controller's layout (:class:`TemplateDecoder`).
+
+    Its values go into ``inbox`` at their stamp or, with a NaN/inf among them, are dropped (``drop(key, reason)``).
+    False if ``data`` is not in that layout (the caller deserializes and checks it).
+    """
+    fast = decoder.decode(data)
+    if fast is None:
+        return False
+    sec, nanosec, values = fast
+    if not np.isfinite(values).all():
+        drop(key, f"{topic} with NaN/inf")
+    else:
+        inbox.put(sec * 1_000_000_000 + nanosec, values)
+    return True
 
 
 def wrench_of(msg: WrenchStamped) -> np.ndarray:
@@ -359,14 +390,9 @@ class SatelliteNode(Node):
     def _on_wrench(self, data: bytes) -> None:
         """A base wrench command (raw CDR): the fast path for our controller's layout, else deserialized."""
         self.received += 1
-        try:
-            fast = self._wrench_decoder.decode(data)
-            if fast is not None:  # frame base_link (see cdr.TemplateDecoder)
-                sec, nanosec, w = fast
-                if not np.isfinite(w).all():
-                    self._drop("dropped_wrench_cmd", "wrench_cmd with NaN/inf")
-                    return
-                self.cmd_inbox.put(sec * 1_000_000_000 + nanosec, w)
+        try:  # the fast path: frame base_link (see cdr.TemplateDecoder)
+            if put_fast_command(self._wrench_decoder, data, self.cmd_inbox, self._drop, "dropped_wrench_cmd",
+                                "wrench_cmd"):
                 return
             msg = deserialize_message(data, WrenchStamped)
             if msg.header.frame_id not in ("base_link", ""):
@@ -384,9 +410,7 @@ class SatelliteNode(Node):
         """One /sim/arm_to_satellite message (raw CDR); ``info``: its MessageInfo (two arguments: rclpy passes it)."""
         self.received += 1
         try:
-            data = float64_multiarray_values(raw)
-            if data is None:  # not the arm node's own layout
-                data = np.asarray(deserialize_message(raw, Float64MultiArray).data, dtype=float)
+            data = coupling_values(raw)
             size = ArmToSatellite.SIZE
             if data.size == 0 or data.size % size:
                 raise ValueError(f"{data.size} values, expected a multiple of {size}")
