@@ -11,6 +11,12 @@ from /proc) and its CPU per message. Then the in-process cost of the hot path: h
 ``BagWriter.write`` per message; the rest of the recorder's CPU per message is rclpy's executor and the middleware.
 The experiment's full topic set is about 10.5 k messages/s (DESIGN.md: 8 topics at 1 kHz, 2 at 250 Hz, ...).
 Numbers depend on the load of this shared 2-core machine: compare runs made together.
+
+``--discovery N``: instead, the cost of the recorder's discovery pass (``RecorderNode.discover``, every
+``discovery_period``, 0.5 s), in-process, with one publisher on each of the recorder's default topics: the median
+of N passes that find the writers unchanged (the steady state of a run), against N passes that redo every topic
+(as every pass did before the writers' GIDs were compared: the publishers' ``TopicEndpointInfo`` and QoS built
+for every topic), alternating.
 """
 
 from __future__ import annotations
@@ -128,6 +134,37 @@ def hot_path(n: int, tmp: Path) -> dict:
             "write_mean_us": float(a.mean())}
 
 
+def discovery_passes(node, n: int, tmp: Path) -> dict:
+    """Median wall time (s) of ``RecorderNode.discover``, writers unchanged against every topic redone."""
+    from rclpy.qos import QoSProfile
+
+    from satellite_sim.recorder_node import RecorderNode, _python_class
+    from satellite_sim.topics import TOPIC_TYPES
+
+    pubs = [node.create_publisher(_python_class(t), name, QoSProfile(depth=10)) for name, t in TOPIC_TYPES.items()]
+    rec = RecorderNode(parameter_overrides=[rclpy.parameter.Parameter("output", value=str(tmp / "discovery"))])
+    try:
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end and any(rec.count_publishers(name) == 0 for name in TOPIC_TYPES):
+            time.sleep(0.05)
+        rec.discover()
+        steady, full = [], []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            rec.discover()
+            steady.append(time.perf_counter() - t0)
+            rec._writers.clear()  # as if every topic's writers had changed
+            t0 = time.perf_counter()
+            rec.discover()
+            full.append(time.perf_counter() - t0)
+        return {"topics": len(rec._subs), "steady": float(np.median(steady)), "full": float(np.median(full))}
+    finally:
+        rec.close()
+        rec.destroy_node()
+        for p in pubs:
+            node.destroy_publisher(p)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rates", type=float, nargs="+", default=[1000, 2000, 5000, 10000])
@@ -135,6 +172,8 @@ def main() -> None:
     parser.add_argument("--topics", type=int, default=4)
     parser.add_argument("--depth", type=int, default=100)
     parser.add_argument("--batch-period", type=float, default=0.005, help="the recorder's batch_period (s)")
+    parser.add_argument("--discovery", type=int, default=0, metavar="N",
+                        help="time N discovery passes instead (see the module's docstring)")
     args = parser.parse_args()
     # a domain of our own, localhost only (the recorder process inherits it): no cross-talk with other runs
     os.environ.setdefault("ROS_DOMAIN_ID", str(102 + os.getpid() % 100))
@@ -143,6 +182,14 @@ def main() -> None:
     node = rclpy.create_node("bench_recorder_publisher")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        if args.discovery:
+            r = discovery_passes(node, args.discovery, tmp)
+            print(f"discovery pass over {r['topics']} topics (medians of {args.discovery}, load average "
+                  f"{os.getloadavg()[0]:.2f}): writers unchanged {1e3 * r['steady']:.2f} ms, every topic redone "
+                  f"{1e3 * r['full']:.2f} ms ({r['full'] / r['steady']:.1f}x)")
+            node.destroy_node()
+            rclpy.shutdown()
+            return
         print(f"recorder throughput: {args.topics} JointState topics, publisher KEEP_LAST {args.depth}, "
               f"{args.seconds:g} s per rate, load average {os.getloadavg()[0]:.2f}")
         print(f"{'target/s':>9} {'achieved/s':>10} {'sent':>7} {'in bag':>7} {'lost':>6} {'rec CPU':>8} "

@@ -80,8 +80,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.topic_endpoint_info import TopicEndpointInfo
 
 from satellite_sim.bag import (
     BagWriter,
@@ -214,6 +216,8 @@ class RecorderNode(Node):
         self._single_publisher: set[str] = set()
         self._had_several_publishers: set[str] = set()
         self._offered: dict[str, list[dict[str, Any]]] = {}
+        self._writers: dict[str, tuple[tuple[int, ...], ...]] = {}  # per topic: its writers' GIDs at the last pass
+        self._graph_names: dict[str, str] = {}  # per topic: the name the graph is asked about (remapped, as rclpy)
         self.total_received = 0
         self._newest_stamp = [-1]  # newest header stamp recorded (ns), shared by the callbacks
         self.total_written = 0
@@ -356,6 +360,7 @@ class RecorderNode(Node):
             event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         if old is not None:
             self.destroy_subscription(old)
+        self._writers.pop(name, None)  # the next discovery pass looks at its publishers afresh
         self._sub_qos[name] = qos
         self._types[name] = normalize_type(msg_type)
 
@@ -369,7 +374,14 @@ class RecorderNode(Node):
         return bool(self.params.discover) and not any(part.startswith("_") for part in name.split("/"))
 
     def discover(self) -> None:
-        """One discovery pass: subscribe new wanted topics, adapt QoS to the publishers' offers, store offers."""
+        """One discovery pass: subscribe new wanted topics, adapt QoS to the publishers' offers, store offers.
+
+        A topic whose writers (their GIDs) are those of the last pass is not looked at again: nothing about it can
+        have changed, since an endpoint's QoS is fixed for its life (and a topic re-subscribed is looked at anew).
+        Comparing GIDs, not counts, catches a writer replaced by another between two passes. Over the suite's
+        16 topics a pass with no change takes about a tenth of one that redoes every topic (as each pass did
+        before: 0.9 against 10 ms, ``bench/recorder.py --discovery 40``).
+        """
         try:
             graph = self.get_topic_names_and_types()
         except Exception as exc:  # noqa: BLE001 - graph queries fail transiently during shutdown
@@ -383,9 +395,14 @@ class RecorderNode(Node):
             self._subscribe(name, types[0], self._adapted_qos(name))
         for name in list(self._subs):
             try:
-                pubs = self.get_publishers_info_by_topic(name)
+                found = self._publisher_dicts(name)
             except Exception:  # noqa: BLE001
                 continue
+            writers = tuple(sorted(tuple(d["endpoint_gid"]) for d in found))
+            if self._writers.get(name) == writers:
+                continue  # the same writers as at the last pass (an endpoint's QoS is fixed): nothing to redo
+            self._writers[name] = writers
+            pubs = [TopicEndpointInfo(**d) for d in found]
             # the sequence numbers are per writer and MessageInfo does not say which writer sent a sample: holes
             # are counted only on a topic that has had one writer all along (not /diagnostics, say, where every
             # node publishes: when all but one have left, the last sample of another writer is no predecessor)
@@ -406,6 +423,19 @@ class RecorderNode(Node):
                     f"{name}: publishers offer {want.reliability.name}/{want.durability.name}; re-subscribing "
                     f"(was {have.reliability.name}/{have.durability.name})")
                 self._subscribe(name, self._types[name], want)
+
+    def _publisher_dicts(self, name: str) -> list[dict[str, Any]]:
+        """The publishers of ``name``, as dicts: what rclpy's C layer returns to ``get_publishers_info_by_topic``.
+
+        That call then wraps each in a ``TopicEndpointInfo`` with its ``QoSProfile``: most of its cost. Asked with
+        the name remapped as ``Node.get_publishers_info_by_topic`` asks (the name is fully qualified: it comes from
+        the graph or from the ``topics`` parameter, which refuses relative names).
+        """
+        graph_name = self._graph_names.get(name)
+        with self.handle:
+            if graph_name is None:
+                graph_name = self._graph_names[name] = _rclpy.rclpy_remap_topic_name(self.handle, name)
+            return _rclpy.rclpy_get_publishers_info_by_topic(self.handle, graph_name, False)
 
     def _store_offers(self, name: str, pubs: list[Any] | None = None) -> None:
         """Record the publishers' offered QoS of ``name`` (stored in the bag with its first message)."""

@@ -328,6 +328,49 @@ def test_no_sequence_gap_where_a_second_writer_joins_between_discovery_passes(ro
     assert _final_gaps(log) == 0, log.read_text()
 
 
+def test_a_writer_replaced_between_discovery_passes_is_adapted_to(ros, tmp_path):
+    """A discovery pass redoes a topic only when its writers changed, and it tells them apart by their GIDs, not by
+    how many there are: a RELIABLE writer replaced by a BEST_EFFORT one between two passes (one writer before and
+    after) must still make the recorder re-subscribe BEST_EFFORT (a RELIABLE reader never matches that writer)."""
+    node, ex = ros
+    out = tmp_path / "bag"
+    proc, log = start_recorder(tmp_path, out, "discovery_period:=0.2")
+    a = node.create_publisher(Vector3Stamped, "/sim/replaced_writer", reliable(100))
+    best_effort = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
+    b = None
+
+    def recorder_reliability() -> list:
+        return [i.qos_profile.reliability for i in node.get_subscriptions_info_by_topic("/sim/replaced_writer")
+                if i.node_name == "recorder_node"]
+
+    try:
+        wait_matched(ex, [a], proc, log)
+        time.sleep(0.6)  # three passes with writer a
+        for k in range(3):
+            _send_vector(a, k)
+        assert a.wait_for_all_acked(rclpy.duration.Duration(seconds=10.0))
+        node.destroy_publisher(a)
+        b = node.create_publisher(Vector3Stamped, "/sim/replaced_writer", best_effort)
+        end = time.monotonic() + 30.0
+        while recorder_reliability() != [ReliabilityPolicy.BEST_EFFORT] or b.get_subscription_count() != 1:
+            assert time.monotonic() < end, (recorder_reliability(), log.read_text())
+            assert proc.poll() is None, log.read_text()
+            ex.spin_once(timeout_sec=0.05)
+        for k in range(3):
+            _send_vector(b, 10 + k)
+        time.sleep(0.5)  # best effort: no acknowledgement to wait for (shared memory on one host delivers them)
+        stop_recorder(proc, log)
+    finally:
+        kill_if_running(proc)
+        if b is not None:
+            node.destroy_publisher(b)
+    assert "/sim/replaced_writer: publishers offer BEST_EFFORT/VOLATILE; re-subscribing (was RELIABLE/VOLATILE)" \
+        in log.read_text(), log.read_text()
+    got = [msg.vector.x for topic, _, _, msg in read_messages(out) if topic == "/sim/replaced_writer"]
+    assert got[:3] == [0.0, 1.0, 2.0] and set(got[3:]) <= {10.0, 11.0, 12.0} and len(got) > 3, got
+
+
 def test_samples_dds_never_delivered_are_counted_as_sequence_gaps(ros, tmp_path):
     """Real loss, counted exactly. The recorder is frozen (SIGSTOP) while a reliable KEEP_LAST 5 writer sends
     3000 samples: the writer overwrites what the frozen reader has not acknowledged, so DDS delivers only some of
