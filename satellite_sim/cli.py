@@ -233,7 +233,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     if existing:
         print(f"error: {existing[0]} exists; choose another --out", file=sys.stderr)
         return 2
-    from satellite_sim.runs import check_jobs, default_jobs, run_strategies
+    from satellite_sim.runs import check_jobs, default_jobs, run_strategies, sigterm_as_interrupt
 
     jobs = args.jobs if args.jobs is not None else default_jobs(args.mode, len(strategies))
     try:
@@ -248,8 +248,9 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
           f"{scenario.effects_name}; mode {args.mode}; output {out}", flush=True)
     if len(strategies) > 1:
         print(f"{len(strategies)} runs, {min(jobs, len(strategies))} at a time", flush=True)
-    results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True, analyse=True,
-                             controller_backend=args.controller_backend)
+    with sigterm_as_interrupt():  # `kill` (SIGTERM) stops the runs as Ctrl-C does: the bags are finalised
+        results = run_strategies(scenario, strategies, out, mode=args.mode, jobs=jobs, progress=True, analyse=True,
+                                 controller_backend=args.controller_backend)
     bags = results.bags
     interrupted = results.interrupted
     if interrupted:

@@ -16,18 +16,25 @@ With ``analyse`` each worker also reads its finished bag into the run's summary
 sends them back: the reading, about 7 s per 250 s bag, then runs side by side and overlaps the other runs
 instead of following them all.
 
-Ctrl-C reaches the workers too (the terminal signals the whole foreground process group): each finalises its
-bag as in a sequential run, and this process waits for them before it returns. A worker that fails reports its
-error; the others go on.
+Stopping. SIGINT (Ctrl-C) or SIGTERM to this process (:func:`sigterm_as_interrupt` makes SIGTERM one) stops the
+runs: it sends each running worker one SIGTERM, and each finalises its bag as in a sequential run while this
+process waits for them (at most ``finalise_timeout``; then they are killed, and their nodes, which end with their
+parent, still finalise). A worker takes only that: a terminal's Ctrl-C reaches the whole foreground process
+group, and the worker lets it pass, so it is stopped once however the signal came, from the terminal or sent to
+this process alone (``kill``, ``timeout``, a supervisor). A worker whose runner dies gets SIGTERM from the kernel.
+A worker that fails reports its error; the others go on.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import queue as queue_mod
+import signal
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -120,10 +127,39 @@ def _analyse(scenario: Scenario, strategy: str, path: Path) -> tuple[dict[str, A
         return None
 
 
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Within: SIGTERM raises ``KeyboardInterrupt`` in the main thread, as SIGINT does (a clean stop on ``kill``)."""
+    old = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _worker_signals() -> None:
+    """A worker's stop signal is SIGTERM: from the runner (once) or, if the runner dies, from the kernel.
+
+    SIGINT is let pass (a handler that does nothing: unlike an ignored signal it is not inherited by the nodes the
+    worker starts); the runner forwards it. Linux: ``prctl(PR_SET_PDEATHSIG)``, then a check that the parent is
+    still there (it may have died before the call).
+    """
+    signal.signal(signal.SIGINT, lambda signum, frame: None)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    from space_robot_control.ros_util import die_with_parent
+
+    die_with_parent(os.getppid())
+
+
 def _worker(scenario: Scenario, strategy: str, bag_dir: str, mode: str, domain_id: int | None,
             reports: Any, analyse: bool = False, controller_backend: str = "auto") -> None:
     """A worker process: run one strategy, report progress and the outcome on ``reports``."""
     try:
+        _worker_signals()
         path = _run_one(scenario, strategy, Path(bag_dir), mode, lambda t: reports.put(("t", strategy, t)),
                         domain_id, controller_backend)
         reports.put(("done", strategy, (str(path), _analyse(scenario, strategy, path) if analyse else None)))
@@ -252,14 +288,18 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
                             results.errors[strategy] = f"worker exited with code {proc.exitcode} without a report"
                 if interrupt_at is not None and time.monotonic() - interrupt_at > finalise_timeout:
                     for proc in running.values():
-                        proc.terminate()
+                        proc.kill()  # its nodes get SIGTERM from the kernel (ros_util.die_with_parent)
             launch()
         except KeyboardInterrupt:
-            # the workers got the same SIGINT and are finalising their bags: wait for them, start no more
+            # stop each running worker once (it finalises its bag): wait for them, start no more
             if interrupt_at is None:
                 interrupt_at = time.monotonic()
                 results.interrupted = True
                 pending.clear()
+                for proc in running.values():
+                    if proc.pid is not None and proc.is_alive():
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(proc.pid, signal.SIGTERM)
                 print("\ninterrupted: waiting for the running bags to be finalised", file=sys.stderr, flush=True)
     while True:  # reports still in the queue from workers that have exited
         try:

@@ -978,8 +978,8 @@ PARENT_ENV = "SPACE_ROBOT_DIE_WITH_PARENT"
 """Set by a runner (:mod:`satellite_sim.suite`) to its pid in its nodes' environment: see :func:`die_with_parent`."""
 
 
-def die_with_parent() -> None:
-    """SIGTERM this process when its parent dies, if :data:`PARENT_ENV` names the parent (Linux).
+def die_with_parent(parent: int | None = None) -> None:
+    """SIGTERM this process when its parent dies, if :data:`PARENT_ENV` (or ``parent``) names the parent (Linux).
 
     A runner killed outright (SIGKILL, the OOM killer) cannot stop its nodes; without this they went on forever
     (a lockstep arm has no end of its own: two orphaned suites were seen running 14 minutes later, at full CPU, and
@@ -987,7 +987,7 @@ def die_with_parent() -> None:
     does: the recorder finalises its bag. ``prctl(PR_SET_PDEATHSIG)``, then a check that the parent is still the
     one named (it may have died before the call). Nodes started by hand do not have the variable.
     """
-    want = os.environ.get(PARENT_ENV, "")
+    want = str(parent) if parent is not None else os.environ.get(PARENT_ENV, "")
     if not want.isdigit() or not sys.platform.startswith("linux"):
         return
     import ctypes

@@ -95,7 +95,12 @@ def _processes_mentioning(text: str) -> list[int]:
     return pids
 
 
-def test_ctrl_c_finalises_both_lockstep_bags_and_ends_every_node(tmp_path):
+@pytest.mark.parametrize("how", ["ctrl_c", "sigterm_to_runner"])
+def test_ctrl_c_finalises_both_lockstep_bags_and_ends_every_node(tmp_path, how):
+    """``ctrl_c``: SIGINT to the whole process group, as a terminal sends it. ``sigterm_to_runner``: SIGTERM to the
+    runner alone (``kill``, ``timeout``, a supervisor): it forwards the stop to its workers. Before, the workers
+    never heard of it: the runs went on for the 300 s of ``finalise_timeout``, and a SIGTERM ended the runner at
+    once with its workers still running."""
     out = tmp_path / "run"
     # SIGINT back to its default in the child: a test run started in the background by a non-interactive shell
     # inherits SIGINT ignored, and Python then keeps ignoring it (no KeyboardInterrupt), as a terminal would not
@@ -116,8 +121,11 @@ def test_ctrl_c_finalises_both_lockstep_bags_and_ends_every_node(tmp_path):
             time.sleep(0.5)
         assert started == set(STRATEGIES), "the two suites did not start"
         time.sleep(2.0)
-        os.killpg(proc.pid, signal.SIGINT)
-        _, stderr = proc.communicate(timeout=300)
+        if how == "ctrl_c":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
