@@ -1,7 +1,7 @@
 """Benchmark of the main job: wall time of ``space-robot experiment``, strategies one after the other or side by side.
 
 Run: ``python bench/experiment.py [--modes offline,lockstep] [--seconds 20] [--repeats 1] [--jobs 1,2]
-[--controller-backends auto]``.
+[--controller-backends auto] [--scheds batch]``.
 
 For each mode, the paper's two strategies (``--strategy paper``) on ``config/scenarios/repeated_impulses.yaml``
 cut to ``--seconds`` simulated seconds (its first contacts included), run through the CLI as a user runs it,
@@ -11,6 +11,8 @@ together), the ratio, and an estimate of the default main job (2 x 250 s) from t
 main job is measured by running it: ``time space-robot experiment`` (README, Performance).
 ``--controller-backends python,auto`` also takes each lockstep or real-time run with the controller node's
 ``compute_backend`` python and auto, in turn (``--jobs 2`` to take only the side-by-side runs).
+``--scheds other,batch`` takes each lockstep run with the nodes under the default scheduling policy and under
+``SCHED_BATCH`` (the suite's default in lockstep: ``satellite_sim.suite.SCHED_ENV``), in turn.
 """
 
 from __future__ import annotations
@@ -40,13 +42,17 @@ def cut_scenario(seconds: float, folder: Path) -> Path:
     return path
 
 
-def run(scenario: Path, mode: str, jobs: int, out: Path, controller_backend: str = "auto") -> float:
+def run(scenario: Path, mode: str, jobs: int, out: Path, controller_backend: str = "auto",
+        sched: str = "batch") -> float:
     """Wall seconds of one ``space-robot experiment`` (both strategies, figures and summary included)."""
+    from satellite_sim.suite import SCHED_ENV
+
+    env = dict(os.environ, **{SCHED_ENV: "1" if sched == "batch" else "0"})
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(scenario),
                            "--mode", mode, "--jobs", str(jobs), "--out", str(out),
                            "--controller-backend", controller_backend],
-                          capture_output=True, text=True, timeout=3600)
+                          capture_output=True, text=True, timeout=3600, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"experiment failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
@@ -61,6 +67,8 @@ def main() -> None:
     ap.add_argument("--jobs", default="1,2", help="the --jobs values taken (in turn)")
     ap.add_argument("--controller-backends", default="auto", help="over ROS: the controller's compute_backend "
                     "values taken (in turn), e.g. python,auto")
+    ap.add_argument("--scheds", default="batch", help="lockstep: the nodes' scheduling policy, batch and/or other "
+                    "(in turn)")
     a = ap.parse_args()
     jobs_list = [int(j) for j in a.jobs.split(",")]
     print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
@@ -69,28 +77,34 @@ def main() -> None:
         scenario = cut_scenario(a.seconds, folder)
         for mode in a.modes.split(","):
             backends = a.controller_backends.split(",") if mode != "offline" else ["auto"]
-            cases = [(jobs, b) for jobs in jobs_list for b in backends]
-            walls: dict[tuple[int, str], list[float]] = {c: [] for c in cases}
+            scheds = a.scheds.split(",") if mode == "lockstep" else ["batch"]
+            cases = [(jobs, b, sc) for jobs in jobs_list for b in backends for sc in scheds]
+            walls: dict[tuple[int, str, str], list[float]] = {c: [] for c in cases}
             for r in range(a.repeats):
-                for jobs, b in cases:
-                    walls[jobs, b].append(run(scenario, mode, jobs, folder / f"{mode}_{jobs}_{b}_{r}", b))
+                for jobs, b, sc in cases:
+                    walls[jobs, b, sc].append(run(scenario, mode, jobs, folder / f"{mode}_{jobs}_{b}_{sc}_{r}", b, sc))
             sim = 2 * a.seconds
             med = {c: statistics.median(w) for c, w in walls.items()}
-            for jobs, b in cases:
-                print(f"{mode:9s} jobs {jobs} controller {b:6s}: {med[jobs, b]:7.1f} s wall (median of "
-                      f"{a.repeats}; each {', '.join(f'{w:.1f}' for w in walls[jobs, b])}), "
-                      f"{sim / med[jobs, b]:5.2f} sim s / wall s")
+            for c in cases:
+                jobs, b, sc = c
+                print(f"{mode:9s} jobs {jobs} controller {b:6s} sched {sc:5s}: {med[c]:7.1f} s wall (median of "
+                      f"{a.repeats}; each {', '.join(f'{w:.1f}' for w in walls[c])}), "
+                      f"{sim / med[c]:5.2f} sim s / wall s")
             for b in backends:
-                if 1 in jobs_list and 2 in jobs_list:
-                    print(f"{mode:9s} controller {b}: side by side / one after the other: "
-                          f"{med[1, b] / med[2, b]:.2f}x faster")
-                if 2 in jobs_list:
-                    print(f"{mode:9s} controller {b}: the default main job (2 x 250 s) at this rate: "
-                          f"~{500.0 / (sim / med[2, b]) / 60:.1f} min")
+                for sc in scheds:
+                    if 1 in jobs_list and 2 in jobs_list:
+                        print(f"{mode:9s} controller {b} sched {sc}: side by side / one after the other: "
+                              f"{med[1, b, sc] / med[2, b, sc]:.2f}x faster")
+                    if 2 in jobs_list:
+                        print(f"{mode:9s} controller {b} sched {sc}: the default main job (2 x 250 s) at this rate: "
+                              f"~{500.0 / (sim / med[2, b, sc]) / 60:.1f} min")
+            j, b0, s0 = max(jobs_list), backends[0], scheds[0]
             if len(backends) > 1:
-                j = max(jobs_list)
-                print(f"{mode:9s} jobs {j}: " + ", ".join(f"{b} {med[j, backends[0]] / med[j, b]:.2f}x"
-                                                          for b in backends[1:]) + f" of {backends[0]}'s rate")
+                ratios = ", ".join(f"{b} {med[j, b0, s0] / med[j, b, s0]:.2f}x" for b in backends[1:])
+                print(f"{mode:9s} jobs {j}: {ratios} of {b0}'s rate")
+            if len(scheds) > 1:
+                ratios = ", ".join(f"{sc} {med[j, b0, s0] / med[j, b0, sc]:.2f}x" for sc in scheds[1:])
+                print(f"{mode:9s} jobs {j}: {ratios} of {s0}'s rate")
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
 
 

@@ -19,7 +19,8 @@ Modes (each repeated ``--repeats`` times; the median and the spread are printed)
   compares the controller node's ``compute_backend`` values, ``--clock-periods 0.001,0.004`` the arm node's
   ``/clock`` period, ``--decodes full,fast`` the nodes' reading of their inputs (deserialized, or the simulator's
   own layouts read without a message object: ``space_robot_control.cdr.TemplateDecoder``), ``--telemetry-every
-  1,4`` the controller node's telemetry rate (every step, or every 4th); every combination
+  1,4`` the controller node's telemetry rate (every step, or every 4th), ``--scheds other,batch`` the nodes'
+  scheduling policy (``SCHED_BATCH``, the suite's default in lockstep, or the default policy); every combination
   is run in turn in each repeat), on ``config/scenarios/quick.yaml``
   cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
   the recorded ``/clock`` samples against their DDS source timestamps (MCAP publish time, system clock), from
@@ -240,12 +241,13 @@ def _node_pids(tmp: Path) -> dict[str, int]:
 
 def run_suite_once(suite_seconds: float, profile: Path | None, controller_backend: str = "auto",
                    clock_period: float | None = None, decode: str = "fast",
-                   telemetry_every: int | None = None) -> dict[str, float]:
+                   telemetry_every: int | None = None, sched: str = "batch") -> dict[str, float]:
     """One run of the whole suite (run_suite, as the main job); rate from the bag's /clock samples.
 
     ``clock_period``: the arm node's (None: its default); ``decode``: ``fast`` (the nodes read the simulator's own
     layouts without a message object) or ``full`` (``SPACE_ROBOT_FAST_DECODE=0``: every input deserialized);
-    ``telemetry_every``: the controller node's (None: the suite's).
+    ``telemetry_every``: the controller node's (None: the suite's); ``sched``: the nodes' scheduling policy,
+    ``batch`` (the suite's default in lockstep) or ``other`` (``satellite_sim.suite.SCHED_ENV``).
     Besides the fixed window below, the CPU of each node from simulated 1 s to the end, sampled as the runner
     follows the simulated time (``steady_*``, CPU s per simulated s, and their sum ``steady_total``).
     """
@@ -308,6 +310,8 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
 
     old_decode = os.environ.get("SPACE_ROBOT_FAST_DECODE")
     os.environ["SPACE_ROBOT_FAST_DECODE"] = "0" if decode == "full" else "1"  # the nodes inherit it
+    old_sched = os.environ.get(suite_module.SCHED_ENV)
+    os.environ[suite_module.SCHED_ENV] = "1" if sched == "batch" else "0"
     suite_module.scenario_parameters = parameters
     r0s, r0c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.monotonic()
@@ -315,10 +319,11 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
         run_suite(scenario, "com_control", bag, controller_backend=controller_backend, progress=progress)
     finally:
         suite_module.scenario_parameters = original
-        if old_decode is None:
-            os.environ.pop("SPACE_ROBOT_FAST_DECODE", None)
-        else:
-            os.environ["SPACE_ROBOT_FAST_DECODE"] = old_decode
+        for key, old in (("SPACE_ROBOT_FAST_DECODE", old_decode), (suite_module.SCHED_ENV, old_sched)):
+            if old is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = old
     total_wall = time.monotonic() - w0
     r1s, r1c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_runner = (r1s.ru_utime + r1s.ru_stime) - (r0s.ru_utime + r0s.ru_stime)
@@ -430,6 +435,8 @@ def _main() -> None:
                     "layouts without a message object) and/or full (SPACE_ROBOT_FAST_DECODE=0), in turn")
     ap.add_argument("--telemetry-every", default=None, help="suite mode: the controller node's telemetry_every, "
                     "or several (e.g. 1,4) taken in turn; default: the suite's")
+    ap.add_argument("--scheds", default="batch", help="suite mode: the nodes' scheduling policy, batch (the "
+                    "suite's default) and/or other, in turn")
     a = ap.parse_args()
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -447,16 +454,18 @@ def _main() -> None:
         variants = [(b, c, d, t) for b in a.controller_backends.split(",")
                     for c in ([None] if a.clock_periods is None else [float(x) for x in a.clock_periods.split(",")])
                     for d in a.decodes.split(",")
-                    for t in ([None] if a.telemetry_every is None else [int(x) for x in a.telemetry_every.split(",")])]
+                    for t in ([None] if a.telemetry_every is None else [int(x) for x in a.telemetry_every.split(",")])
+                    for sc in a.scheds.split(",")]
         by_variant: dict[tuple, list[dict[str, float]]] = {v: [] for v in variants}
         for i in range(a.repeats):
             for v in variants:  # in turn: only numbers taken side by side compare
                 by_variant[v].append(run_suite_once(a.suite_seconds, a.pyspy_suite if i == 0 else None, *v))
-        for (b, c, d, t), runs in by_variant.items():
+        for (b, c, d, t, sc), runs in by_variant.items():
             steady = sorted(r["steady_total"] for r in runs)
             _report(f"lockstep, full suite (recorder, controller, contact, satellite, arm), {a.suite_seconds:g} "
                     f"sim s, controller compute_backend {b}, clock_period {c if c is not None else 'default'}, "
-                    f"decode {d}, telemetry_every {t if t is not None else 'default'}; all nodes from 1 s on, "
+                    f"decode {d}, telemetry_every {t if t is not None else 'default'}, sched {sc}; all nodes from 1 s "
+                    "on, "
                     f"CPU s per sim s: median {statistics.median(steady):.3f} "
                     f"(each: {', '.join(f'{x:.3f}' for x in steady)})", runs)
         if a.pyspy_suite is not None:

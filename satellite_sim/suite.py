@@ -13,6 +13,15 @@ repeated by hand. Child output goes to ``<out>/logs/<strategy>/<node>.log``. It 
 reached, then the other nodes (each records its final ``/diagnostics``), and last lets the recorder drain and
 finalise the bag (SIGINT). Ctrl-C does the same, so the bag is always finalised, and no child process is left
 behind.
+
+In lockstep the nodes run under Linux's ``SCHED_BATCH`` policy (:data:`SCHED_ENV`; the bag's ``run.scheduling``
+says which). In lockstep every message wakes its reader, and under the default policy a woken reader preempts
+its writer at once: the controller is taken off the core inside the first of the seven messages of its step, and
+each hop of the step's chain costs two context switches. Under ``SCHED_BATCH`` a woken process waits for the
+running one's turn to end (it is never preempted on waking), so a node finishes what it has to send before the
+next one runs. Nothing waits on the wall clock in lockstep, so only the rate changes: the main job's two suites
+side by side 1.2-1.4x faster (``bench/experiment.py``, in turn). Not in real time, where a node that is woken
+must run at once.
 """
 
 from __future__ import annotations
@@ -33,6 +42,9 @@ from space_robot_control.dds_shm import DdsShmReaper
 
 if TYPE_CHECKING:
     from satellite_sim.experiment import ProgressSink
+
+SCHED_ENV = "SPACE_ROBOT_SCHED_BATCH"
+"""``0`` in the environment: the lockstep nodes keep the default scheduling policy (``SCHED_OTHER``)."""
 
 NODES = ("recorder_node", "controller_node", "contact_node", "satellite_node", "arm_node")
 MODULES = {
@@ -133,13 +145,20 @@ def _write_params(path: Path, node: str, values: dict[str, Any]) -> Path:
 class _Child:
     """One node process with its log file."""
 
-    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Path) -> None:
+    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Path, batch: bool = False) -> None:
+        """Start ``cmd``; ``batch``: under ``SCHED_BATCH``.
+
+        The policy is set on its main thread right after the start, before the interpreter has started any other
+        thread: the threads it starts inherit it.
+        """
         self.name = name
         log.parent.mkdir(parents=True, exist_ok=True)
         self.log_path = log
         self._log = open(log, "wb")  # closed in wait()
         self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, start_new_session=True)
+        if batch:
+            os.sched_setscheduler(self.proc.pid, os.SCHED_BATCH, os.sched_param(0))
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -184,6 +203,14 @@ class _Child:
             return ""
 
 
+def batch_scheduling(mode: str) -> bool:
+    """Whether the nodes of a run in ``mode`` run under ``SCHED_BATCH`` (see the module docstring).
+
+    In lockstep, on Linux, unless :data:`SCHED_ENV` is ``0``.
+    """
+    return mode == "lockstep" and hasattr(os, "SCHED_BATCH") and os.environ.get(SCHED_ENV, "1") != "0"
+
+
 def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str], mode: str = "lockstep",
               progress: bool | ProgressSink = False, startup_timeout: float = 60.0, stall_timeout: float = 60.0,
               domain_id: int | None = None, settle: float = 2.0, controller_backend: str = "auto") -> Path:
@@ -224,6 +251,8 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     gains = configured_controller_gains(params["controller_node"])
     custom = run_custom_data(scenario, strategy, mode, gains)
     custom["run.control"] = custom["run.estimator"] = core  # the controller node's compute_backend
+    batch = batch_scheduling(mode)
+    custom["run.scheduling"] = "batch" if batch else "other"
     params["recorder_node"]["custom_data"] = [f"{k}={v}" for k, v in custom.items()]
     # a domain no other run of the project holds (space_robot_control.domains), held until the end of the run
     from space_robot_control.domains import reserve_domain
@@ -244,7 +273,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
         override = _write_params(root / "params" / strategy / f"{node}.yaml", node, params[node])
         cmd = [*node_command(node), "--ros-args", "-r", f"__node:={node}", "--params-file",
                str(cfg / CONFIG_FILES[node]), "--params-file", str(override)]
-        children[node] = _Child(node, cmd, env, root / "logs" / strategy / f"{node}.log")
+        children[node] = _Child(node, cmd, env, root / "logs" / strategy / f"{node}.log", batch=batch)
 
     def failed(what: str) -> RuntimeError:
         logs = "\n".join(f"--- {c.name} (exit {c.proc.poll()}) {c.log_path}:\n{c.tail()}" for c in children.values())

@@ -152,7 +152,8 @@ run_suite(load_scenario(sys.argv[1]), "com_control", sys.argv[2])
 
 def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
     """SIGKILL of the runner alone (not its process group): its nodes get SIGTERM from the kernel
-    (ros_util.die_with_parent) and stop as on Ctrl-C, the recorder finalising its bag. Before, they ran on."""
+    (ros_util.die_with_parent) and stop as on Ctrl-C, the recorder finalising its bag. Before, they ran on.
+    Also: the lockstep nodes run under SCHED_BATCH, every thread of them, and the bag says so."""
     out = tmp_path / "run"
     bag = out / "bag"
     proc = subprocess.Popen([sys.executable, "-c", RUNNER, str(QUICK), str(bag)], stdout=subprocess.DEVNULL,
@@ -167,6 +168,10 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
         assert proc.poll() is None and mcap.exists(), proc.stderr.read() if proc.poll() is not None else "no bag"
         nodes = [pid for pid in _processes_mentioning(str(out)) if pid != proc.pid]
         assert len(nodes) == 5, nodes  # the five node processes (their params files are under out)
+        # lockstep: every thread of every node (DDS's included, started after the policy was set) is SCHED_BATCH
+        policies = {(pid, int(tid.name)): os.sched_getscheduler(int(tid.name))
+                    for pid in nodes for tid in Path(f"/proc/{pid}/task").iterdir()}
+        assert len(policies) > 5 * 5 and set(policies.values()) == {os.SCHED_BATCH}, policies
         proc.kill()
         proc.wait()
         deadline = time.monotonic() + 60
@@ -182,3 +187,14 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
     info = bag_info(bag)
     assert info["complete"] and info["source"] == "metadata.yaml"
     assert info["topics"]["/arm/joint_states"]["count"] > 100
+    assert info["custom_data"]["run.scheduling"] == "batch"
+
+
+def test_the_nodes_run_under_sched_batch_in_lockstep_only(monkeypatch):
+    from satellite_sim.suite import SCHED_ENV, batch_scheduling
+
+    monkeypatch.delenv(SCHED_ENV, raising=False)
+    assert batch_scheduling("lockstep")
+    assert not batch_scheduling("realtime")  # a woken node must run at once there
+    monkeypatch.setenv(SCHED_ENV, "0")
+    assert not batch_scheduling("lockstep")
