@@ -206,9 +206,19 @@ class _Child:
 def batch_scheduling(mode: str) -> bool:
     """Whether the nodes of a run in ``mode`` run under ``SCHED_BATCH`` (see the module docstring).
 
-    In lockstep, on Linux, unless :data:`SCHED_ENV` is ``0``.
+    In lockstep, on Linux, unless :data:`SCHED_ENV` is ``0``, and if this process may set it (a switch between
+    the non-real-time policies needs no privilege, but a sandbox may refuse the call: tried on this thread, then
+    undone).
     """
-    return mode == "lockstep" and hasattr(os, "SCHED_BATCH") and os.environ.get(SCHED_ENV, "1") != "0"
+    if mode != "lockstep" or not hasattr(os, "SCHED_BATCH") or os.environ.get(SCHED_ENV, "1") == "0":
+        return False
+    try:
+        old, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        os.sched_setscheduler(0, old, old_param)
+    except OSError:
+        return False
+    return True
 
 
 def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str], mode: str = "lockstep",
