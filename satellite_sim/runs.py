@@ -141,25 +141,25 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, old)
 
 
-def _worker_signals() -> None:
+def _worker_signals(runner: int) -> None:
     """A worker's stop signal is SIGTERM: from the runner (once) or, if the runner dies, from the kernel.
 
     SIGINT is let pass (a handler that does nothing: unlike an ignored signal it is not inherited by the nodes the
     worker starts); the runner forwards it. Linux: ``prctl(PR_SET_PDEATHSIG)``, then a check that the parent is
-    still there (it may have died before the call).
+    still ``runner`` (it may have died before the call).
     """
     signal.signal(signal.SIGINT, lambda signum, frame: None)
     signal.signal(signal.SIGTERM, _raise_interrupt)
     from space_robot_control.ros_util import die_with_parent
 
-    die_with_parent(os.getppid())
+    die_with_parent(runner)
 
 
 def _worker(scenario: Scenario, strategy: str, bag_dir: str, mode: str, domain_id: int | None,
-            reports: Any, analyse: bool = False, controller_backend: str = "auto") -> None:
-    """A worker process: run one strategy, report progress and the outcome on ``reports``."""
+            reports: Any, analyse: bool = False, controller_backend: str = "auto", runner: int = 0) -> None:
+    """A worker process: run one strategy, report progress and the outcome on ``reports``; ``runner``: its pid."""
     try:
-        _worker_signals()
+        _worker_signals(runner or os.getppid())
         path = _run_one(scenario, strategy, Path(bag_dir), mode, lambda t: reports.put(("t", strategy, t)),
                         domain_id, controller_backend)
         reports.put(("done", strategy, (str(path), _analyse(scenario, strategy, path) if analyse else None)))
@@ -249,7 +249,7 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
             strategy = pending.pop(0)
             proc = ctx.Process(target=_worker, name=f"run-{strategy}",
                                args=(scenario, strategy, str(out / strategy), mode, None, reports, analyse,
-                                     controller_backend))
+                                     controller_backend, os.getpid()))
             proc.start()
             running[strategy] = proc
 

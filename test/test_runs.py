@@ -169,8 +169,13 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
         nodes = [pid for pid in _processes_mentioning(str(out)) if pid != proc.pid]
         assert len(nodes) == 5, nodes  # the five node processes (their params files are under out)
         # lockstep: every thread of every node (DDS's included, started after the policy was set) is SCHED_BATCH
-        policies = {(pid, int(tid.name)): os.sched_getscheduler(int(tid.name))
-                    for pid in nodes for tid in Path(f"/proc/{pid}/task").iterdir()}
+        policies = {}
+        for pid in nodes:
+            for tid in Path(f"/proc/{pid}/task").iterdir():
+                try:
+                    policies[pid, int(tid.name)] = os.sched_getscheduler(int(tid.name))
+                except ProcessLookupError:  # a thread that ended meanwhile
+                    pass
         assert len(policies) > 5 * 5 and set(policies.values()) == {os.SCHED_BATCH}, policies
         proc.kill()
         proc.wait()
