@@ -156,10 +156,10 @@ def _worker_signals(runner: int) -> None:
 
 
 def _worker(scenario: Scenario, strategy: str, bag_dir: str, mode: str, domain_id: int | None,
-            reports: Any, analyse: bool = False, controller_backend: str = "auto", runner: int = 0) -> None:
+            reports: Any, analyse: bool, controller_backend: str, runner: int) -> None:
     """A worker process: run one strategy, report progress and the outcome on ``reports``; ``runner``: its pid."""
     try:
-        _worker_signals(runner or os.getppid())
+        _worker_signals(runner)
         path = _run_one(scenario, strategy, Path(bag_dir), mode, lambda t: reports.put(("t", strategy, t)),
                         domain_id, controller_backend)
         reports.put(("done", strategy, (str(path), _analyse(scenario, strategy, path) if analyse else None)))
