@@ -39,10 +39,11 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 
+from space_robot_control.cdr import serialize_joint_state, serialize_odometry
 from space_robot_control.control import STRATEGIES
 from space_robot_control.controller_node import ControllerNode
 from space_robot_control.model import SpaceRobotModel
-from space_robot_control.ros_util import QOS_PUB, QOS_SUB, ns_to_stamp, stamp_to_ns
+from space_robot_control.ros_util import QOS_PUB, QOS_SUB, stamp_to_ns
 
 HOME = np.array([0.2, -0.6, 0.3, 1.4, -0.2, -0.9, 0.1])
 MS = 1_000_000
@@ -56,7 +57,7 @@ def stats(a_us: np.ndarray) -> str:
     return f"median {np.median(a_us):7.1f} us   p99 {np.percentile(a_us, 99):7.1f} us"
 
 
-def messages(robot: SpaceRobotModel, n: int, t0_ns: int = 0) -> list[tuple[JointState, Odometry | None]]:
+def messages(robot: SpaceRobotModel, n: int, t0_ns: int = 0) -> list[tuple[int, bytes, bytes | None]]:
     rng = np.random.default_rng(1)
     qd = rng.normal(scale=0.05, size=robot.n)
     vb = rng.normal(scale=0.01, size=6)
@@ -65,24 +66,12 @@ def messages(robot: SpaceRobotModel, n: int, t0_ns: int = 0) -> list[tuple[Joint
     out = []
     for k in range(n):
         t = t0_ns + k * MS
-        js = JointState()
-        js.header.stamp = ns_to_stamp(t)
-        js.name = list(robot.joint_names)
-        js.position = (HOME + qd * k * 1e-3).tolist()
-        js.velocity = qd.tolist()
-        js.effort = [0.0] * robot.n
+        # raw CDR laid out as the simulator nodes' packers lay it out: the node's subscriptions are raw
+        js = serialize_joint_state(t, "", robot.joint_names, HOME + qd * k * 1e-3, qd, np.zeros(robot.n))
         od = None
         if k % 4 == 0:
-            od = Odometry()
-            od.header.stamp = ns_to_stamp(t)
-            od.header.frame_id = "world"
-            od.child_frame_id = "base_link"
-            p, o = od.pose.pose.position, od.pose.pose.orientation
-            p.x, p.y, p.z = 0.3, -0.2, 0.1 + 1e-5 * k
-            o.x, o.y, o.z, o.w = quat.tolist()
-            lin, ang = od.twist.twist.linear, od.twist.twist.angular
-            lin.x, lin.y, lin.z, ang.x, ang.y, ang.z = vb.tolist()
-        out.append((js, od))
+            od = serialize_odometry(t, "world", "base_link", np.array([0.3, -0.2, 0.1 + 1e-5 * k]), quat, vb)
+        out.append((t, js, od))
     return out
 
 
@@ -119,7 +108,7 @@ def bench_callback(robot: SpaceRobotModel, strategy: str, steps: int, breakdown:
             wrap(node, "_publish_effort", acc)
             wrap(node, "_publish_wrench", acc)
             wrap(node, "_publish_telemetry", acc)
-        for k, (js, od) in enumerate(msgs):
+        for k, (_, js, od) in enumerate(msgs):
             if k == 200:
                 node._timing_n = 0  # warm-up done
             if sleep > 0.0:
@@ -181,8 +170,7 @@ def bench_round_trip(robot: SpaceRobotModel, strategy: str, steps: int) -> tuple
             ex.spin_once(timeout_sec=0.01)
         msgs = messages(robot, steps + 200)
         rt = []
-        for k, (js, od) in enumerate(msgs):
-            t = stamp_to_ns(js.header.stamp)
+        for k, (t, js, od) in enumerate(msgs):
             if k == 200:
                 node._timing_n = 0
             t0 = time.perf_counter()

@@ -451,7 +451,7 @@ def _main() -> None:
             for f in sorted(a.pyspy.glob("*/*.txt")):
                 print(summarize_pyspy(f))
     if "suite" in modes:
-        variants = [(b, c, d, t) for b in a.controller_backends.split(",")
+        variants = [(b, c, d, t, sc) for b in a.controller_backends.split(",")
                     for c in ([None] if a.clock_periods is None else [float(x) for x in a.clock_periods.split(",")])
                     for d in a.decodes.split(",")
                     for t in ([None] if a.telemetry_every is None else [int(x) for x in a.telemetry_every.split(",")])
