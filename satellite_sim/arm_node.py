@@ -94,8 +94,10 @@ from space_robot_control.ros_util import (
     ParamSpec,
     StampedInbox,
     StepGuard,
+    context_ok,
     declare_parameters,
     drain,
+    raw_publisher,
     run_node,
     spin_until,
     stamp_to_ns,
@@ -169,6 +171,9 @@ class ArmNode(Node):
         self.js_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, QOS_PUB)
         self.a2s_pub = self.create_publisher(Float64MultiArray, ARM_TO_SAT_TOPIC, QOS_COUPLING)
         self.clock_pub = self.create_publisher(Clock, "/clock", QOS_CLOCK) if self.lockstep else None
+        # the hot path publishes pre-serialized bytes through the C publish (ros_util.raw_publisher)
+        self._send_js, self._send_a2s = raw_publisher(self.js_pub), raw_publisher(self.a2s_pub)
+        self._send_clock = raw_publisher(self.clock_pub) if self.clock_pub is not None else None
         self.effort_sub = self.create_subscription(JointState, EFFORT_CMD_TOPIC, self._on_effort, QOS_SUB, raw=True)
         self.s2a_sub = self.create_subscription(Float64MultiArray, SAT_TO_ARM_TOPIC, self._on_satellite,
                                                 QOS_COUPLING, raw=True)
@@ -339,18 +344,18 @@ class ArmNode(Node):
                 self._publish_coupling()
             if m is not None:  # else first: the controller's answer to it is the next wait of this loop
                 # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
-                self.js_pub.publish(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
+                self._send_js(self._js_cdr.pack(stamp_ns, m.position, m.velocity, m.effort))
             if not (self.lockstep and self.satellite_present):
                 self._publish_coupling()
-            if self.clock_pub is not None and part.steps % self.clock_every == 0:  # last: nobody here waits for it
-                self.clock_pub.publish(serialize_clock(stamp_ns))
+            if self._send_clock is not None and part.steps % self.clock_every == 0:  # last: nobody here waits for it
+                self._send_clock(serialize_clock(stamp_ns))
             if step:  # with its messages: the final report counts the last step published
                 self.diag.tick()
 
     def _publish_coupling(self) -> None:
         """Publish the coupling samples since the last message, in one ``/sim/arm_to_satellite`` message."""
         batch = self._a2s_batch
-        self.a2s_pub.publish(serialize_float64_multiarray(batch[0] if len(batch) == 1 else np.concatenate(batch)))
+        self._send_a2s(serialize_float64_multiarray(batch[0] if len(batch) == 1 else np.concatenate(batch)))
         self._a2s_batch = []
 
     def _contact(self, t_ns: int) -> np.ndarray | None:
@@ -367,7 +372,7 @@ class ArmNode(Node):
             return None
         spin_until(self.executor_, lambda: self.cmd_inbox.has(t_ns), self.params["lockstep_timeout"])
         tau = self.cmd_inbox.take(t_ns)
-        if tau is None and self.context.ok():  # (a stop signal ends the wait: that is no miss)
+        if tau is None and context_ok(self.context):  # (a stop signal ends the wait: that is no miss)
             self.diag.count("misses")
             self.get_logger().warning(f"no effort_cmd stamped {t_ns * 1e-9:.3f} s within lockstep_timeout: zero "
                                       "torque", throttle_duration_sec=1.0)
@@ -410,7 +415,7 @@ class ArmNode(Node):
         assert part is not None
         ex = self.executor_
         params = self.params
-        while self.context.ok():
+        while context_ok(self.context):
             t = self._t_ns()
             if self.satellite_present and part.steps % self.ratio == 0:
                 # the first one comes after the satellite's own start-up (it waits for its controller): as long as
@@ -418,7 +423,7 @@ class ArmNode(Node):
                 timeout = max(params["coupling_timeout"], params["startup_timeout"] if part.steps == 0 else 0.0)
                 spin_until(ex, lambda t=t: self.sat_inbox.has(t), timeout)
                 m = self.sat_inbox.take(t)
-                if m is None and not self.context.ok():
+                if m is None and not context_ok(self.context):
                     break  # a stop signal ended the wait: no step after it, and no miss
                 if m is None:
                     self.diag.count("coupling_misses")
@@ -428,7 +433,7 @@ class ArmNode(Node):
                 else:
                     part.receive(m)
             tau = self._lockstep_command(t)
-            if not self.context.ok():
+            if not context_ok(self.context):
                 break
             coupling = part.step(tau, self._contact(t))
             self._publish(coupling)
@@ -443,7 +448,7 @@ class ArmNode(Node):
         ex = self.executor_
         wall0 = time.monotonic()
         dt = self.dt_ns * 1e-9
-        while self.context.ok():
+        while context_ok(self.context):
             k = part.steps + 1
             deadline = wall0 + k * dt
             spin_until(ex, lambda: False, max(0.0, deadline - time.monotonic()))

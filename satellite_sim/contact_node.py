@@ -59,8 +59,10 @@ from space_robot_control.ros_util import (
     Diagnostics,
     LeanExecutor,
     ParamSpec,
+    context_ok,
     declare_parameters,
     drain,
+    raw_publisher,
     run_node,
     sec_to_ns,
 )
@@ -253,6 +255,7 @@ class ContactNode(Node):
                                          on_change=self._on_change)
         self.schedule = _schedule_from(self.params.values)
         self._pub = self.create_publisher(WrenchStamped, CONTACT_TOPIC, QOS_PUB)
+        self._send = raw_publisher(self._pub)  # the C publish of pre-serialized bytes (ros_util.raw_publisher)
         self._wrench_cdr = StampedCdr(self.params["frame_id"], 6)  # frame_id is read-only
         self._schedule_pub = self.create_publisher(Float64MultiArray, SCHEDULE_TOPIC, QOS_LATCHED)
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -329,7 +332,7 @@ class ContactNode(Node):
             executor.spin()
             return
         seen = 0
-        while self.context.ok():
+        while context_ok(self.context):
             time.sleep(SIM_POLL_PERIOD)
             drain(executor, lambda: self._clock_seen)  # the newest /clock sample, services, diagnostics
             if self._clock_seen != seen and self._clock_ns is not None:
@@ -370,7 +373,7 @@ class ContactNode(Node):
             w = self.schedule.wrench_at_ns(t_ns)
             # bytes with zeroed CDR padding (deterministic on the wire, see space_robot_control.cdr)
             stamp_ns = t_ns + self._t0_ns
-            self._pub.publish(self._wrench_cdr.pack_array(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, w))
+            self._send(self._wrench_cdr.pack_array(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, w))
             self.diag.count("published")
             self.diag.tick()
         self._was_active = active

@@ -16,12 +16,13 @@ appears (except ``exclude`` and hidden ``/_...`` topics), like ``ros2 bag record
 
 Hot path: raw subscriptions (``raw=True``: CDR bytes, never deserialised); the message time is read from the
 first 8 bytes of the CDR payload (header.stamp, or Clock.clock) and the bytes go straight into the MCAP chunk
-(about 0.5 us + 5-9 us per message in-process). The rest of the cost is the wait loop (one ``rcl`` wait per
-message taken, with :class:`~space_robot_control.ros_util.LeanExecutor`: rclpy's SingleThreadedExecutor would
-rebuild its wait set from every entity for each message): so the node has one housekeeping timer and no QoS
-event handlers. And the loop batches: once it has taken a message it takes everything else queued (zero-timeout
-waits), then sleeps ``batch_period`` (5 ms) before it waits again, so one wake-up serves the messages of 5 ms
-(about 50 of the suite's at real-time speed) instead of one. A KEEP_LAST 1000 reader holds 1 s of a 1 kHz topic,
+(about 0.5 us + 5-9 us per message in-process). The rest of the cost is the wait loop (an ``rcl`` wait takes at
+most one message per ready subscription, with :class:`~space_robot_control.ros_util.LeanExecutor`: rclpy's
+SingleThreadedExecutor would rebuild its wait set from every entity for each message): so the node has one
+housekeeping timer and no QoS event handlers. And the loop batches: once a wait has returned it empties every
+subscription by plain takes (:meth:`RecorderNode.take_queued`, no wait), then sleeps ``batch_period`` (5 ms)
+before it waits again, so one wake-up serves the messages of 5 ms (about 50 of the suite's at real-time speed)
+instead of one. A KEEP_LAST 1000 reader holds 1 s of a 1 kHz topic,
 so nothing is lost for it: keep ``batch_period`` times the fastest topic's rate well below ``history_depth``. In
 the lockstep suite (``bench/lockstep.py --modes suite``) that took the recorder from 0.58-0.77 to 0.41-0.42 CPU
 s per simulated s. ``bench/recorder.py --topics 12 --depth 1000``: 40 k messages/s sustained without loss at
@@ -100,8 +101,8 @@ from space_robot_control.ros_util import (
     LeanExecutor,
     ParamSpec,
     StopSignals,
+    context_ok,
     declare_parameters,
-    drain,
     init_ros,
 )
 
@@ -506,12 +507,33 @@ class RecorderNode(Node):
         msg.status = [st]
         return msg
 
+    def take_queued(self, max_per_topic: int | None = None) -> int:
+        """Take every message queued now in the recording subscriptions, without a wait; return how many.
+
+        Each subscription is emptied in turn by plain takes (``max_per_topic`` at most, default
+        ``history_depth``: a topic cannot hold more), so a batch costs one take per message and one empty take per
+        subscription. :func:`~space_robot_control.ros_util.drain` costs a whole executor wait per round, and a
+        round takes one message per ready subscription.
+        """
+        limit = int(self.params.history_depth) if max_per_topic is None else max_per_topic
+        n = 0
+        for sub in list(self._subs.values()):
+            handle, cls, callback = sub.handle, sub.msg_type, sub.callback
+            with handle:
+                for _ in range(limit):
+                    taken = handle.take_message(cls, True)
+                    if taken is None:
+                        break
+                    callback(*taken)
+                    n += 1
+        return n
+
     def drain(self, executor: LeanExecutor, stop_now: Callable[[], bool] | None = None) -> None:
         """Take the messages still queued: spin until none arrived for ``drain_timeout`` s (<= ``drain_max``)."""
         quiet, longest = float(self.params.drain_timeout), float(self.params.drain_max)
         start = last_change = time.monotonic()
         last_n = self.total_received
-        while rclpy.ok() and not (stop_now and stop_now()):
+        while context_ok(self.context) and not (stop_now and stop_now()):
             executor.spin_once(timeout_sec=min(0.05, max(quiet, 0.001)))
             now = time.monotonic()
             if self.total_received != last_n:
@@ -570,9 +592,9 @@ def main(args: list[str] | None = None) -> int:
             executor = LeanExecutor()
             executor.add_node(node)
             batch = float(node.params.batch_period)
-            while not signals and rclpy.ok():
+            while not signals and context_ok(node.context):
                 if executor.spin_once(timeout_sec=0.1) and batch > 0.0:
-                    drain(executor, lambda: node.total_received)  # take everything queued, without blocking
+                    node.take_queued()  # everything else queued, without a wait
                     time.sleep(batch)
             if signals:
                 node.get_logger().info(f"signal {signal.Signals(signals[0]).name}: draining and closing the bag")

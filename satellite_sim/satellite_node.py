@@ -97,9 +97,11 @@ from space_robot_control.ros_util import (
     ParamSpec,
     StampedInbox,
     check_positive_definite,
+    context_ok,
     declare_parameters,
     drain,
     inertia_matrix,
+    raw_publisher,
     run_node,
     spin_until,
     stamp_to_ns,
@@ -339,6 +341,9 @@ class SatelliteNode(Node):
         self._applied_cdr = StampedCdr("base_link", 6)
         self.s2a_pub = self.create_publisher(Float64MultiArray, SAT_TO_ARM_TOPIC, QOS_COUPLING)
         self.config_pub = self.create_publisher(Float64MultiArray, SAT_CONFIG_TOPIC, QOS_LATCHED)
+        # the hot path publishes pre-serialized bytes through the C publish (ros_util.raw_publisher)
+        self._send_odom, self._send_applied, self._send_s2a = (
+            raw_publisher(self.odom_pub), raw_publisher(self.applied_pub), raw_publisher(self.s2a_pub))
         # raw CDR: the layouts of our controller and arm node are read without a message object (the fast path of
         # cdr.TemplateDecoder and cdr.float64_multiarray_values); anything else is deserialized and checked
         wrench = StampedCdr("base_link", 6)
@@ -496,7 +501,7 @@ class SatelliteNode(Node):
         # published as bytes with zeroed CDR padding: the wire bytes depend on the values only
         t_ns = self.stamp_base_ns + self._t_ns()
         self._set_plant_time(t_ns)
-        self.odom_pub.publish(self._odom_cdr.pack_array(
+        self._send_odom(self._odom_cdr.pack_array(
             t_ns // 1_000_000_000, t_ns % 1_000_000_000,
             np.concatenate((o.position, o.quaternion, self._pose_cov, o.twist, self._twist_cov))))
 
@@ -506,10 +511,10 @@ class SatelliteNode(Node):
             return  # a new run started while this step waited: leave its part untouched
         m = self.part.command(wrench)
         if send:
-            self.s2a_pub.publish(serialize_float64_multiarray(m.to_array()))
+            self._send_s2a(serialize_float64_multiarray(m.to_array()))
         # the wrench the base gets over [t, t + dt): the command after delay and saturation
         t_ns = self.stamp_base_ns + self._t_ns()
-        self.applied_pub.publish(self._applied_cdr.pack_array(
+        self._send_applied(self._applied_cdr.pack_array(
             t_ns // 1_000_000_000, t_ns % 1_000_000_000, self.part.base_wrench))
         self.diag.tick()
 
@@ -521,7 +526,7 @@ class SatelliteNode(Node):
             return None
         spin_until(self.executor_, lambda: self.cmd_inbox.has(t), self.params["lockstep_timeout"])
         w = self.cmd_inbox.take(t)
-        if w is None and self.context.ok():  # (a stop signal ends the wait: that is no miss)
+        if w is None and context_ok(self.context):  # (a stop signal ends the wait: that is no miss)
             self.diag.count("misses")
             self.get_logger().warning(f"no wrench_cmd stamped {t * 1e-9:.3f} s within lockstep_timeout: zero wrench",
                                       throttle_duration_sec=1.0)
@@ -539,7 +544,7 @@ class SatelliteNode(Node):
         return inbox.latest_value
 
     def _wait_start(self) -> bool:
-        while self.context.ok():
+        while context_ok(self.context):
             if self._run_id > self._started_run:
                 self._started_run = self._run_id
                 return True
@@ -567,7 +572,7 @@ class SatelliteNode(Node):
             checks[f"{n_readers} readers of {ODOM_TOPIC}"] = lambda: self.odom_pub.get_subscription_count() >= n_readers
         if checks:
             wait_for_graph(self, ex, checks, self.params["startup_timeout"], self.params["start_delay"])
-        while self.context.ok():
+        while context_ok(self.context):
             if not self._wait_start():
                 return
             if self.lockstep:
@@ -579,7 +584,7 @@ class SatelliteNode(Node):
         ex = self.executor_
         self._publish_odom()
         self._command_and_send(self._lockstep_command())
-        while self.context.ok() and self._run_id == self._started_run:
+        while context_ok(self.context) and self._run_id == self._started_run:
             part = self.part
             assert part is not None
             need = (part.steps + 1) * self.dt_ns  # the arm's sample at the end of the step
@@ -600,7 +605,7 @@ class SatelliteNode(Node):
         grace = self.arm_dt_ns * 1e-9
         self._publish_odom()
         self._command_and_send(self._realtime_command())
-        while self.context.ok() and self._run_id == self._started_run:
+        while context_ok(self.context) and self._run_id == self._started_run:
             part = self.part
             assert part is not None
             j = part.steps + 1

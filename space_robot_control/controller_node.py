@@ -120,6 +120,7 @@ from space_robot_control.ros_util import (
     ParamSpec,
     StepGuard,
     declare_parameters,
+    raw_publisher,
     run_node,
     sec_to_ns,
     warn_time_source,
@@ -234,6 +235,11 @@ class _ControllerDiagnostics(Diagnostics):
         self._owner = node
         super().__init__(node, **kwargs)
 
+    def publish(self, final: bool = False) -> None:
+        """Publish now, stamped with the node's ROS time brought up to the newest state (``sync_clock``)."""
+        self._owner.sync_clock()
+        super().publish(final)
+
     def status(self) -> DiagnosticStatus:
         """The status with fresh values; ERROR (with the reason) while the watchdog commands zero."""
         self._owner.refresh_diagnostics()
@@ -280,6 +286,11 @@ class ControllerNode(Node):
         self._ee_pub = self.create_publisher(PoseStamped, "/controller/ee_pose", QOS_PUB)
         self._manip_pub = self.create_publisher(Float64, "/controller/manipulability", QOS_PUB)
         self._target_pub = self.create_publisher(PoseStamped, "/controller/target", QOS_LATCHED)
+        # the hot path publishes pre-serialized bytes through the C publish (ros_util.raw_publisher)
+        self._send_effort, self._send_wrench, self._send_com, self._send_vc, self._send_ht, self._send_hr, \
+            self._send_ee, self._send_manip = (raw_publisher(p) for p in (
+                self._effort_pub, self._wrench_pub, self._com_pub, self._vc_pub, self._ht_pub, self._hr_pub,
+                self._ee_pub, self._manip_pub))
         # every per-step message is published as pre-serialized CDR bytes (constant parts serialized once, zeroed
         # padding): a fraction of the cost of filling and converting a message object (bench/lockstep.py)
         self._effort_cdr = effort_command_cdr(self._names)
@@ -338,9 +349,20 @@ class ControllerNode(Node):
         stamps (through rclpy's TimeSource, as a ``/clock`` message would) gives the same time without the 1 kHz
         ``/clock`` subscription, which woke the node a second time every simulated millisecond. ``use_sim_time``
         stays true; a new run (stamps going backwards) sets the time back, as ``/clock`` would.
+
+        The time is handed to the TimeSource only when the node reads it (:meth:`sync_clock`: its ``/diagnostics``
+        and its target's stamp; in lockstep it has no timer on ROS time): rclpy's ``clock_callback`` costs as much
+        as a publish, and a step does not read the time.
         """
         if self._clock_feed is not None and t > self._clock_ns:
             self._clock_ns = t
+            self._clock_pending = stamp
+
+    def sync_clock(self) -> None:
+        """Give the node's ROS time the newest state's stamp now (lockstep; see :meth:`_advance_clock`)."""
+        stamp = self._clock_pending
+        if stamp is not None and self._clock_feed is not None:
+            self._clock_pending = None
             self._clock_feed.set(stamp)
 
     def _choose_backend(self, requested: str) -> str:
@@ -372,6 +394,7 @@ class ControllerNode(Node):
         else:
             self.est = BaseStateEstimator(self.robot)
         self._clock_ns = -1  # lockstep: the newest stamp the ROS time was set to (see _advance_clock)
+        self._clock_pending: Any = None  # lockstep: that stamp, until the time is next read (sync_clock)
         self._joints: dict[int, _Sample] = {}
         self._odoms: dict[int, _Sample] = {}
         self._first_ns: int | None = None
@@ -848,6 +871,8 @@ class ControllerNode(Node):
         if target is None:
             return
         pos, quat = target
+        if stamp is None:
+            self.sync_clock()
         msg = PoseStamped()
         msg.header.frame_id = WORLD_FRAME
         msg.header.stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
@@ -857,13 +882,13 @@ class ControllerNode(Node):
         self._target_pub.publish(msg)
 
     def _publish_effort(self, stamp: Any, tau: np.ndarray) -> None:
-        self._effort_pub.publish(self._effort_cdr.pack_array(stamp.sec, stamp.nanosec, tau))
+        self._send_effort(self._effort_cdr.pack_array(stamp.sec, stamp.nanosec, tau))
 
     def _publish_zero_effort(self, stamp: Any) -> None:
-        self._effort_pub.publish(self._effort_cdr.pack(stamp.sec, stamp.nanosec, self._zero_effort))
+        self._send_effort(self._effort_cdr.pack(stamp.sec, stamp.nanosec, self._zero_effort))
 
     def _publish_wrench(self, stamp: Any, f_b: np.ndarray, tau_b: np.ndarray) -> None:
-        self._wrench_pub.publish(self._wrench_cdr.pack_array(stamp.sec, stamp.nanosec, np.concatenate((f_b, tau_b))))
+        self._send_wrench(self._wrench_cdr.pack_array(stamp.sec, stamp.nanosec, np.concatenate((f_b, tau_b))))
 
     def _record_wrench(self, t: float, f_b: np.ndarray, tau_b: np.ndarray) -> None:
         """The base wrench the satellite applies from ``t`` on (it holds each command for its step)."""
@@ -892,14 +917,13 @@ class ControllerNode(Node):
     def _publish_telemetry(self, stamp: Any, state: SpaceRobotState) -> None:
         sec, nsec = stamp.sec, stamp.nanosec
         point = self._point_cdr
-        self._com_pub.publish(point.pack_array(sec, nsec, state.com_position))
+        self._send_com(point.pack_array(sec, nsec, state.com_position))
         h = state.momentum
-        self._vc_pub.publish(point.pack_array(sec, nsec, state.com_velocity))
-        self._ht_pub.publish(point.pack_array(sec, nsec, h[:3]))
-        self._hr_pub.publish(point.pack_array(sec, nsec, h[3:]))
-        self._ee_pub.publish(self._pose_cdr.pack_array(sec, nsec, np.concatenate((state.ee_position,
-                                                                                 state.ee_quaternion))))
-        self._manip_pub.publish(serialize_float64(float(state.manipulability)))
+        self._send_vc(point.pack_array(sec, nsec, state.com_velocity))
+        self._send_ht(point.pack_array(sec, nsec, h[:3]))
+        self._send_hr(point.pack_array(sec, nsec, h[3:]))
+        self._send_ee(self._pose_cdr.pack_array(sec, nsec, np.concatenate((state.ee_position, state.ee_quaternion))))
+        self._send_manip(serialize_float64(float(state.manipulability)))
 
     def _set_watchdog(self, reason: str) -> None:
         if reason == self.watchdog:

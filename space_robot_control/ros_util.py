@@ -49,6 +49,7 @@ from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -640,10 +641,11 @@ class LeanExecutor:
         for node in self._nodes:
             if next(iter(node.clients), None) is not None:
                 raise RuntimeError(f"LeanExecutor does not serve service clients (node {node.get_name()})")
-            subs += [(s.handle, s) for s in node.subscriptions]
-            timers += [(t.handle, t) for t in node.timers]
-            services += [(s.handle, s) for s in node.services]
-            guards += [(g.handle, g) for g in node.guards]
+            # (handle, entity, pointer): the pointers are what a wait reports ready (each .pointer is a C call)
+            subs += [(s.handle, s, s.handle.pointer) for s in node.subscriptions]
+            timers += [(t.handle, t, t.handle.pointer) for t in node.timers]
+            services += [(s.handle, s, s.handle.pointer) for s in node.services]
+            guards += [(g.handle, g, g.handle.pointer) for g in node.guards]
             waitables += list(node.waitables)
         n_events = 0
         n_subs, n_guards, n_timers, n_services = len(subs), len(guards) + 2, len(timers), len(services)
@@ -656,6 +658,7 @@ class LeanExecutor:
             n_events += k.num_events
         self._subs, self._timers, self._services, self._guards, self._waitables = (
             subs, timers, services, guards, waitables)
+        self._own_guards = (self._guard.handle, self._sigint_gc.handle)
         self._wait_set = self._rclpy.WaitSet(n_subs, n_guards, n_timers, 0, n_services, n_events,
                                              self._context.handle)
         self._dirty = False
@@ -668,25 +671,25 @@ class LeanExecutor:
         short to that): a parameter request or an incompatible-QoS warning is served within that period, and a
         1 kHz loop does not pay for ~20 rarely ready entities in every wait.
         """
-        if self._is_shutdown or not self._context.ok():
+        if self._is_shutdown or not context_ok(self._context):
             return 0
         if self._dirty:
             self._rebuild()
         ws = self._wait_set
         ws.clear_entities()
-        for h, _ in self._subs:
+        for h, _, _ in self._subs:
             ws.add_subscription(h)
-        ws.add_guard_condition(self._guard.handle)
-        ws.add_guard_condition(self._sigint_gc.handle)
-        for h, _ in self._guards:
+        for h in self._own_guards:
             ws.add_guard_condition(h)
-        for h, _ in self._timers:
+        for h, _, _ in self._guards:
+            ws.add_guard_condition(h)
+        for h, _, _ in self._timers:
             ws.add_timer(h)
         now = time.monotonic()
         house = now >= self._next_house
         if house:
             self._next_house = now + self.housekeeping_period
-            for h, _ in self._services:
+            for h, _, _ in self._services:
                 ws.add_service(h)
             for w in self._waitables:
                 w.add_to_wait_set(ws)
@@ -695,13 +698,13 @@ class LeanExecutor:
             left = self._next_house - now
             timeout_ns = int(1e9 * (left if timeout_sec is None or timeout_sec > left else max(0.0, timeout_sec)))
         ws.wait(timeout_ns)
-        if not self._context.ok():
+        if not context_ok(self._context):
             return 0
         ran = 0
         subs_ready = ws.get_ready_entities("subscription")
         if subs_ready:
-            for h, sub in self._subs:
-                if h.pointer in subs_ready:
+            for h, sub, ptr in self._subs:
+                if ptr in subs_ready:
                     # one message per ready subscription and wait (as rclpy): a queue that holds more keeps the
                     # subscription ready, so the next wait returns at once
                     taken = h.take_message(sub.msg_type, sub.raw)
@@ -714,8 +717,8 @@ class LeanExecutor:
                         return ran
         if self._timers:
             timers_ready = ws.get_ready_entities("timer")
-            for h, tmr in self._timers:
-                if h.pointer in timers_ready and h.is_timer_ready():
+            for h, tmr, ptr in self._timers:
+                if ptr in timers_ready and h.is_timer_ready():
                     h.call_timer()
                     _finish(tmr.callback())
                     ran += 1
@@ -723,16 +726,16 @@ class LeanExecutor:
                         return ran
         if self._guards:
             guards_ready = ws.get_ready_entities("guard_condition")
-            for h, gc in self._guards:
-                if h.pointer in guards_ready and gc.callback is not None:
+            for _, gc, ptr in self._guards:
+                if ptr in guards_ready and gc.callback is not None:
                     _finish(gc.callback())
                     ran += 1
                     if self._dirty:
                         return ran
         if house:
             services_ready = ws.get_ready_entities("service") if self._services else ()
-            for h, srv in self._services:
-                if h.pointer in services_ready:
+            for h, srv, ptr in self._services:
+                if ptr in services_ready:
                     request, header = h.service_take_request(srv.srv_type.Request)
                     if header is None:
                         continue
@@ -751,7 +754,7 @@ class LeanExecutor:
 
     def spin(self) -> None:
         """Spin until the context is shut down (or :meth:`shutdown`)."""
-        while not self._is_shutdown and self._context.ok():
+        while not self._is_shutdown and context_ok(self._context):
             self.spin_once(0.5)
 
     def shutdown(self, timeout_sec: float | None = None) -> bool:
@@ -786,6 +789,34 @@ def _finish(result: Any) -> Any:
 # --------------------------------------------------------------------------------------------------------------
 # Lockstep helpers
 # --------------------------------------------------------------------------------------------------------------
+
+
+def context_ok(context: Any) -> bool:
+    """``context.ok()`` (not shut down) from the C context itself, for loops that ask it every step.
+
+    rclpy's ``Context.ok`` takes a Python lock and enters the handle as a context manager around the same C call:
+    10 us against 2.5 us for the call alone on this machine (2026-12-22, while a main job ran). A context that
+    was never initialized, or whose handle is destroyed, is not ok.
+    """
+    handle = context.handle
+    if handle is None:
+        return False
+    try:
+        return handle.ok()
+    except InvalidHandle:
+        return False
+
+
+def raw_publisher(publisher: Any) -> Callable[[bytes], None]:
+    """The C-level publish of ``publisher`` for pre-serialized CDR ``bytes`` (a node's hot path).
+
+    It is what rclpy's ``Publisher.publish`` calls for bytes, without that method's Python around it: a
+    ``with`` on the publisher's handle (which keeps another thread from destroying it mid-publish) and two type
+    checks. The ``with`` alone is about half of a publish with nobody matched (7 of 14-18 us on this machine,
+    2026-12-22). The nodes that use this publish from one thread and destroy their publishers on that thread
+    only. Anything but ``bytes`` raises ``TypeError``, as ``publish`` does.
+    """
+    return publisher.handle.publish_raw
 
 
 class StampedInbox:
@@ -857,7 +888,7 @@ def spin_until(executor: Any, done: Callable[[], bool], timeout: float) -> bool:
     if done():
         return True
     deadline = time.monotonic() + timeout
-    while rclpy.ok(context=executor.context):
+    while context_ok(executor.context):
         remaining = deadline - time.monotonic()
         if remaining <= 0.0:
             return done()

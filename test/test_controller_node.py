@@ -327,6 +327,11 @@ def test_lockstep_at_rest_one_answer_per_state_nominal_wrench_zero_and_telemetry
     assert sim.spin(3.0, until=lambda: bool(sim.targets)), "latched /controller/target"
     np.testing.assert_allclose(sim.targets[-1][:3], s0.ee_position, atol=1e-12)
     np.testing.assert_allclose(abs(sim.targets[-1][3:] @ s0.ee_quaternion), 1.0, atol=1e-12)
+    # its ROS time is the newest state's stamp (lockstep, use_sim_time: set from the stamps, not /clock), handed
+    # to rclpy when read: a /diagnostics status published after the last state carries that state's stamp
+    n = len(sim.diags)
+    assert sim.spin(3.0, until=lambda: len(sim.diags) > n), "no /diagnostics within 3 s (1 Hz)"
+    assert sim.diags[-1][0] == stamps[-1], (sim.diags[-1][0], stamps[-1])
 
 
 @pytest.mark.parametrize("packed", [False, True], ids=["rclpy_messages", "simulator_bytes"])

@@ -191,6 +191,49 @@ def test_stop_signal_finalises_bag_with_zero_loss(ros, tmp_path, sig, batch_peri
         node.destroy_publisher(p)
 
 
+def test_take_queued_empties_every_subscription_in_one_call(ros, tmp_path):
+    """The batch loop's take (no wait): every queued message of every topic, each topic in order, none twice."""
+    from rclpy.parameter import Parameter
+
+    from satellite_sim.recorder_node import RecorderNode
+
+    node, ex = ros
+    out = tmp_path / "bag_take"
+    rec = RecorderNode(context=node.context, parameter_overrides=[
+        Parameter("output", value=str(out)), Parameter("use_sim_time", value=False),
+        Parameter("topics", value=["/arm/joint_states", "/satellite/odom"])])
+    try:
+        pj = node.create_publisher(JointState, "/arm/joint_states", reliable(N))
+        po = node.create_publisher(Odometry, "/satellite/odom", reliable(N))
+        end = time.monotonic() + 30.0
+        while pj.get_subscription_count() < 1 or po.get_subscription_count() < 1:
+            assert time.monotonic() < end, "the in-process recorder did not match the publishers"
+            ex.spin_once(timeout_sec=0.05)
+        assert rec.take_queued() == 0  # nothing queued: every subscription's take comes back empty
+        for k in range(N):
+            pj.publish(joint_state(k))
+            if k % 4 == 0:
+                po.publish(odom(k))
+        for p in (pj, po):
+            assert p.wait_for_all_acked(rclpy.duration.Duration(seconds=20.0))  # all in the recorder's queues
+        first = rec.take_queued(max_per_topic=N // 2)  # capped per topic: half the joint states, all the odometry
+        assert first == N // 2 + N // 4, rec.received
+        assert rec.take_queued() == N // 2
+        assert rec.take_queued() == 0
+        assert rec.received == {"/arm/joint_states": N, "/satellite/odom": N // 4}
+        assert rec.close()
+    finally:
+        rec.destroy_node()
+    got: dict[str, list] = {}
+    for topic, _, t, msg in read_messages(out, log_time_order=False):  # in the order written
+        got.setdefault(topic, []).append((t, msg))
+    assert [m for _, m in got["/arm/joint_states"]] == [joint_state(k) for k in range(N)]
+    assert [m for _, m in got["/satellite/odom"]] == [odom(k) for k in range(0, N, 4)]
+    assert [t for t, _ in got["/arm/joint_states"]] == [100 * NS + k * 1_000_000 for k in range(N)]
+    node.destroy_publisher(pj)
+    node.destroy_publisher(po)
+
+
 def test_a_latched_topic_keeps_its_subscription_when_its_publisher_leaves(ros, tmp_path):
     """The recorder adapts its subscription to what the publishers offer; with no publisher left (the nodes end
     before the recorder) there is nothing to adapt to. It re-subscribed VOLATILE, with a warning at the end of
