@@ -1230,11 +1230,14 @@ def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
     MCAP indexes (in log time order if ``log_time_order``, ties in file order; else in file order); bags of a
     killed writer are scanned, in file order, up to the last complete chunk.
 
-    Raw reads of a finished bag take the fast path (:func:`_iter_raw_indexed`, about 1 us per message instead of
+    Reads of a finished bag take the fast path (:func:`_iter_raw_indexed`, about 1 us per message instead of
     about 20 us through ``mcap.reader``): the summary's chunk indexes locate the chunks, each uncompressed chunk's
     records are walked with ``struct`` (records of unwanted channels skipped by their length), compressed chunks
     are decompressed and split by the ``mcap`` library. It yields exactly what ``mcap.reader.make_reader(f)
-    .iter_messages(topics, log_time_order)`` yields, in the same order (test/test_bag.py).
+    .iter_messages(topics, log_time_order)`` yields, in the same order (test/test_bag.py), raw or decoded. A few
+    messages of one topic spread over a whole bag (``/diagnostics`` of a 250 s run: 2 800 in its 1 500 chunks)
+    cost 1.5 s to read that way at a slow hour against 20 s through ``mcap.reader``, which parses every record
+    of every chunk they are in.
     """
     return _read_messages(path, topics, raw, log_time_order, fast=True)
 
@@ -1269,8 +1272,13 @@ def _read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None, r
         found = _summary(f)
         if found is not None:
             summary = found[0]
-            if fast and raw and summary.chunk_indexes:
-                yield from _iter_raw_indexed(f, summary, wanted, log_time_order)
+            if fast and summary.chunk_indexes:
+                if raw:
+                    yield from _iter_raw_indexed(f, summary, wanted, log_time_order)
+                else:  # the same walk, each message decoded (mcap.reader's would parse every record in Python)
+                    by_type = {sc.name: sc for sc in summary.schemas.values()}
+                    for topic, mtype, t, data in _iter_raw_indexed(f, summary, wanted, log_time_order):
+                        yield topic, mtype, t, decode(mtype, by_type.get(mtype), data)
                 continue
             from mcap.reader import make_reader
 

@@ -813,8 +813,10 @@ def library_raw(path: Path, topics=None, log_time_order: bool = True) -> list[tu
     return out
 
 
-def assert_fast_equals_library(path: Path, topic_sets) -> None:
-    """Fast path == mcap.reader (same tuples, same order) for each topic filter and both orderings."""
+def assert_fast_equals_library(path: Path, topic_sets, decoded: bool = True) -> None:
+    """Fast path == mcap.reader (same tuples, same order) for each topic filter and both orderings.
+
+    ``decoded``: also decoded (False for a bag whose payloads are no valid messages of their type)."""
     from satellite_sim.bag import _read_messages
 
     for topics in topic_sets:
@@ -826,6 +828,10 @@ def assert_fast_equals_library(path: Path, topic_sets) -> None:
             assert all(type(m[3]) is bytes for m in fast)
             # the pre-fast-path implementation (kept as fast=False) agrees too
             assert list(_read_messages(path, topics, True, order, fast=False)) == ref
+            if decoded:  # the fast walk's messages, decoded, are mcap.reader's decoded
+                msgs = list(read_messages(path, topics=topics, log_time_order=order))
+                assert msgs == list(_read_messages(path, topics, False, order, fast=False)), (topics, order)
+                assert [m[:3] for m in msgs] == [m[:3] for m in ref]
 
 
 def test_fast_raw_reader_matches_mcap_library_on_multi_chunk_bags(bag, big_bag, tmp_path, monkeypatch):
@@ -872,7 +878,7 @@ def test_fast_raw_reader_orders_overlapping_chunks_and_ties_like_mcap(tmp_path):
     starts = [ci.message_start_time for ci in cis]
     assert len(cis) > 100 and starts != sorted(starts)  # really out of order across chunks
     assert any(a.message_end_time > b.message_start_time for a, b in itertools.pairwise(cis))
-    assert_fast_equals_library(path, [None, ["/b"], ["/a", "/c"]])
+    assert_fast_equals_library(path, [None, ["/b"], ["/a", "/c"]], decoded=False)  # (payloads: no Strings)
     times = [t for _, _, t, _ in read_messages(path, raw=True)]
     assert times == sorted(times) and len(set(times)) < len(times) // 3
     # ties across chunks (broken by chunk offset) and inside chunks (by position), both present
@@ -952,7 +958,7 @@ def test_fast_raw_reader_chunk_layouts_by_hand(tmp_path, layout):
                 bag.write(topic, data, t)
                 written.append((topic, "std_msgs/msg/String", t, data))
             bag.flush()
-    assert_fast_equals_library(path, [None, ["/x"]])
+    assert_fast_equals_library(path, [None, ["/x"]], decoded=False)  # (payloads: no Strings)
     # the order spelled out: by log time, ties by chunk (file order), then position in the chunk
     assert list(read_messages(path, raw=True)) == sorted(written, key=lambda m: m[2])
 
