@@ -1,6 +1,6 @@
 """Benchmark of one message's cost over rclpy + Fast DDS on this machine: the publish, and the receiving side.
 
-Run: ``python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4] [--acks]``.
+Run: ``python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4] [--acks] [--wrappers]``.
 
 * ``publish``: a sensor_msgs/JointState of 7 joints (pre-serialized bytes, as the nodes publish them) from this
   process with 0, 1 or 2 reader processes matched (RELIABLE, KEEP_LAST 1000, the project's QoS), paced at
@@ -10,6 +10,10 @@ Run: ``python bench/dds.py [--readers 0,1,2] [--transports default,SHM,UDPv4] [-
   :class:`~space_robot_control.ros_util.LeanExecutor` with a callback that does nothing (raw bytes); CPU
   microseconds per message of the reader process (its main thread and the DDS threads), over 6 s.
 
+* ``--wrappers`` (only this): in this process, with nobody matched, what rclpy's Python costs around the C calls
+  the nodes make every step (``space_robot_control.ros_util``): ``Publisher.publish`` of bytes against
+  ``raw_publisher``, ``Context.ok`` against ``context_ok``, and a subscription handle's ``pointer``; medians of
+  5 rounds of 20 000 calls, in turn.
 * ``--acks`` (only this): how long ``wait_for_all_acked`` takes after a burst of 200 joint states to one reader
   process, the wait of a node stopped with Ctrl-C (``ros_util.flush_publishers``): with the project's Fast DDS
   profile (``config/fastdds.xml``, heartbeats every 100 ms) and with Fast DDS's defaults (3 s); median of 6.
@@ -193,6 +197,42 @@ def ack_waits(bursts: int = 6) -> list[float]:
         rclpy.try_shutdown()
 
 
+def wrapper_costs(rounds: int = 5, calls: int = 20_000) -> dict[str, float]:
+    """Median microseconds per call of rclpy's wrappers and of the project's direct calls (see ``--wrappers``)."""
+    import statistics
+
+    import rclpy
+    from std_msgs.msg import Float64
+
+    from space_robot_control.cdr import serialize_float64
+    from space_robot_control.ros_util import context_ok, raw_publisher
+
+    rclpy.init()
+    node = rclpy.create_node(f"bench_wrappers_{os.getpid()}")
+    pub = node.create_publisher(Float64, f"/bench_wrappers_{os.getpid()}", 10)
+    sub = node.create_subscription(Float64, f"/bench_wrappers_sub_{os.getpid()}", lambda m: None, 10)
+    data = serialize_float64(1.0)
+    send, ctx, handle = raw_publisher(pub), node.context, sub.handle
+    calls_of = {
+        "Publisher.publish(bytes)": lambda: pub.publish(data),
+        "raw_publisher(pub)(bytes)": lambda: send(data),
+        "Context.ok()": ctx.ok,
+        "context_ok(context)": lambda: context_ok(ctx),
+        "subscription handle .pointer": lambda: handle.pointer,
+        "an empty lambda (the loop itself)": lambda: None,
+    }
+    times: dict[str, list[float]] = {k: [] for k in calls_of}
+    for _ in range(rounds):
+        for name, fn in calls_of.items():  # in turn: the host's speed drifts
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            times[name].append((time.perf_counter() - t0) / calls * 1e6)
+    node.destroy_node()
+    rclpy.shutdown()
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def _sensor_joint_state() -> Any:
     from sensor_msgs.msg import JointState
 
@@ -216,7 +256,13 @@ def _main() -> None:
     ap.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--only", choices=("publish", "receive", "acks"), help=argparse.SUPPRESS)
     ap.add_argument("--acks", action="store_true", help="measure the wait for acknowledgements (see above)")
+    ap.add_argument("--wrappers", action="store_true", help="rclpy's Python around the per-step C calls (see above)")
     a = ap.parse_args()
+    if a.wrappers:
+        print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
+        for name, us in wrapper_costs().items():
+            print(f"  {name:34s} {us:6.2f} us median per call", flush=True)
+        return
     if a.acks:
         import statistics
         import tempfile
