@@ -41,6 +41,17 @@ def test_context_ok_answers_as_rclpy_through_a_context_life(ros_domain: int):
     assert not context_ok(ctx)
 
 
+@pytest.fixture()
+def node_ex(context, request):
+    """A node (named after the test) served by a LeanExecutor, destroyed after the test."""
+    node = Node("test_" + request.node.name.removeprefix("test_")[:40], context=context)
+    ex = LeanExecutor(context=context)
+    ex.add_node(node)
+    yield node, ex
+    ex.shutdown()
+    node.destroy_node()
+
+
 def _spin(ex: LeanExecutor, done, timeout: float = 10.0) -> bool:
     end = time.monotonic() + timeout
     while not done() and time.monotonic() < end:
@@ -48,55 +59,43 @@ def _spin(ex: LeanExecutor, done, timeout: float = 10.0) -> bool:
     return done()
 
 
-def test_raw_publisher_delivers_the_bytes_publish_would(context):
-    node = Node("test_raw_publisher", context=context)
-    ex = LeanExecutor(context=context)
-    ex.add_node(node)
-    try:
-        got: list[bytes] = []
-        node.create_subscription(Float64MultiArray, "/test_raw", got.append, QOS, raw=True)
-        pub = node.create_publisher(Float64MultiArray, "/test_raw", QOS)
-        send = raw_publisher(pub)
-        assert _spin(ex, lambda: pub.get_subscription_count() == 1)
-        sent = [serialize_message(Float64MultiArray(data=[float(k), -0.5 * k])) for k in range(20)]
-        for k, data in enumerate(sent):
-            (send if k % 2 else pub.publish)(data)  # the two in turn: one stream, in order
-        with pytest.raises(TypeError):
-            send(Float64MultiArray(data=[1.0]))  # bytes only, as publish refuses what is neither its type nor bytes
-        assert _spin(ex, lambda: len(got) >= len(sent))
-        time.sleep(0.1)
-        ex.spin_once(timeout_sec=0.0)
-        assert got == sent  # every message, once, in order, byte for byte; the refused one never went out
-    finally:
-        ex.shutdown()
-        node.destroy_node()
+def test_raw_publisher_delivers_the_bytes_publish_would(node_ex):
+    node, ex = node_ex
+    got: list[bytes] = []
+    node.create_subscription(Float64MultiArray, "/test_raw", got.append, QOS, raw=True)
+    pub = node.create_publisher(Float64MultiArray, "/test_raw", QOS)
+    send = raw_publisher(pub)
+    assert _spin(ex, lambda: pub.get_subscription_count() == 1)
+    sent = [serialize_message(Float64MultiArray(data=[float(k), -0.5 * k])) for k in range(20)]
+    for k, data in enumerate(sent):
+        (send if k % 2 else pub.publish)(data)  # the two in turn: one stream, in order
+    with pytest.raises(TypeError):
+        send(Float64MultiArray(data=[1.0]))  # bytes only, as publish refuses what is neither its type nor bytes
+    assert _spin(ex, lambda: len(got) >= len(sent))
+    time.sleep(0.1)
+    ex.spin_once(timeout_sec=0.0)
+    assert got == sent  # every message, once, in order, byte for byte; the refused one never went out
 
 
-def test_lean_executor_serves_entities_created_after_its_first_wait_and_stops_at_shutdown(context):
-    node = Node("test_lean_executor", context=context)
-    ex = LeanExecutor(context=context)
-    ex.add_node(node)
-    try:
-        first: list[float] = []
-        later: list[float] = []
-        node.create_subscription(Float64, "/test_first", lambda m: first.append(m.data), QOS)
-        p1 = node.create_publisher(Float64, "/test_first", QOS)
-        assert _spin(ex, lambda: p1.get_subscription_count() == 1)
-        p1.publish(Float64(data=1.0))
-        assert _spin(ex, lambda: first == [1.0])
-        # created after the wait set was built: the executor must rebuild it (and its cached pointers)
-        ticks: list[int] = []
-        node.create_subscription(Float64, "/test_later", lambda m: later.append(m.data), QOS)
-        node.create_timer(0.01, lambda: ticks.append(1))
-        p2 = node.create_publisher(Float64, "/test_later", QOS)
-        assert _spin(ex, lambda: p2.get_subscription_count() == 1)
-        p2.publish(Float64(data=2.0))
-        p1.publish(Float64(data=3.0))
-        assert _spin(ex, lambda: later == [2.0] and first == [1.0, 3.0] and len(ticks) >= 3)
-        context.shutdown()
-        t0 = time.monotonic()
-        assert ex.spin_once(timeout_sec=5.0) == 0  # a shut-down context: no wait, nothing run
-        assert time.monotonic() - t0 < 1.0
-    finally:
-        ex.shutdown()
-        node.destroy_node()
+def test_lean_executor_serves_entities_created_after_its_first_wait_and_stops_at_shutdown(node_ex, context):
+    node, ex = node_ex
+    first: list[float] = []
+    later: list[float] = []
+    node.create_subscription(Float64, "/test_first", lambda m: first.append(m.data), QOS)
+    p1 = node.create_publisher(Float64, "/test_first", QOS)
+    assert _spin(ex, lambda: p1.get_subscription_count() == 1)
+    p1.publish(Float64(data=1.0))
+    assert _spin(ex, lambda: first == [1.0])
+    # created after the wait set was built: the executor must rebuild it (and its cached pointers)
+    ticks: list[int] = []
+    node.create_subscription(Float64, "/test_later", lambda m: later.append(m.data), QOS)
+    node.create_timer(0.01, lambda: ticks.append(1))
+    p2 = node.create_publisher(Float64, "/test_later", QOS)
+    assert _spin(ex, lambda: p2.get_subscription_count() == 1)
+    p2.publish(Float64(data=2.0))
+    p1.publish(Float64(data=3.0))
+    assert _spin(ex, lambda: later == [2.0] and first == [1.0, 3.0] and len(ticks) >= 3)
+    context.shutdown()
+    t0 = time.monotonic()
+    assert ex.spin_once(timeout_sec=5.0) == 0  # a shut-down context: no wait, nothing run
+    assert time.monotonic() - t0 < 1.0
