@@ -16,6 +16,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -78,28 +79,37 @@ def spin(ex, seconds: float, until=None) -> bool:
     return until() if until is not None else True
 
 
-class LazyMessages(dict):
+class LazyMessages(Mapping):
     """Stamp -> message, deserialized when first read: the client takes a 1 kHz topic without building a message
     per sample (on a slow host a JointState took 118 us to deserialize, and a client that falls more than the
-    writer's 1000-sample history behind loses samples)."""
+    writer's 1000-sample history behind loses samples). A read-only mapping over ``raw``: ``get``, ``values`` and
+    ``items`` deserialize too; membership and length look at ``raw`` only."""
 
     def __init__(self, msg_type) -> None:
-        super().__init__()
         self._type = msg_type
         self.raw: dict[int, bytes] = {}
+        self._msgs: dict[int, object] = {}
 
     def put(self, t: int, raw: bytes) -> None:
         self.raw[t] = raw
-        dict.__setitem__(self, t, None)
+        self._msgs.pop(t, None)
 
     def __getitem__(self, t: int):
-        msg = dict.__getitem__(self, t)
+        msg = self._msgs.get(t)
         if msg is None:
             from rclpy.serialization import deserialize_message
 
-            msg = deserialize_message(self.raw[t], self._type)
-            dict.__setitem__(self, t, msg)
+            msg = self._msgs[t] = deserialize_message(self.raw[t], self._type)
         return msg
+
+    def __contains__(self, t: object) -> bool:
+        return t in self.raw
+
+    def __iter__(self):
+        return iter(self.raw)
+
+    def __len__(self) -> int:
+        return len(self.raw)
 
 
 class Client:
