@@ -268,10 +268,12 @@ class ArmNode(Node):
         assert self.part is not None
         return self.part.steps * self.dt_ns
 
-    def _publish(self, coupling: Any, joint_state: bool = True, step: bool = True, hand: bool = True) -> None:
+    def _publish(self, coupling: Any, step: bool = True, hand: bool = True, records: bool = True) -> None:
         """The messages of the step just made (``step``: also count it in the diagnostics; not for t = 0).
 
-        ``hand`` false: do not hand the coupling samples over in process (done already).
+        Composed (:attr:`to_satellite` set), the coupling sample is handed over in process right after the joint
+        state (``hand`` false: done already). ``records`` false: the joint state only; the composed facility
+        publishes the rest by :meth:`publish_records` once what the controller waits for is out.
         """
         part = self.part
         assert part is not None
@@ -279,22 +281,21 @@ class ArmNode(Node):
         # in, so the samples of a satellite period travel together in one message at the tick (one message per
         # 4 ms instead of 4; the same values, so the same trajectory). Real time, or no satellite: every step.
         self._a2s_batch.append(coupling)
-        # composed lockstep: each sample handed over in process once the joint state is out (the satellite, in the
-        # same loop, needs it at its tick only), the tick's /sim/ message after it too
-        composed = hand and self.lockstep and self.to_satellite is not None
-        tick = self.lockstep and self.satellite_present and part.steps % self.ratio == 0
         with self.step_guard:  # a stop signal waits until the step's messages are all out (see StepGuard)
-            if tick and not composed:  # first at a tick: the controller's answer needs the odometry of it too
-                self._publish_coupling(hand=hand)
-            if joint_state:  # else first: the controller's answer to it is the next wait of this loop
-                self.publish_joint_state()
-            if composed:
-                assert self.to_satellite is not None
+            if (self.to_satellite is None and self.lockstep and self.satellite_present
+                    and part.steps % self.ratio == 0):  # first at a tick: the answer needs the odometry of it too
+                self._publish_coupling()
+            self.publish_joint_state()  # else first: the controller's answer to it is the next wait of this loop
+            if hand and self.to_satellite is not None:
                 self.to_satellite([coupling])
-                if tick:
-                    self._publish_coupling(hand=False)
-                hand = False
-            self.publish_after_state(hand=hand, step=step, coupling=not (self.lockstep and self.satellite_present))
+            if records:
+                self.publish_records(step)
+
+    def _coupling_due(self) -> bool:
+        """Whether the coupling samples go out now: every step, or at a satellite tick in lockstep."""
+        assert self.part is not None
+        return bool(self._a2s_batch) and not (
+            self.lockstep and self.satellite_present and self.part.steps % self.ratio != 0)
 
     def publish_joint_state(self) -> None:
         """The joint state of the plant's time, as bytes with zeroed CDR padding (they depend on the values only)."""
@@ -302,32 +303,27 @@ class ArmNode(Node):
         m = self.part.measure()
         self._send_js(self._js_cdr.pack(self.stamp_base_ns + self._t_ns(), m.position, m.velocity, m.effort))
 
-    def publish_after_state(self, hand: bool = True, step: bool = True, coupling: bool = True) -> None:
-        """What a step publishes after its joint state.
+    def publish_records(self, step: bool = True) -> None:
+        """What a step publishes after its joint state, for the record and the split satellite.
 
-        The coupling samples (``coupling``; ``hand``: also in process), ``/clock`` every ``clock_period`` and the
-        step's count (``step``; not for t = 0).
+        The coupling samples when due, ``/clock`` every ``clock_period`` and the step's count (``step``; not for
+        t = 0).
         """
         assert self.part is not None
         with self.step_guard:
-            if coupling:
-                self._publish_coupling(hand=hand)
+            if self._coupling_due():
+                self._publish_coupling()
             if self._send_clock is not None and self.part.steps % self.clock_every == 0:  # nobody here waits for it
                 self._send_clock(serialize_clock(self.stamp_base_ns + self._t_ns()))
             if step:  # with its messages: the final report counts the last step published
                 self.diag.tick()
 
-    def _publish_coupling(self, hand: bool = True) -> None:
-        """Publish the coupling samples since the last message, in one ``/sim/arm_to_satellite`` message.
-
-        ``hand``: also hand them over in process (:attr:`to_satellite`), unless that was done already.
-        """
+    def _publish_coupling(self) -> None:
+        """Publish the coupling samples since the last message, in one ``/sim/arm_to_satellite`` message."""
         batch = self._a2s_batch
         self._send_a2s(serialize_float64_multiarray(
             batch[0].to_array() if len(batch) == 1 else np.concatenate([c.to_array() for c in batch])))
         self._a2s_batch = []
-        if hand and self.to_satellite is not None:
-            self.to_satellite(batch)
 
     def _contact(self, t_ns: int) -> np.ndarray | None:
         if self.contact_from_schedule:
@@ -369,8 +365,11 @@ class ArmNode(Node):
             self.diag.set("stamp_base_ns", self.stamp_base_ns)  # the stamp of step 0: misses are gaps after it
         self._publish(self.part.message(), step=False, hand=hand)
 
-    def lockstep_step(self) -> bool:
-        """One lockstep step (module docstring, 1-3); False when a stop signal ended a wait (no step made)."""
+    def lockstep_step(self, records: bool = True) -> bool:
+        """One lockstep step (module docstring, 1-3); False when a stop signal ended a wait (no step made).
+
+        ``records`` false: publish the joint state only (see :meth:`_publish`).
+        """
         part = self.part
         assert part is not None
         params = self.params
@@ -394,7 +393,7 @@ class ArmNode(Node):
         if not context_ok(self.context):
             return False
         coupling = part.step(tau, self._contact(t))
-        self._publish(coupling)
+        self._publish(coupling, records=records)
         if part.steps % HOUSEKEEPING_STEPS == 0:
             # without a controller and a satellite nothing above waits, so nothing would serve the parameter
             # services and timers: a non-blocking pass now and then (about every 5 ms of wall time then)

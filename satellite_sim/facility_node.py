@@ -13,8 +13,10 @@ hop of the facility's own.
 
 - Lockstep: at each arm step the arm's :meth:`~satellite_sim.arm_node.ArmNode.lockstep_step` (it waits for the
   controller's effort command), and at each satellite tick the satellite's
-  :meth:`~satellite_sim.satellite_node.SatelliteNode.lockstep_tick` (it waits for the base wrench): the same
-  steps as the two processes make, so the same trajectories and messages, byte for byte.
+  :meth:`~satellite_sim.satellite_node.SatelliteNode.lockstep_advance` and ``lockstep_command`` (it waits for the
+  base wrench): the same steps as the two processes make, so the same trajectories and messages, byte for byte.
+  Only what the controller waits for lies between its command and the next joint state (and odometry); what only
+  the record needs (``/sim/``, ``/clock``, the wrench applied) goes out after them, while the controller computes.
 - Real time: the same steps, on one 1 kHz wall-clock grid (:class:`~satellite_sim.node_common.RealTimeSchedule`):
   the states of ``t`` go out when ``t`` is due, then the loop waits for their answers (the controller's commands
   stamped ``t``) until ``t + 1 ms`` is due, makes the step with what came (the newest command held: a miss when
@@ -57,6 +59,18 @@ class ComposedSatellite(SatelliteNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(composed=True, **kwargs)
+        self._pending: SatelliteToArm | None = None
+
+    def lockstep_command(self) -> SatelliteToArm | None:
+        """Lockstep: the tick's command applied and handed to the arm; its record held for :meth:`publish_pending`."""
+        self._pending = super().lockstep_command()
+        return self._pending
+
+    def publish_pending(self) -> None:
+        """The last tick's record (sent after the arm's next joint state; at a stop, before the final report)."""
+        m, self._pending = self._pending, None
+        if m is not None:
+            self._record_command(m)
 
     def begin_run(self, stamp_base_ns: int) -> None:
         """The run the arm's t = 0 has just started, its stamps counted from ``stamp_base_ns``."""
@@ -108,7 +122,7 @@ class ComposedArm(ArmNode):
     def realtime_hand_over(self, coupling: ArmToSatellite) -> None:
         """Real time: the step's coupling sample to the satellite now.
 
-        It is published by :meth:`publish_after_state` (``hand=False``) once the joint state is out.
+        It is published by :meth:`publish_records` once the joint state is out.
         """
         self._a2s_batch.append(coupling)
         if self.to_satellite is not None:
@@ -176,15 +190,24 @@ class Facility:
         contact.start_at(arm.stamp_base_ns)
         contact.advance_to(0)
         ratio, clock_every = arm.ratio, arm.clock_every
-        sat.lockstep_tick(advance=False)
-        while context_ok(self.context) and arm.lockstep_step():
-            steps = arm.part.steps
-            if steps % ratio == 0 and arm.satellite_present:
-                sat.lockstep_tick()
+        sat.lockstep_advance(advance=False)
+        sat.lockstep_command()
+        # the critical path of a step: the command in, the step, the joint state out (and at a tick the odometry);
+        # what only the record needs goes out after that, while the controller computes
+        while context_ok(self.context) and arm.lockstep_step(records=False):
+            with arm.step_guard:
+                sat.publish_pending()
+                steps = arm.part.steps
+                tick = steps % ratio == 0 and arm.satellite_present
+                if tick:
+                    sat.lockstep_advance()
+                arm.publish_records()
+                if steps % clock_every == 0:
+                    contact.advance_to(arm._t_ns())
+            if tick:
+                sat.lockstep_command()
             elif arm.satellite_present:  # the tick's intervals while the controller computes (the same to the bit)
                 sat.part.integrate_received()
-            if steps % clock_every == 0:
-                contact.advance_to(arm._t_ns())
 
     def _run_realtime(self) -> None:
         """Real time: the lockstep step order, its waits bounded by the 1 ms grid (module docstring)."""
@@ -224,7 +247,7 @@ class Facility:
                     arm.diag.count("late_steps")
                 arm.publish_joint_state()
                 # then the record, and what the next steps need
-                arm.publish_after_state(hand=False)
+                arm.publish_records()
                 if s2a is not None:
                     sat.record_command(s2a)
             if not after_tick:  # the next tick's intervals as their samples come (the same result to the bit)

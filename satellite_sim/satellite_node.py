@@ -341,6 +341,13 @@ class SatelliteNode(Node):
 
     def lockstep_tick(self, advance: bool = True) -> None:
         """One lockstep tick once the arm's samples are in (module docstring); ``advance`` false: t = 0's."""
+        self.lockstep_advance(advance)
+        m = self.lockstep_command()
+        if m is not None:
+            self._record_command(m)
+
+    def lockstep_advance(self, advance: bool = True) -> None:
+        """Integrate to the tick whose samples are in (``advance`` false: t = 0, nothing to integrate); odometry."""
         part = self.part
         assert part is not None
         if advance:
@@ -348,8 +355,22 @@ class SatelliteNode(Node):
             part.advance()
             self._sample_stamps = {s for s in self._sample_stamps if s > need}
         self._publish_odom()
-        self._command_and_send(self.wrench_cmd.at_step(self._t_ns(), self.params["lockstep_timeout"],
-                                                       self.params["free_float_after"]))
+
+    def lockstep_command(self) -> SatelliteToArm | None:
+        """Wait for the tick's wrench command (lockstep's timeouts), apply it; the message sent to the arm.
+
+        ``None`` when a new run started during the wait (its part left untouched). The message is for
+        :meth:`_record_command`, which publishes the tick's record.
+        """
+        assert self.part is not None
+        wrench = self.wrench_cmd.at_step(self._t_ns(), self.params["lockstep_timeout"],
+                                         self.params["free_float_after"])
+        if self._run_id != self._started_run:
+            return None  # a new run started while this step waited: leave its part untouched
+        m = self.part.command(wrench)
+        if self.to_arm is not None:
+            self.to_arm(m)
+        return m
 
     def _newest_wrench(self, answer_to: int | None = None) -> np.ndarray | None:
         """Real time: the newest wrench command.

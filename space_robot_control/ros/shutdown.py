@@ -190,10 +190,11 @@ def run_node(node_cls: Callable[..., Any], args: list[str] | None = None, name: 
     parameters) is printed as ``<node>: refused: <reason>`` on stderr and gives exit code 2.
 
     SIGINT/SIGTERM: this function's own handlers (rclpy's are off; inside a node's :class:`StepGuard` block the
-    first signal is handled at the block's end), which first publish the node's final
-    ``/diagnostics`` status (its totals, ``final: true``; for a node with a :class:`Diagnostics` as ``diag``),
-    then let the reliable readers acknowledge what the node published (:func:`flush_publishers`, at most
-    :data:`FLUSH_TIMEOUT` s, logged once the wait is noticeable; a second signal cuts it short within 50 ms),
+    first signal is handled at the block's end), which first publish what a node holds back for its next step
+    (its ``publish_pending()``, if it has one) and the node's final ``/diagnostics`` status (its totals,
+    ``final: true``; for a node with a :class:`Diagnostics` as ``diag``), then let the reliable readers
+    acknowledge what the node published (:func:`flush_publishers`, at most :data:`FLUSH_TIMEOUT` s, logged once
+    the wait is noticeable; a second signal cuts it short within 50 ms),
     then have a thread shut the context down, which ends the node's loop.
     The handler runs in the main thread between two of its Python steps, within a wait of the executor (at most
     its housekeeping period), so the node publishes nothing more while it waits.
@@ -217,6 +218,12 @@ def run_node(node_cls: Callable[..., Any], args: list[str] | None = None, name: 
         members = list(getattr(node, "nodes", [node])) if node is not None else []
         if count == 1:
             for member in members:
+                pending = getattr(member, "publish_pending", None)  # messages a node holds back for its next step
+                if callable(pending):
+                    try:
+                        pending()
+                    except Exception as exc:  # noqa: BLE001 - stopping must not fail on a record
+                        member.get_logger().warning(f"held-back messages not published: {exc!r}")
                 diag = getattr(member, "diag", None)
                 if isinstance(diag, Diagnostics):
                     try:  # the node's totals, before the flush (so the readers get them too)
