@@ -11,8 +11,9 @@ together), the ratio, and an estimate of the default main job (2 x 250 s) from t
 main job is measured by running it: ``time space-robot experiment`` (README, Performance).
 ``--controller-backends python,auto`` also takes each lockstep or real-time run with the controller node's
 ``compute_backend`` python and auto, in turn (``--jobs 2`` to take only the side-by-side runs).
-``--scheds other,batch`` takes each lockstep run with the nodes under the default scheduling policy and under
-``SCHED_BATCH`` (the suite's default in lockstep: ``satellite_sim.run.suite.SCHED_ENV``), in turn.
+``--scheds fifo,batch,other`` takes each lockstep run with the nodes under that scheduling policy, in turn
+(``satellite_sim.run.suite.LOCKSTEP_SCHED_ENV``; ``auto``, the suite's default: FIFO for a suite alone where
+permitted, else ``SCHED_BATCH``).
 """
 
 from __future__ import annotations
@@ -43,11 +44,11 @@ def cut_scenario(seconds: float, folder: Path) -> Path:
 
 
 def run(scenario: Path, mode: str, jobs: int, out: Path, controller_backend: str = "auto",
-        sched: str = "batch") -> float:
+        sched: str = "auto") -> float:
     """Wall seconds of one ``space-robot experiment`` (both strategies, figures and summary included)."""
-    from satellite_sim.run.suite import SCHED_ENV
+    from satellite_sim.run.suite import LOCKSTEP_SCHED_ENV
 
-    env = dict(os.environ, **{SCHED_ENV: "1" if sched == "batch" else "0"})
+    env = dict(os.environ, **{LOCKSTEP_SCHED_ENV: sched})
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "satellite_sim.cli", "experiment", "--scenario", str(scenario),
                            "--mode", mode, "--jobs", str(jobs), "--out", str(out),
@@ -67,8 +68,8 @@ def main() -> None:
     ap.add_argument("--jobs", default="1,2", help="the --jobs values taken (in turn)")
     ap.add_argument("--controller-backends", default="auto", help="over ROS: the controller's compute_backend "
                     "values taken (in turn), e.g. python,auto")
-    ap.add_argument("--scheds", default="batch", help="lockstep: the nodes' scheduling policy, batch and/or other "
-                    "(in turn)")
+    ap.add_argument("--scheds", default="auto", help="lockstep: the nodes' scheduling policy, auto (the suite's "
+                    "default), fifo, batch and/or other (in turn)")
     a = ap.parse_args()
     jobs_list = [int(j) for j in a.jobs.split(",")]
     print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
@@ -77,7 +78,7 @@ def main() -> None:
         scenario = cut_scenario(a.seconds, folder)
         for mode in a.modes.split(","):
             backends = a.controller_backends.split(",") if mode != "offline" else ["auto"]
-            scheds = a.scheds.split(",") if mode == "lockstep" else ["batch"]
+            scheds = a.scheds.split(",") if mode == "lockstep" else ["auto"]
             cases = [(jobs, b, sc) for jobs in jobs_list for b in backends for sc in scheds]
             walls: dict[tuple[int, str, str], list[float]] = {c: [] for c in cases}
             for r in range(a.repeats):

@@ -20,8 +20,9 @@ Modes (each repeated ``--repeats`` times; the median and the spread are printed)
   compares the controller node's ``compute_backend`` values, ``--clock-periods 0.001,0.004`` the arm node's
   ``/clock`` period, ``--decodes full,fast`` the nodes' reading of their inputs (deserialized, or the simulator's
   own layouts read without a message object: ``space_robot_control.ros.cdr.TemplateDecoder``), ``--telemetry-every
-  1,4`` the controller node's telemetry rate (every step, or every 4th), ``--scheds other,batch`` the nodes'
-  scheduling policy (``SCHED_BATCH``, the suite's default in lockstep, or the default policy); every combination
+  1,4`` the controller node's telemetry rate (every step, or every 4th), ``--scheds fifo,batch,other`` the nodes'
+  scheduling policy (``satellite_sim.run.suite.LOCKSTEP_SCHED_ENV``: ``auto``, the suite's default, is FIFO for
+  one suite where permitted); every combination
   is run in turn in each repeat; ``--layouts composed,split`` the facility in one process or three, with the
   ratio of each repeat's pair), on ``config/scenarios/quick.yaml``
   cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
@@ -246,7 +247,7 @@ def _node_pids(tmp: Path) -> dict[str, int]:
 
 def run_suite_once(suite_seconds: float, profile: Path | None, controller_backend: str = "auto",
                    clock_period: float | None = None, decode: str = "fast",
-                   telemetry_every: int | None = None, sched: str = "batch",
+                   telemetry_every: int | None = None, sched: str = "auto",
                    layout: str = "composed") -> dict[str, float]:
     """One run of the whole suite (run_suite, as the main job); rate from the bag's /clock samples.
 
@@ -317,8 +318,8 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
 
     old_decode = os.environ.get("SPACE_ROBOT_FAST_DECODE")
     os.environ["SPACE_ROBOT_FAST_DECODE"] = "0" if decode == "full" else "1"  # the nodes inherit it
-    old_sched = os.environ.get(suite_module.SCHED_ENV)
-    os.environ[suite_module.SCHED_ENV] = "1" if sched == "batch" else "0"
+    old_sched = os.environ.get(suite_module.LOCKSTEP_SCHED_ENV)
+    os.environ[suite_module.LOCKSTEP_SCHED_ENV] = sched
     suite_module.scenario_parameters = parameters
     r0s, r0c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.monotonic()
@@ -327,7 +328,7 @@ def run_suite_once(suite_seconds: float, profile: Path | None, controller_backen
                   layout=layout)
     finally:
         suite_module.scenario_parameters = original
-        for key, old in (("SPACE_ROBOT_FAST_DECODE", old_decode), (suite_module.SCHED_ENV, old_sched)):
+        for key, old in (("SPACE_ROBOT_FAST_DECODE", old_decode), (suite_module.LOCKSTEP_SCHED_ENV, old_sched)):
             if old is None:
                 os.environ.pop(key, None)
             else:
@@ -444,8 +445,8 @@ def _main() -> None:
                     "layouts without a message object) and/or full (SPACE_ROBOT_FAST_DECODE=0), in turn")
     ap.add_argument("--telemetry-every", default=None, help="suite mode: the controller node's telemetry_every, "
                     "or several (e.g. 1,4) taken in turn; default: the suite's")
-    ap.add_argument("--scheds", default="batch", help="suite mode: the nodes' scheduling policy, batch (the "
-                    "suite's default) and/or other, in turn")
+    ap.add_argument("--scheds", default="auto", help="suite mode: the nodes' scheduling policy, auto (the "
+                    "suite's default), fifo, batch and/or other, in turn")
     ap.add_argument("--layouts", default="composed", help="suite mode: the facility's layout, composed (one "
                     "facility_node process, the runner's default) and/or split (a process per node), in turn")
     a = ap.parse_args()

@@ -162,7 +162,7 @@ run_suite(load_scenario(sys.argv[1]), "com_control", sys.argv[2])
 def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
     """SIGKILL of the runner alone (not its process group): its nodes get SIGTERM from the kernel
     (space_robot_control.ros.shutdown.die_with_parent) and stop as on Ctrl-C, the recorder finalising its bag.
-    Before, they ran on. Also: the lockstep nodes run under SCHED_BATCH, every thread of them, and the bag says so."""
+    Before, they ran on. Also: every thread of the lockstep nodes runs under the policy the bag names."""
     out = tmp_path / "run"
     bag = out / "bag"
     proc = subprocess.Popen([sys.executable, "-c", RUNNER, str(QUICK), str(bag)], stdout=subprocess.DEVNULL,
@@ -177,7 +177,11 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
         assert proc.poll() is None and mcap.exists(), proc.stderr.read() if proc.poll() is not None else "no bag"
         nodes = [pid for pid in _processes_mentioning(str(out)) if pid != proc.pid]
         assert len(nodes) == 3, nodes  # recorder, controller, facility (their params files are under out)
-        # lockstep: every thread of every node (DDS's included, started after the policy was set) is SCHED_BATCH
+        # lockstep, one suite: every thread of every node (DDS's included, started after the policy was set) under
+        # the policy this host permits (node_scheduling, tested below), the recorder below the others under FIFO
+        from satellite_sim.run.suite import node_priority, node_scheduling
+
+        sched, _ = node_scheduling("lockstep")
         policies = {}
         for pid in nodes:
             for tid in Path(f"/proc/{pid}/task").iterdir():
@@ -185,7 +189,14 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
                     policies[pid, int(tid.name)] = os.sched_getscheduler(int(tid.name))
                 except ProcessLookupError:  # a thread that ended meanwhile
                     pass
-        assert len(policies) > 3 * 5 and set(policies.values()) == {os.SCHED_BATCH}, policies
+        assert len(policies) > 3 * 5, policies
+        want = sched[0] if sched is not None else os.SCHED_OTHER
+        assert set(policies.values()) == {want}, policies
+        if want == os.SCHED_FIFO:
+            recorder = [pid for pid in nodes if "recorder" in Path(f"/proc/{pid}/cmdline").read_text()]
+            priorities = {pid: os.sched_getparam(pid).sched_priority for pid in nodes}
+            assert len(recorder) == 1 and priorities[recorder[0]] == node_priority(sched, "recorder_node")[1]
+            assert {p for pid, p in priorities.items() if pid != recorder[0]} == {sched[1]}, priorities
         proc.kill()
         proc.wait()
         deadline = time.monotonic() + 60
@@ -201,18 +212,33 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
     info = bag_info(bag)
     assert info["complete"] and info["source"] == "metadata.yaml"
     assert info["topics"]["/arm/joint_states"]["count"] > 100
-    assert info["custom_data"]["run.scheduling"] == "batch"
+    assert info["custom_data"]["run.scheduling"] == node_scheduling("lockstep")[1]
 
 
 @pytest.mark.unit
-def test_the_nodes_scheduling_batch_in_lockstep_fifo_in_real_time_where_permitted(monkeypatch):
-    from satellite_sim.run.suite import DEFAULT_RT_PRIORITY, RT_PRIORITY_ENV, SCHED_ENV, node_priority, node_scheduling
+def test_the_nodes_scheduling_fifo_where_permitted_batch_when_suites_fill_the_cores(monkeypatch):
+    from satellite_sim.run.suite import (
+        DEFAULT_RT_PRIORITY,
+        LOCKSTEP_SCHED_ENV,
+        RT_PRIORITY_ENV,
+        _cores,
+        node_priority,
+        node_scheduling,
+    )
 
-    monkeypatch.delenv(SCHED_ENV, raising=False)
+    monkeypatch.delenv(LOCKSTEP_SCHED_ENV, raising=False)
     monkeypatch.delenv(RT_PRIORITY_ENV, raising=False)
-    assert node_scheduling("lockstep") == ((os.SCHED_BATCH, 0), "batch")
-    monkeypatch.setenv(SCHED_ENV, "0")
+    batch = ((os.SCHED_BATCH, 0), "batch")
+    # suites that fill the cores: SCHED_BATCH (never FIFO: their chains would starve the recorders below them)
+    assert node_scheduling("lockstep", side_by_side=_cores()) == batch
+    monkeypatch.setenv(LOCKSTEP_SCHED_ENV, "batch")
+    assert node_scheduling("lockstep") == batch
+    monkeypatch.setenv(LOCKSTEP_SCHED_ENV, "other")
     assert node_scheduling("lockstep") == (None, "other")
+    monkeypatch.setenv(LOCKSTEP_SCHED_ENV, "fast")
+    with pytest.raises(ValueError, match="auto, fifo, batch, other"):
+        node_scheduling("lockstep")
+    monkeypatch.delenv(LOCKSTEP_SCHED_ENV)
     # real time: a woken node must run at once; SCHED_FIFO where this process may set it (probed independently)
     old, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
@@ -222,6 +248,17 @@ def test_the_nodes_scheduling_batch_in_lockstep_fifo_in_real_time_where_permitte
     except PermissionError:
         permitted = False
     sched, text = node_scheduling("realtime")
+    alone = node_scheduling("lockstep", side_by_side=1)
+    if _cores() == 1:
+        assert alone == batch  # one suite fills one core
+    elif permitted:  # a suite alone: as in real time
+        assert alone == (sched, text)
+    else:
+        assert alone == batch
+    monkeypatch.setenv(LOCKSTEP_SCHED_ENV, "fifo")  # asked for: FIFO even side by side, else batch saying why
+    forced = node_scheduling("lockstep", side_by_side=8)
+    assert forced == (sched, text) if permitted else (forced[0] == batch[0] and "refused" in forced[1]), forced
+    monkeypatch.delenv(LOCKSTEP_SCHED_ENV)
     if permitted:
         assert sched == (os.SCHED_FIFO, DEFAULT_RT_PRIORITY)
         assert text == f"fifo {DEFAULT_RT_PRIORITY} (recorder_node 40)"  # the contact node: in the facility's process
@@ -236,6 +273,7 @@ def test_the_nodes_scheduling_batch_in_lockstep_fifo_in_real_time_where_permitte
     assert os.sched_getscheduler(0) == old  # the probe left this process as it was
     monkeypatch.setenv(RT_PRIORITY_ENV, "0")
     assert node_scheduling("realtime") == (None, "other")
+    assert node_scheduling("lockstep") == batch  # FIFO declined: the lockstep default without it
     for bad in ("100", "-1", "high"):
         monkeypatch.setenv(RT_PRIORITY_ENV, bad)
         with pytest.raises(ValueError, match="integer in 0-99"):

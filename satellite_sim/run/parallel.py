@@ -77,7 +77,7 @@ def check_jobs(mode: str, jobs: int) -> None:
 
 
 def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progress: Any,
-             domain_id: int | None, controller_backend: str = "auto") -> Path:
+             domain_id: int | None, controller_backend: str = "auto", side_by_side: int = 1) -> Path:
     if mode == "offline":
         from satellite_sim.run.config import configured_clock_period, configured_controller_gains
         from satellite_sim.run.offline import run_offline
@@ -88,7 +88,7 @@ def _run_one(scenario: Scenario, strategy: str, bag_dir: Path, mode: str, progre
     from satellite_sim.run.suite import run_suite
 
     return run_suite(scenario, strategy, bag_dir, mode=mode, progress=progress, domain_id=domain_id,
-                     controller_backend=controller_backend)
+                     controller_backend=controller_backend, side_by_side=side_by_side)
 
 
 def _analyse(scenario: Scenario, strategy: str, path: Path) -> tuple[dict[str, Any], Any] | None:
@@ -131,12 +131,12 @@ def _worker_signals(runner: int) -> None:
 
 
 def _worker(scenario: Scenario, strategy: str, bag_dir: str, mode: str, domain_id: int | None,
-            reports: Any, analyse: bool, controller_backend: str, runner: int) -> None:
+            reports: Any, analyse: bool, controller_backend: str, runner: int, side_by_side: int) -> None:
     """A worker process: run one strategy, report progress and the outcome on ``reports``; ``runner``: its pid."""
     try:
         _worker_signals(runner)
         path = _run_one(scenario, strategy, Path(bag_dir), mode, lambda t: reports.put(("t", strategy, t)),
-                        domain_id, controller_backend)
+                        domain_id, controller_backend, side_by_side)
         reports.put(("done", strategy, (str(path), _analyse(scenario, strategy, path) if analyse else None)))
     except KeyboardInterrupt:
         reports.put(("interrupted", strategy, bag_dir))
@@ -187,7 +187,7 @@ def run_strategies(scenario: Scenario, strategies: list[str], out: Path, mode: s
             strategy = pending.pop(0)
             proc = ctx.Process(target=_worker, name=f"run-{strategy}",
                                args=(scenario, strategy, str(out / strategy), mode, None, reports, analyse,
-                                     controller_backend, os.getpid()))
+                                     controller_backend, os.getpid(), min(jobs, len(strategies))))
             proc.start()
             running[strategy] = proc
 

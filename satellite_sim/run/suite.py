@@ -15,17 +15,17 @@ reached, then the other nodes (each records its final ``/diagnostics``), and las
 finalise the bag (SIGINT). Ctrl-C does the same, so the bag is always finalised, and no child process is left
 behind.
 
-In lockstep the nodes run under Linux's ``SCHED_BATCH`` policy (:data:`SCHED_ENV`; the bag's ``run.scheduling``
-says which). In lockstep every message wakes its reader, and under the default policy a woken reader preempts
-its writer at once: the controller is taken off the core inside the first of the seven messages of its step, and
-each hop of the step's chain costs two context switches. Under ``SCHED_BATCH`` a woken process waits for the
-running one's turn to end (it is never preempted on waking), so a node finishes what it has to send before the
-next one runs. Nothing waits on the wall clock in lockstep, so only the rate changes: the main job's two suites
-side by side 1.2-1.4x faster (``bench/experiment.py``, in turn). Not in real time, where a node that is woken
-must run at once: there the nodes run under ``SCHED_FIFO`` at :data:`RT_PRIORITY_ENV`'s priority (default
+The nodes' scheduling policy (:func:`node_scheduling`; the bag's ``run.scheduling`` says which). Real time, where
+a node that is woken must run at once: ``SCHED_FIFO`` at :data:`RT_PRIORITY_ENV`'s priority (default
 :data:`DEFAULT_RT_PRIORITY`; the recorder and the contact node below it, :data:`RT_PRIORITY_OFFSET`) where the OS
-permits it, else under the default policy with a warning that says why;
-``run.scheduling`` records which (docs/performance.md: the real-time rows).
+permits it, else the default policy with a warning that says why. Lockstep, where nothing waits on the wall clock
+and only the rate changes: a suite that runs alone (fewer suites at once than cores) under ``SCHED_FIFO`` too,
+since each hop of the step's chain then runs at once on a free core (under the fair scheduler a woken node is
+often queued on the core of the node that woke it), and the recorder, which may lag behind the chain, below it.
+Suites that fill the cores (the main job's two on two cores) run under ``SCHED_BATCH``: there the chains would
+take every core from the recorders below them, and a woken process that waits for the running one's turn to end
+(it is never preempted on waking) finishes what it sends first. docs/performance.md has the figures;
+:data:`LOCKSTEP_SCHED_ENV` chooses otherwise.
 """
 
 from __future__ import annotations
@@ -48,8 +48,10 @@ from space_robot_control.ros.dds_shm import DdsShmReaper
 if TYPE_CHECKING:
     from satellite_sim.run.progress import ProgressSink
 
-SCHED_ENV = "SPACE_ROBOT_SCHED_BATCH"
-"""``0`` in the environment: the lockstep nodes keep the default scheduling policy (``SCHED_OTHER``)."""
+LOCKSTEP_SCHED_ENV = "SPACE_ROBOT_LOCKSTEP_SCHED"
+"""Lockstep: the nodes' scheduling policy, ``auto`` (the default), ``fifo``, ``batch`` or ``other`` (the module
+docstring; :func:`node_scheduling`)."""
+LOCKSTEP_SCHEDS = ("auto", "fifo", "batch", "other")
 
 RT_PRIORITY_ENV = "SPACE_ROBOT_RT_PRIORITY"
 """Real time: the nodes' ``SCHED_FIFO`` priority (1-99); ``0``: the default policy (``space-robot experiment
@@ -227,22 +229,46 @@ def _may_set(policy: int, priority: int) -> str | None:
     return None
 
 
-def node_scheduling(mode: str, layout: str = "composed") -> tuple[tuple[int, int] | None, str]:
+def node_scheduling(mode: str, layout: str = "composed", side_by_side: int = 1
+                    ) -> tuple[tuple[int, int] | None, str]:
     """The nodes' ``(policy, priority)`` for a run in ``mode`` (None: the default policy) and its ``run.scheduling``.
 
-    Lockstep: ``SCHED_BATCH`` on Linux unless :data:`SCHED_ENV` is ``0`` (a switch between the non-real-time
-    policies needs no privilege, but a sandbox may refuse it). Real time: ``SCHED_FIFO`` at :data:`RT_PRIORITY_ENV`
-    (default :data:`DEFAULT_RT_PRIORITY`; ``0``: the default policy); where the OS refuses it, the default policy,
-    and the text says why (the runner warns). A priority that is not an integer in 0-99 raises ``ValueError``.
+    Real time: ``SCHED_FIFO`` at :data:`RT_PRIORITY_ENV` (default :data:`DEFAULT_RT_PRIORITY`; ``0``: the default
+    policy); where the OS refuses it, the default policy, and the text says why (the runner warns). Lockstep
+    (:data:`LOCKSTEP_SCHED_ENV`): ``auto`` takes ``SCHED_FIFO`` as real time does when fewer suites run at once
+    (``side_by_side``) than this process has cores, else (or where it is refused, or the priority is 0)
+    ``SCHED_BATCH``; ``fifo``, ``batch``, ``other`` ask for one. A switch between the non-real-time policies needs
+    no privilege, but a sandbox may refuse it: then the default policy. A priority that is not an integer in 0-99,
+    or an unknown choice, raises ``ValueError``.
     """
-    if not hasattr(os, "sched_setscheduler"):
+    if not hasattr(os, "sched_setscheduler") or mode not in ("lockstep", "realtime"):
         return None, "other"
-    if mode == "lockstep":
-        if os.environ.get(SCHED_ENV, "1") == "0" or _may_set(os.SCHED_BATCH, 0) is not None:
-            return None, "other"
-        return (os.SCHED_BATCH, 0), "batch"
-    if mode != "realtime":
+    if mode == "realtime":
+        return _fifo(layout)
+    choice = os.environ.get(LOCKSTEP_SCHED_ENV, "auto")
+    if choice not in LOCKSTEP_SCHEDS:
+        raise ValueError(f"{LOCKSTEP_SCHED_ENV}={choice!r}: must be one of {', '.join(LOCKSTEP_SCHEDS)}")
+    if choice == "other":
         return None, "other"
+    refused = ""
+    if choice == "fifo" or (choice == "auto" and side_by_side < _cores()):
+        sched, text = _fifo(layout)
+        if sched is not None:
+            return sched, text
+        if choice == "fifo":
+            refused = text.removeprefix("other")
+    if _may_set(os.SCHED_BATCH, 0) is not None:
+        return None, "other" + refused
+    return (os.SCHED_BATCH, 0), "batch" + refused
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _fifo(layout: str) -> tuple[tuple[int, int] | None, str]:
+    """``SCHED_FIFO`` at :data:`RT_PRIORITY_ENV`'s priority, or ``(None, "other ...")`` (0, or refused: why)."""
     text = os.environ.get(RT_PRIORITY_ENV, str(DEFAULT_RT_PRIORITY))
     try:
         priority = int(text)
@@ -272,7 +298,7 @@ def node_priority(sched: tuple[int, int] | None, node: str) -> tuple[int, int] |
 def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str], mode: str = "lockstep",
               progress: bool | ProgressSink = False, startup_timeout: float = 60.0, stall_timeout: float = 60.0,
               domain_id: int | None = None, settle: float = 2.0, controller_backend: str = "auto",
-              layout: str | None = None) -> Path:
+              layout: str | None = None, side_by_side: int = 1) -> Path:
     """Run ``scenario`` on the node suite and return the finalised bag folder (see the module docstring).
 
     ``settle``: wall seconds between the controller being up and the simulator starting (discovery matches the
@@ -284,6 +310,8 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     native core is built here first if it is not yet (once per machine, 2-3.5 minutes; the controller node does
     not compile it), and the bag's ``run.control`` and ``run.estimator`` say which ran. ``layout``: the
     facility's, ``composed`` or ``split`` (default: :data:`LAYOUT_ENV`, else ``composed``); ``run.layout`` says.
+    ``side_by_side``: the suites running at once, this one included (the nodes' scheduling policy depends on it:
+    :func:`node_scheduling`; ``run.scheduling`` says which).
     """
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
@@ -315,7 +343,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     custom = run_custom_data(scenario, strategy, mode, gains)
     custom["run.control"] = custom["run.estimator"] = core  # the controller node's compute_backend
     custom["run.layout"] = layout
-    sched, custom["run.scheduling"] = node_scheduling(mode, layout)
+    sched, custom["run.scheduling"] = node_scheduling(mode, layout, side_by_side)
     if "refused" in custom["run.scheduling"]:
         print(f"{strategy} (realtime): the nodes run under the default scheduling policy: "
               f"{custom['run.scheduling']}", file=sys.stderr)
