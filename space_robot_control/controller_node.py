@@ -31,7 +31,8 @@ Lockstep runs event driven (no timer) with ``use_sim_time``: the node's ROS time
 answers (the simulated time), so it does not subscribe to ``/clock`` (:meth:`ControllerNode.sync_clock`). Real time
 (zero-order hold) makes a step per joint state by default (``realtime_trigger: joint_states``: the facility's 1 ms
 sample starts the controller's step, and the answer carries the state's stamp, so the simulator can tell an answer
-that came too late), or on a wall timer at ``1 / control_period`` (``timer``: stamped with the node's clock).
+that came too late), or on a wall timer at ``1 / control_period`` (``timer``: stamped with the timer's slot, on
+the node's clock).
 Commands and telemetry are published as pre-serialized CDR bytes (:mod:`space_robot_control.ros.cdr`); the
 simulator's own message layouts are read without a message object (a few us instead of 100-150 us per message), any
 other well-formed message is deserialized and checked field by field.
@@ -128,7 +129,8 @@ def param_specs() -> list[ParamSpec]:
                   read_only=True, unit="s"),
         ParamSpec("realtime_trigger", "joint_states", "real time: what starts a control step: each joint state "
                   "(its answer stamped with the state's stamp, matched by the simulator as the facility's 1 ms "
-                  "sample; the odometry held) or a wall timer at control_period (stamped with the node's clock)",
+                  "sample; the odometry held) or a wall timer at control_period (stamped with its slot on the "
+                  "node's clock)",
                   choices=REALTIME_TRIGGERS, read_only=True),
         ParamSpec("telemetry_every", 1, "publish the telemetry every this many control steps (1: every step, "
                   "the DESIGN.md contract)", lo=1, hi=1000),
@@ -154,6 +156,7 @@ class _ControllerDiagnostics(Diagnostics):
         """The status with fresh values; ERROR (with the reason) while the watchdog commands zero."""
         for key, value in self._owner.loop.status().items():
             self.set(key, value)
+        self.set("last_command_stamp_ns", self._owner.last_command_ns)  # the newest step the counts include
         st = super().status()
         wd = self._owner.loop.watchdog
         if wd not in ("ok", "waiting_for_inputs"):
@@ -220,6 +223,8 @@ class ControllerNode(Node):
         self._clock_pending: TimeMsg | None = None
         self._clock_run = 0
         self._triggered = self.mode == "realtime" and p["realtime_trigger"] == "joint_states"
+        self.last_command_ns = -1  # the stamp of the newest effort command (ns; -1: none yet)
+        self._grid0_ns: int | None = None  # timer mode: the grid of the timer's slots (see _timer_slot)
         self._timer = (self.create_timer(p["control_period"], self._tick)
                        if self.mode == "realtime" and not self._triggered else None)
         self.get_logger().info(
@@ -302,9 +307,24 @@ class ControllerNode(Node):
         return t
 
     def _tick(self) -> None:
+        now = self.get_clock().now().nanoseconds
         with self.step_guard:
-            self.loop.tick(self.get_clock().now().nanoseconds)
+            self.loop.tick(now, self._timer_slot(now))
         self._count_ticks()
+
+    def _timer_slot(self, now_ns: int) -> int:
+        """The timer's slot that this call serves (ns, the node's clock): its stamp, on the timer's grid.
+
+        rcl's timer skips the periods that a call more than a period late has missed, so a call serves the newest
+        slot due (its next call is a period on). Stamped with that slot, consecutive commands are a whole number of
+        periods apart, and the loop counts exactly the periods the timer skipped as deadline misses.
+        """
+        assert self._timer is not None
+        period = self.loop.period_ns
+        slot = now_ns + self._timer.time_until_next_call() - period
+        if self._grid0_ns is None:
+            self._grid0_ns = slot
+        return self._grid0_ns + round((slot - self._grid0_ns) / period) * period
 
     def _count_ticks(self) -> None:
         if self.loop.ticks != self._ticked:
@@ -335,6 +355,7 @@ class ControllerNode(Node):
     # ================================================================== the loop's outputs (LoopOutput)
     def effort(self, t_ns: int, tau: np.ndarray | None) -> None:
         """Publish the effort command stamped ``t_ns`` (``None``: zero)."""
+        self.last_command_ns = t_ns
         sec, nsec = divmod(t_ns, NS)
         self._send_effort(self._effort_cdr.pack(sec, nsec, self._zero_effort) if tau is None else
                           self._effort_cdr.pack_array(sec, nsec, tau))

@@ -667,13 +667,17 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
     assert stamps, "no effort command"
     # honest deadline misses: between two consecutive diagnostics, the count grew by the gaps in the command
     # stamps (a tick k periods after the previous one is k - 1 misses), and the steps by the commands published
+    # (a report's counts include the commands up to its last_command_stamp_ns: the timer stamps each command with
+    # the slot it serves, up to a period before it runs, so the report's own stamp cannot split them)
     period = 1e6
-    pairs = [(a, b) for a, b in zip(sim.diags, sim.diags[1:], strict=False) if a[0] > stamps[0]]
+    pairs = [(a, b) for a, b in zip(sim.diags, sim.diags[1:], strict=False)
+             if int(a[1]["last_command_stamp_ns"]) >= stamps[0]]
     assert len(pairs) >= 2, f"diagnostics after the first command received: {sim.diags}"
     total_gaps, checked = 0, 0
     previous_complete = False  # the first period's predecessor is not known to be complete
-    for (s1, kv1, _), (s2, kv2, _) in pairs:
-        window = [s for s in stamps if s1 < s < s2]
+    for (_, kv1, _), (_, kv2, _) in pairs:
+        s1, s2 = int(kv1["last_command_stamp_ns"]), int(kv2["last_command_stamp_ns"])
+        window = [s for s in stamps if s1 < s <= s2]
         complete = int(kv2["steps"]) - int(kv1["steps"]) == len(window)
         if not complete:
             # this test lost commands in that period (a reader that stalls for longer than its history on a
@@ -684,7 +688,7 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
         previous_complete = complete
         if not checkable:
             continue
-        prev = max(s for s in stamps if s < s1)
+        prev = max(s for s in stamps if s <= s1)
         gaps = 0
         for s in window:
             gap = s - prev
@@ -697,17 +701,16 @@ def test_realtime_mode_runs_counts_misses_honestly_and_stops_on_stale_inputs(ros
     print(f"realtime: {len(stamps)} commands, {total_gaps} deadline misses over {checked} of {len(pairs)} "
           "diagnostics periods")
     assert checked >= 1, "no diagnostics period without lost commands"
-    # every period of the 1 kHz grid is accounted for, as a step or a deadline miss, however slow the host: over
-    # the diagnostics periods while the inputs came, (steps + misses) / wall time is at least the timer's 1 kHz (5 %:
-    # the two report instants) and at most 1.5 kHz: a tick late by over half a period, and the on-time one after
-    # it, count its period twice, which at worst happens every second period
-    for (_, kv1, _), (s2, kv2, _) in pairs:
-        if s2 > t_stop:
+    # every period of the 1 kHz grid is accounted for once, as a step or a deadline miss, however slow the host:
+    # over the diagnostics periods while the inputs came, (steps + misses) / wall time is the timer's 1 kHz (5 %:
+    # the two report instants against the two last commands' slots)
+    for (_, kv1, _), (_, kv2, _) in pairs:
+        if int(kv2["last_command_stamp_ns"]) > t_stop:
             break
         span = float(kv2["monotonic_s"]) - float(kv1["monotonic_s"])
         accounted = (int(kv2["steps"]) - int(kv1["steps"]) + int(kv2["deadline_misses"])
                      - int(kv1["deadline_misses"]))
-        assert 950.0 <= accounted / span <= 1500.0, (f"{accounted} periods in {span:.3f} s", kv1, kv2)
+        assert 950.0 <= accounted / span <= 1050.0, (f"{accounted} periods in {span:.3f} s", kv1, kv2)
     # a wrench command at a tick, one at the most; each odometry sent is used unless a newer one replaced it before
     # the next tick (the controller held up for over 4 ms: at most half of them, or the accounting above would
     # have failed first). (Zero ticks, before the inputs come, command a wrench every 4th tick too.)
