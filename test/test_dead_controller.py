@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 from nodeproc import start_node, stop_node
-from simnodes import CONFIG, MS, Client, spin, start, stop
+from simnodes import CONFIG, MS, Client, LazyMessages, spin, start, stop
 
 from satellite_sim.bag.schemas import cdr_leading_stamp_ns
 
@@ -46,19 +46,18 @@ def test_a_killed_controller_does_not_freeze_lockstep_and_a_restarted_one_resume
 
     node, ex = ros
     client = Client(node, answer=False)  # an observer: joint states, odometry, diagnostics
+    # the 1 kHz topics taken raw, deserialized only when read: an observer that falls more than its readers'
+    # 1000-sample history behind (a deserialized message per sample, on a loaded host) loses samples
     effort: set[int] = set()
-    ee: dict[int, np.ndarray] = {}
-    com: dict[int, np.ndarray] = {}
+    ee, com = LazyMessages(PoseStamped), LazyMessages(PointStamped)
     target: list[PoseStamped] = []
     subs = [
         node.create_subscription(JointState, "/arm/effort_cmd", lambda raw: effort.add(cdr_leading_stamp_ns(raw)),
                                  QOS_RECORD, raw=True),
-        node.create_subscription(PoseStamped, "/controller/ee_pose", lambda m: ee.__setitem__(
-            m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-            np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z])), QOS_RECORD),
-        node.create_subscription(PointStamped, "/controller/com", lambda m: com.__setitem__(
-            m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.array([m.point.x, m.point.y, m.point.z])),
-            QOS_RECORD),
+        node.create_subscription(PoseStamped, "/controller/ee_pose",
+                                 lambda raw: ee.put(cdr_leading_stamp_ns(raw), raw), QOS_RECORD, raw=True),
+        node.create_subscription(PointStamped, "/controller/com",
+                                 lambda raw: com.put(cdr_leading_stamp_ns(raw), raw), QOS_RECORD, raw=True),
         node.create_subscription(PoseStamped, "/controller/target", target.append, QOS_LATCHED),
     ]
     sat = start("satellite_node", "satellite.yaml", "-p", f"initial_twist:={TWIST}")
@@ -87,7 +86,8 @@ def test_a_killed_controller_does_not_freeze_lockstep_and_a_restarted_one_resume
         assert target and min(com) - min(effort) <= 4 * MS, ("the latched target, the CoM of the first step",
                                                              min(com), min(effort))
         p, q = target[-1].pose.position, target[-1].pose.orientation
-        c0 = [float(x) for x in com[min(com)]]  # the first controller's CoM set point: the CoM at its first step
+        first_com = com[min(com)].point
+        c0 = [first_com.x, first_com.y, first_com.z]  # the first controller's CoM set point: the CoM at its first step
         ctl2 = _controller("-p", f"target_position:=[{p.x!r}, {p.y!r}, {p.z!r}]",
                            "-p", f"target_orientation:=[{q.x!r}, {q.y!r}, {q.z!r}, {q.w!r}]",
                            "-p", f"com_setpoint:=[{c0[0]!r}, {c0[1]!r}, {c0[2]!r}]", env=RESTART_ENV)
@@ -138,7 +138,8 @@ def test_a_killed_controller_does_not_freeze_lockstep_and_a_restarted_one_resume
     # control resumed toward the original target: the end effector, carried away while free floating (by up to
     # 7 cm here), is back within 5 mm after 1.5 s of simulated time (the CoM loop's time constants: 1.4, 0.17 s)
     tp = np.array([p.x, p.y, p.z])
-    err = {t: float(np.linalg.norm(x - tp)) for t, x in ee.items() if t >= t_restart}
+    pos = {t: ee[t].pose.position for t in ee if t >= t_restart}
+    err = {t: float(np.linalg.norm(np.array([p.x, p.y, p.z]) - tp)) for t, p in pos.items()}
     first, end = err[min(err)], err[max(err)]
     print(f"end-effector error: {first * 1e3:.2f} mm at the restart, {end * 1e3:.2f} mm 1.5 s after lockstep resumed")
     assert end < 5e-3 and end <= first + 1e-4, (first, end)
