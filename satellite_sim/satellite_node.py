@@ -359,14 +359,13 @@ class SatelliteNode(Node):
     def lockstep_command(self) -> SatelliteToArm | None:
         """Wait for the tick's wrench command (lockstep's timeouts), apply it; the message sent to the arm.
 
-        ``None`` when a new run started during the wait (its part left untouched). The message is for
-        :meth:`_record_command`, which publishes the tick's record.
+        ``None`` if a new run started during the wait (its part left untouched) or a stop ended it.
         """
         assert self.part is not None
         wrench = self.wrench_cmd.at_step(self._t_ns(), self.params["lockstep_timeout"],
                                          self.params["free_float_after"])
-        if self._run_id != self._started_run:
-            return None  # a new run started while this step waited: leave its part untouched
+        if self._run_id != self._started_run or not context_ok(self.context):
+            return None  # a new run started while this step waited (its part left untouched), or a stop came
         m = self.part.command(wrench)
         if self.to_arm is not None:
             self.to_arm(m)
