@@ -504,14 +504,15 @@ class ControllerLoop:
 
     # ------------------------------------------------------------------ reports
     def timing(self) -> dict[str, float]:
-        """Median and p99 (us) of the step time, input to commands out and to telemetry out."""
+        """Median and p99 (us, nearest rank, over the window) of the step time: to the commands, to the telemetry."""
         n = min(self._timing_n, TIMING_WINDOW)
         if n == 0:
             return {"samples": 0.0}
-        cmd = self._timing_cmd[:n] * 1e6
-        tot = self._timing_total[:n] * 1e6
-        c50, c99 = np.percentile(cmd, (50, 99))
-        t50, t99 = np.percentile(tot, (50, 99))
+        # nearest-rank percentiles of the window by one partial sort each (np.percentile's first call in a process
+        # costs ~10 ms, which a real-time controller would spend inside a step)
+        ranks = (max(0, math.ceil(0.50 * n) - 1), max(0, math.ceil(0.99 * n) - 1))
+        c50, c99 = np.partition(self._timing_cmd[:n], ranks)[list(ranks)] * 1e6
+        t50, t99 = np.partition(self._timing_total[:n], ranks)[list(ranks)] * 1e6
         return {"samples": float(n), "commands_median_us": float(c50), "commands_p99_us": float(c99),
                 "total_median_us": float(t50), "total_p99_us": float(t99)}
 
