@@ -16,6 +16,10 @@ Subcommands:
 * ``space-robot plot BAG [BAG ...] [--out DIR]``: the paper's figures from bags alone (satellite_sim.analysis.figures).
 * ``space-robot reindex BAG``: finish a bag whose writer was killed (summary, indexes, ``metadata.yaml``) from
   the messages that are readable.
+* ``space-robot param list|get|set|describe|dump NODE [NAME [VALUE]] [--timeout S]``: a running node's parameters
+  over its parameter services, as ``ros2 param`` (:mod:`satellite_sim.run.param`): any node, in the environment's
+  ``ROS_DOMAIN_ID``; exit 1 if the node refuses a value (its reason shown) or has no such parameter, 2 if the node
+  is not found within ``--timeout`` (5 s); ``dump`` prints a params file.
 * ``space-robot build-native [--verbose]``: compile the native core (:mod:`satellite_sim.native`: the split plant,
   the estimator, the control step) into its cache and print its path; the offline runs do it on first use.
 """
@@ -299,6 +303,33 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     return 130 if interrupted else (1 if results.errors else 0)
 
 
+def _cmd_param(args: argparse.Namespace) -> int:
+    from satellite_sim.run.param import run_param
+
+    extra = [a for a in (getattr(args, "name", None), getattr(args, "value", None)) if a is not None]
+    return run_param(args.verb, args.node, *extra, timeout=args.timeout)
+
+
+def _add_param_parser(sub: Any) -> None:
+    """``space-robot param VERB NODE ...``, one sub-parser per verb (as ``ros2 param``)."""
+    p = sub.add_parser("param", help="list, get, set, describe or dump a running node's parameters (as `ros2 param`)")
+    verbs = p.add_subparsers(dest="verb", required=True)
+    for verb, what, args in (
+        ("list", "print the node's parameter names", ()),
+        ("get", "print a parameter's type and value", ("name",)),
+        ("set", "set a parameter (VALUE read as YAML, typed as `ros2 param set` does)", ("name", "value")),
+        ("describe", "print a parameter's type, description and constraints", ("name",)),
+        ("dump", "print the node's parameters as a params file (YAML)", ()),
+    ):
+        v = verbs.add_parser(verb, help=what, description=what)
+        v.add_argument("node", help="node name: controller_node, /controller_node or /namespace/node")
+        for a in args:
+            v.add_argument(a, help={"name": "parameter name", "value": "new value, e.g. 650.0, true, '[1.0, 2.0]'"}[a])
+        v.add_argument("--timeout", type=float, default=5.0,
+                       help="seconds to wait for the node's parameter service, and for each answer (default 5)")
+    p.set_defaults(func=_cmd_param)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``space-robot``."""
     parser = argparse.ArgumentParser(prog="space-robot", description=__doc__.splitlines()[0])
@@ -346,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build-native", help="compile the native core into its cache (else done on first use)")
     p.add_argument("--verbose", action="store_true", help="print the compile command")
     p.set_defaults(func=_cmd_build_native)
+    _add_param_parser(sub)
     return parser
 
 
