@@ -57,6 +57,7 @@ from satellite_sim.node_common import (
     coupling_values,
     joint_torques,
     put_fast_command,
+    received_at,
     wait_for_graph,
 )
 from satellite_sim.node_params import arm_param_specs, declare_effects
@@ -173,20 +174,21 @@ class ArmNode(Node):
         """Joint torques in model order from an effort command, or ``(None, reason)``."""
         return joint_torques(list(msg.name), list(msg.effort), self.joint_names, self._index)
 
-    def _on_effort(self, data: bytes) -> None:
+    def _on_effort(self, data: bytes, info: dict[str, Any]) -> None:
         """An effort command (raw CDR): the fast path for our controller's layout, else deserialized and parsed."""
         self.received += 1
         self.effort_cmd.heard()
         try:  # the fast path: the names are the model's, in its order (see TemplateDecoder)
+            rx = received_at(info)
             if put_fast_command(self._effort_decoder, data, self.effort_cmd.inbox, self._drop, "dropped_effort_cmd",
-                                "effort_cmd"):
+                                "effort_cmd", rx):
                 return
             msg = deserialize_message(data, JointState)
             tau, reason = self.parse_effort(msg)
             if tau is None:
                 self._drop("dropped_effort_cmd", reason)
                 return
-            self.effort_cmd.inbox.put(stamp_to_ns(msg.header.stamp), tau)
+            self.effort_cmd.inbox.put(stamp_to_ns(msg.header.stamp), tau, rx)
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_effort_cmd", f"malformed effort_cmd ({exc})")
 
@@ -404,25 +406,27 @@ class ArmNode(Node):
         ex = self.executor_
         schedule = RealTimeSchedule(self.dt_ns * 1e-9, self.diag)
         while context_ok(self.context):
-            late = schedule.wait(ex, self.part.steps + 1 if self.part is not None else 1, self.progress)
-            self.realtime_step(late)
+            k = self.part.steps + 1 if self.part is not None else 1
+            late = schedule.wait(ex, k, self.progress)
+            self.realtime_step(late, schedule.deadline(k))
 
-    def realtime_step(self, late: int) -> None:
-        """One real-time step, begun ``late`` whole periods after its deadline (compute, then publish)."""
-        self.realtime_publish(self.realtime_compute(), late)
+    def realtime_step(self, late: int, by: float | None = None) -> None:
+        """One real-time step due at ``by``, begun ``late`` whole periods after it (compute, then publish)."""
+        self.realtime_publish(self.realtime_compute(by), late)
 
-    def realtime_compute(self) -> ArmToSatellite:
-        """The step from ``t`` (the plant's time) with the newest command; its coupling sample.
+    def realtime_compute(self, by: float | None = None) -> ArmToSatellite:
+        """The step from ``t`` (the plant's time) with the newest command received by ``by``; its coupling sample.
 
         The command applied is the newest (zero-order hold): the answer to the joint state of ``t`` if it came in
-        time, else an older one, a miss.
+        time (by the step's deadline ``by``, ``time.monotonic()``), else an older one, a miss.
         """
         part = self.part
         assert part is not None
         t = self._t_ns()
         for _, m in self.sat_inbox.pop_until(t):
             part.receive(m)
-        tau = self.effort_cmd.newest(self.params["command_timeout"], self.stamp_base_ns + t if part.steps else None)
+        tau = self.effort_cmd.newest(self.params["command_timeout"], self.stamp_base_ns + t if part.steps else None,
+                                     by=by)
         return part.step(tau, self._contact(t))
 
     def realtime_publish(self, coupling: ArmToSatellite, late: int) -> None:

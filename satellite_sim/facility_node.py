@@ -47,7 +47,7 @@ from satellite_sim.node_common import RealTimeSchedule, wait_for_graph
 from satellite_sim.plant.messages import ArmToSatellite, SatelliteToArm
 from satellite_sim.run.config import CONFIG_FILES, config_dir
 from satellite_sim.satellite_node import SatelliteNode
-from space_robot_control.ros.executor import LeanExecutor, context_ok
+from space_robot_control.ros.executor import LeanExecutor, context_ok, drain
 from space_robot_control.ros.shutdown import run_node
 
 NODES = ("satellite_node", "arm_node", "contact_node")
@@ -96,14 +96,14 @@ class ComposedSatellite(SatelliteNode):
             self.diag.count("late_ticks")
         self._publish_odom()
 
-    def realtime_command(self) -> SatelliteToArm:
+    def realtime_command(self, by: float) -> SatelliteToArm:
         """Real time: the newest wrench command, applied from this tick on; its message to the arm.
 
         The command is the answer to this tick's odometry if it came in time (else a miss); the message is handed
         to the arm now and published by :meth:`record_command` later.
         """
         assert self.part is not None
-        m = self.part.command(self._newest_wrench(self.stamp_base_ns + self._t_ns()))
+        m = self.part.command(self._newest_wrench(self.stamp_base_ns + self._t_ns(), by))
         if self.to_arm is not None:
             self.to_arm(m)
         return m
@@ -231,11 +231,14 @@ class Facility:
             base, t = arm.stamp_base_ns, k * dt_ns
             tick, after_tick = k % ratio == 0, (k + 1) % ratio == 0
             # the answers to the states of t, until step k + 1 is due (a controller not heard yet: no wait)
-            self.schedule.wait_for(ex, k + 1, lambda s=base + t, tick=tick: arm.effort_cmd.answered(s) and (
-                not tick or sat.wrench_cmd.answered(s)))
+            answered = self.schedule.wait_for(ex, k + 1, lambda s=base + t, tick=tick: arm.effort_cmd.answered(s)
+                                              and (not tick or sat.wrench_cmd.answered(s)))
+            if not answered:  # what had come by the deadline counts, though the loop (late itself) takes it now
+                drain(ex, arm.progress)
             # the critical path: what the states of t + dt need, nothing else (the controller waits for them)
-            s2a = sat.realtime_command() if tick else None  # the wrench from t on (a miss: the older one held)
-            coupling = arm.realtime_compute()
+            by = self.schedule.deadline(k + 1)
+            s2a = sat.realtime_command(by) if tick else None  # the wrench from t on (a miss: the older one held)
+            coupling = arm.realtime_compute(by)
             arm.realtime_hand_over(coupling)
             if after_tick:
                 sat.realtime_advance()

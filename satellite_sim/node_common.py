@@ -105,11 +105,20 @@ def coupling_values(raw: bytes) -> np.ndarray:
     return data
 
 
+def received_at(info: dict[str, Any]) -> float:
+    """When a message was received (``time.monotonic()`` s), from its DDS reception time (system clock, ns).
+
+    The reception time is the reader's, when Fast DDS took the sample in: not when the node's loop took it.
+    """
+    return info["received_timestamp"] * 1e-9 - (time.time() - time.monotonic())
+
+
 def put_fast_command(decoder: TemplateDecoder, data: bytes, inbox: StampedInbox,
-                     drop: Callable[[str, str], None], key: str, topic: str) -> bool:
+                     drop: Callable[[str, str], None], key: str, topic: str, received: float | None = None) -> bool:
     """The fast path of a stamped command: raw CDR in our controller's layout (:class:`TemplateDecoder`).
 
-    Its values go into ``inbox`` at their stamp or, with a NaN/inf among them, are dropped (``drop(key, reason)``).
+    Its values go into ``inbox`` at their stamp (``received``: see :func:`received_at`) or, with a NaN/inf among
+    them, are dropped (``drop(key, reason)``).
     False if ``data`` is not in that layout (the caller deserializes and checks it).
     """
     fast = decoder.decode(data)
@@ -119,7 +128,7 @@ def put_fast_command(decoder: TemplateDecoder, data: bytes, inbox: StampedInbox,
     if not np.isfinite(values).all():
         drop(key, f"{topic} with NaN/inf")
     else:
-        inbox.put(sec * 1_000_000_000 + nanosec, values)
+        inbox.put(sec * 1_000_000_000 + nanosec, values, received)
     return True
 
 
@@ -266,29 +275,35 @@ class CommandInput:
         latest = self.inbox.latest_ns
         return not self._heard or (latest is not None and latest >= stamp_ns)
 
-    def newest(self, timeout: float, answer_to: int | None = None,
-               fresh_since: float | None = None) -> np.ndarray | None:
+    def newest(self, timeout: float, answer_to: int | None = None, fresh_since: float | None = None,
+               by: float | None = None) -> np.ndarray | None:
         """Real time: the newest valid command unless it is older than ``timeout`` wall seconds; None: zero.
 
-        Once the controller has been heard, a step whose command did not come in time is a miss (the older command
-        is held), counted as ``misses``: ``answer_to``, the stamp (ns) of the state this step's command answers
-        (a newest command stamped before it is a miss; stamps on this node's grid); or ``fresh_since``, the wall
-        time (``time.monotonic()``) that state went out (no command received since is a miss: for a node whose
-        stamps are not on the grid of the state's publisher).
+        ``by``: the step's deadline (``time.monotonic()``): only what had been received by then counts, whenever
+        the loop took it (the DDS reception time: a loop that ran late neither loses a command that was there in
+        time nor takes one that came after). Once the controller has been heard, a step whose command did not come
+        in time is a miss (the older command is held), counted as ``misses``: ``answer_to``, the stamp (ns) of the
+        state this step's command answers (a newest command stamped before it is a miss; stamps on this node's
+        grid); or ``fresh_since``, the wall time that state went out (no command received since is a miss: for a
+        node whose stamps are not on the grid of the state's publisher).
         """
         inbox = self.inbox
-        late = (answer_to is not None and (inbox.latest_ns is None or inbox.latest_ns < answer_to)) or (
-            fresh_since is not None and inbox.latest_wall < fresh_since)
+        if by is None:
+            stamp, value, wall = inbox.latest_ns, inbox.latest_value, inbox.latest_wall
+        else:
+            stamp, value, wall = inbox.newest_by(by)
+        late = (answer_to is not None and (stamp is None or stamp < answer_to)) or (
+            fresh_since is not None and wall < fresh_since)
         if late and self._heard:
             self._diag.count("misses")
-        if inbox.latest_value is None or time.monotonic() - inbox.latest_wall > timeout:
-            if inbox.latest_value is not None and not self._was_timed_out:
+        if value is None or time.monotonic() - wall > timeout:
+            if value is not None and not self._was_timed_out:
                 self._diag.count("command_timeouts")
                 self._node.get_logger().warning(f"no valid {self._name} within command_timeout: {self._zero}")
-            self._was_timed_out = inbox.latest_value is not None
+            self._was_timed_out = value is not None
             return None
         self._was_timed_out = False
-        return inbox.latest_value
+        return value
 
 
 class RealTimeSchedule:
@@ -319,6 +334,10 @@ class RealTimeSchedule:
         ok = spin_until(executor, done, self.wall0 + k * self.period - time.monotonic())
         self._started = time.monotonic()
         return ok
+
+    def deadline(self, k: int) -> float:
+        """When step ``k`` is due (``time.monotonic()`` s)."""
+        return self.wall0 + k * self.period
 
     def wait(self, executor: Any, k: int, progress: Callable[[], int], take: bool = True) -> int:
         """Wait for step ``k``'s deadline and take what arrived; return the whole periods it begins late (0: on time).

@@ -50,6 +50,7 @@ from satellite_sim.node_common import (
     checked_wrench,
     coupling_values,
     put_fast_command,
+    received_at,
     wait_for_graph,
 )
 from satellite_sim.node_params import declare_effects, satellite_param_specs
@@ -178,20 +179,21 @@ class SatelliteNode(Node):
         self.diag.count(key)
         self.get_logger().warning(f"dropped: {reason}", throttle_duration_sec=1.0)
 
-    def _on_wrench(self, data: bytes) -> None:
+    def _on_wrench(self, data: bytes, info: dict[str, Any]) -> None:
         """A base wrench command (raw CDR): the fast path for our controller's layout, else deserialized."""
         self.received += 1
         self.wrench_cmd.heard()
         try:  # the fast path: frame base_link (see cdr.TemplateDecoder)
+            rx = received_at(info)
             if put_fast_command(self._wrench_decoder, data, self.wrench_cmd.inbox, self._drop, "dropped_wrench_cmd",
-                                "wrench_cmd"):
+                                "wrench_cmd", rx):
                 return
             msg = deserialize_message(data, WrenchStamped)
             w, reason = checked_wrench(msg, "base_link", "wrench_cmd")
             if w is None:
                 self._drop("dropped_wrench_cmd", reason)
                 return
-            self.wrench_cmd.inbox.put(stamp_to_ns(msg.header.stamp), w)
+            self.wrench_cmd.inbox.put(stamp_to_ns(msg.header.stamp), w, rx)
         except Exception as exc:  # noqa: BLE001 - no message may crash the node
             self._drop("dropped_wrench_cmd", f"malformed wrench_cmd ({exc})")
 
@@ -357,10 +359,7 @@ class SatelliteNode(Node):
         self._publish_odom()
 
     def lockstep_command(self) -> SatelliteToArm | None:
-        """Wait for the tick's wrench command (lockstep's timeouts), apply it; the message sent to the arm.
-
-        ``None`` if a new run started during the wait (its part left untouched) or a stop ended it.
-        """
+        """Wait for the tick's wrench (lockstep's timeouts), apply it; the arm's message (None: a new run, a stop)."""
         assert self.part is not None
         wrench = self.wrench_cmd.at_step(self._t_ns(), self.params["lockstep_timeout"],
                                          self.params["free_float_after"])
@@ -371,16 +370,15 @@ class SatelliteNode(Node):
             self.to_arm(m)
         return m
 
-    def _newest_wrench(self, answer_to: int | None = None) -> np.ndarray | None:
-        """Real time: the newest wrench command.
+    def _newest_wrench(self, answer_to: int | None = None, by: float | None = None) -> np.ndarray | None:
+        """Real time: the newest wrench command (``answer_to``, ``by``: see :meth:`CommandInput.newest`).
 
-        ``answer_to``: the stamp of the odometry it answers (see :meth:`CommandInput.newest`). Alone, the node
-        applies at a tick the answer to the previous tick's odometry: a miss unless a command came since that went
-        out (its stamps are on its own grid, which the arm's, and so the controller's, is not).
+        Alone, the node applies at a tick the answer to the previous tick's odometry: a miss unless a command came
+        since that went out (its stamps are on its own grid, which the arm's, and so the controller's, is not).
         """
         if answer_to is None and self._t_ns():
             return self.wrench_cmd.newest(self.params["command_timeout"], fresh_since=self._odom_walls[0])
-        return self.wrench_cmd.newest(self.params["command_timeout"], answer_to)
+        return self.wrench_cmd.newest(self.params["command_timeout"], answer_to, by=by)
 
     def _run_realtime(self) -> None:
         ex = self.executor_

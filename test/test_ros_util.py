@@ -101,3 +101,43 @@ def test_lean_executor_serves_entities_created_after_its_first_wait_and_stops_at
     t0 = time.monotonic()
     assert ex.spin_once(timeout_sec=5.0) == 0  # a shut-down context: no wait, nothing run
     assert time.monotonic() - t0 < 1.0
+
+
+def test_stamped_inbox_newest_by_counts_what_had_arrived_by_a_deadline():
+    from space_robot_control.ros.executor import StampedInbox
+
+    inbox = StampedInbox(maxlen=4)
+    assert inbox.newest_by(10.0) == (None, None, float("-inf"))
+    inbox.put(1, "a", received=1.0)
+    inbox.put(2, "b", received=2.0)
+    inbox.put(3, "c", received=5.0)  # the newest by stamp, but it came after the deadline below
+    assert inbox.newest_by(3.0) == (2, "b", 2.0)
+    assert inbox.newest_by(5.0) == (3, "c", 5.0)
+    assert inbox.newest_by(0.5) == (None, None, float("-inf"))
+    for k in range(4, 8):  # the oldest go past maxlen, their reception times with them
+        inbox.put(k, str(k), received=float(k + 10))
+    assert inbox.newest_by(3.0) == (None, None, float("-inf"))
+    assert inbox.newest_by(15.5) == (5, "5", 15.0)
+    assert inbox.take(6) == "6"  # taken, and the older ones dropped (a late reply to a past step is useless)
+    assert inbox.newest_by(16.5) == (None, None, float("-inf")) and inbox.newest_by(17.0) == (7, "7", 17.0)
+
+
+def test_received_at_is_when_dds_received_a_message_not_when_the_loop_took_it(node_ex):
+    from satellite_sim.node_common import received_at
+
+    node, ex = node_ex
+    got: list[float] = []
+    node.create_subscription(Float64, "/recv_time", lambda msg, info: got.append(received_at(info)), QOS)
+    pub = node.create_publisher(Float64, "/recv_time", QOS)
+    deadline = time.monotonic() + 10.0
+    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.05)
+    sent = time.monotonic()
+    pub.publish(Float64(data=1.0))
+    time.sleep(0.2)  # the loop busy elsewhere: the message waits in the reader
+    ex.spin_once(timeout_sec=0.0)
+    taken = time.monotonic()
+    assert len(got) == 1
+    # within a few ms of the publication (the monotonic and system clocks read apart: tens of us), long before
+    # the loop took it
+    assert sent - 0.005 <= got[0] <= sent + 0.05 < taken - 0.1, (sent, got[0], taken)
