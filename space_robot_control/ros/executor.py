@@ -294,8 +294,7 @@ class StampedInbox:
     """
 
     def __init__(self, maxlen: int = 256) -> None:
-        self._items: dict[int, Any] = {}
-        self._received: dict[int, float] = {}  # stamp -> when it was received (time.monotonic())
+        self._items: dict[int, tuple[Any, float]] = {}  # stamp -> (value, when it was received: time.monotonic())
         self._maxlen = maxlen
         self.latest_ns: int | None = None
         self.latest_value: Any = None
@@ -307,11 +306,9 @@ class StampedInbox:
         ``received``: when it arrived (``time.monotonic()``; default now), for :meth:`newest_by`.
         """
         wall = time.monotonic() if received is None else received
-        self._items[stamp_ns] = value
-        self._received[stamp_ns] = wall
+        self._items[stamp_ns] = (value, wall)
         if len(self._items) > self._maxlen:
-            oldest = min(self._items)
-            del self._items[oldest], self._received[oldest]
+            del self._items[min(self._items)]
         if self.latest_ns is None or stamp_ns >= self.latest_ns:
             self.latest_ns, self.latest_value, self.latest_wall = stamp_ns, value, wall
 
@@ -323,8 +320,9 @@ class StampedInbox:
         if self.latest_ns is not None and self.latest_wall <= wall and self.latest_ns in self._items:
             return self.latest_ns, self.latest_value, self.latest_wall
         for stamp in sorted(self._items, reverse=True):
-            if self._received[stamp] <= wall:
-                return stamp, self._items[stamp], self._received[stamp]
+            value, received = self._items[stamp]
+            if received <= wall:
+                return stamp, value, received
         return None, None, -math.inf
 
     def has(self, stamp_ns: int) -> bool:
@@ -333,23 +331,19 @@ class StampedInbox:
 
     def take(self, stamp_ns: int) -> Any:
         """Remove and return the value stamped ``stamp_ns`` (``None`` if absent); drop all older values."""
-        value = self._items.pop(stamp_ns, None)
-        self._received.pop(stamp_ns, None)
+        item = self._items.pop(stamp_ns, None)
         for k in [k for k in self._items if k < stamp_ns]:
-            del self._items[k], self._received[k]
-        return value
+            del self._items[k]
+        return None if item is None else item[0]
 
     def pop_until(self, stamp_ns: int) -> list[tuple[int, Any]]:
         """Remove and return every ``(stamp, value)`` stamped ``<= stamp_ns``, oldest first."""
         keys = sorted(k for k in self._items if k <= stamp_ns)
-        for k in keys:
-            del self._received[k]
-        return [(k, self._items.pop(k)) for k in keys]
+        return [(k, self._items.pop(k)[0]) for k in keys]
 
     def clear(self) -> None:
         """Forget everything."""
         self._items.clear()
-        self._received.clear()
         self.latest_ns, self.latest_value, self.latest_wall = None, None, -math.inf
 
 
