@@ -102,10 +102,8 @@ class ComposedSatellite(SatelliteNode):
         The command is the answer to this tick's odometry if it came in time (else a miss); the message is handed
         to the arm now and published by :meth:`record_command` later.
         """
-        assert self.part is not None
-        m = self.part.command(self._newest_wrench(self.stamp_base_ns + self._t_ns(), by))
-        if self.to_arm is not None:
-            self.to_arm(m)
+        m = self._command(self._newest_wrench(self.stamp_base_ns + self._t_ns(), by))
+        assert m is not None  # (one run per facility process in real time)
         return m
 
     def record_command(self, m: SatelliteToArm) -> None:

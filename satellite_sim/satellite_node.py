@@ -269,14 +269,20 @@ class SatelliteNode(Node):
             np.concatenate((o.position, o.quaternion, self._pose_cov, o.twist, self._twist_cov))))
         self._odom_walls = (self._odom_walls[1], time.monotonic())  # the previous tick's and this one's
 
-    def _command_and_send(self, wrench: np.ndarray | None, send: bool = True) -> None:
+    def _command(self, wrench: np.ndarray | None, send: bool = True) -> SatelliteToArm | None:
+        """Apply ``wrench`` from this tick on; the arm's message, handed over if ``send`` (None: a new run began)."""
         assert self.part is not None
         if self._run_id != self._started_run:
-            return  # a new run started while this step waited: leave its part untouched
+            return None
         m = self.part.command(wrench)
         if send and self.to_arm is not None:
             self.to_arm(m)
-        self._record_command(m if send else None)
+        return m
+
+    def _command_and_send(self, wrench: np.ndarray | None, send: bool = True) -> None:
+        m = self._command(wrench, send)
+        if m is not None:
+            self._record_command(m if send else None)
 
     def _record_command(self, m: SatelliteToArm | None) -> None:
         """The tick's messages for the record: ``m`` to the arm (unless None), the wrench applied from the tick."""
@@ -360,15 +366,9 @@ class SatelliteNode(Node):
 
     def lockstep_command(self) -> SatelliteToArm | None:
         """Wait for the tick's wrench (lockstep's timeouts), apply it; the arm's message (None: a new run, a stop)."""
-        assert self.part is not None
         wrench = self.wrench_cmd.at_step(self._t_ns(), self.params["lockstep_timeout"],
                                          self.params["free_float_after"])
-        if self._run_id != self._started_run or not context_ok(self.context):
-            return None  # a new run started while this step waited (its part left untouched), or a stop came
-        m = self.part.command(wrench)
-        if self.to_arm is not None:
-            self.to_arm(m)
-        return m
+        return self._command(wrench) if context_ok(self.context) else None
 
     def _newest_wrench(self, answer_to: int | None = None, by: float | None = None) -> np.ndarray | None:
         """Real time: the newest wrench command (``answer_to``, ``by``: see :meth:`CommandInput.newest`).
