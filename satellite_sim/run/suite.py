@@ -345,8 +345,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     custom["run.layout"] = layout
     sched, custom["run.scheduling"] = node_scheduling(mode, layout, side_by_side)
     if "refused" in custom["run.scheduling"]:
-        print(f"{strategy} (realtime): the nodes run under the default scheduling policy: "
-              f"{custom['run.scheduling']}", file=sys.stderr)
+        print(f"{strategy} ({mode}): the nodes run under {custom['run.scheduling']}", file=sys.stderr)
     params["recorder_node"]["custom_data"] = [f"{k}={v}" for k, v in custom.items()]
     # a domain no other run of the project holds (space_robot_control.ros.domains), held until the end of the run
     from space_robot_control.ros.domains import reserve_domain
