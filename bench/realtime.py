@@ -6,7 +6,8 @@
 Runs ``space-robot experiment`` once in lockstep (the reference) and then ``--runs`` times in real time, and
 prints for each real-time run what the criterion asks: the share of the arm's and the satellite's steps in the
 bag (``loop_coverage``), their faults (misses, late steps) as a share of their steps, the loops' lateness
-(median / p99 / max), every other node's faults, and the base force and torque impulses against lockstep's.
+(median / p99 / max), every other node's faults, the controller's answers' lateness against their states' stamps,
+and the base force and torque impulses against lockstep's.
 The last lines give the medians and how many runs met each part of the criterion
 (>= 99.5 % of the steps published, faults <= 0.5 % of the steps, base impulse within 15 % of lockstep). Each run
 also prints the share of the machine's CPU time stolen by the hypervisor meanwhile (``/proc/stat``), which no
@@ -60,6 +61,7 @@ def row(s: dict, ref: dict) -> dict:
         r[node] = {"coverage": cov["fraction"], "faults": faults, "fault_share": faults / max(cov["expected"], 1),
                    "lateness_us": health.get("lateness_us", {}), "fault_kinds": health.get("faults", {})}
     r["others"] = {n: h.get("faults", {}) for n, h in s["node_health"].items() if n not in STEPS and h.get("faults")}
+    r["controller_lateness_us"] = s["node_health"].get("controller_node", {}).get("lateness_us", {})
     r["force_ratio"] = s["base_force_impulse_total_Ns"] / ref["base_force_impulse_total_Ns"]
     r["torque_ratio"] = s["base_torque_impulse_total_Nms"] / ref["base_torque_impulse_total_Nms"]
     return r
@@ -92,7 +94,8 @@ def main() -> None:
             parts.append(f"{node.split('_')[0]}: {100 * n['coverage']:.2f} % published, faults {n['faults']} "
                          f"({100 * n['fault_share']:.2f} %: {n['fault_kinds']}), lateness "
                          f"{lat.get('median')}/{lat.get('p99')}/{lat.get('max')} us")
-        print(f"run {i}: " + "; ".join(parts) + f"; others {r['others'] or 'none'}; "
+        print(f"run {i}: " + "; ".join(parts) + f"; others {r['others'] or 'none'}; controller's answers "
+              f"{'/'.join(str(v) for v in r['controller_lateness_us'].values())} us after their states; "
               f"impulse {r['force_ratio']:.4f} / {r['torque_ratio']:.4f} x lockstep; steal {100 * r['steal']:.1f} %",
               flush=True)
     cov_ok = sum(all(r[n]["coverage"] >= 0.995 for n in STEPS) for r in rows)

@@ -36,7 +36,8 @@ answers (the simulated time), so it does not subscribe to ``/clock`` (:meth:`Con
 (zero-order hold) makes a step per joint state by default (``realtime_trigger: joint_states``: the facility's 1 ms
 sample starts the controller's step, and the answer carries the state's stamp, so the simulator can tell an answer
 that came too late), or on a wall timer at ``1 / control_period`` (``timer``: stamped with the timer's slot, on
-the node's clock).
+the node's clock). Its lateness (``lateness_*_us`` in ``/diagnostics``) is that of each effort command against its
+stamp: a state's answer published more than a period after the state's time misses the simulator's deadline.
 Commands and telemetry are published as pre-serialized CDR bytes (:mod:`space_robot_control.ros.cdr`); the
 simulator's own message layouts are read without a message object (a few us instead of 100-150 us per message), any
 other well-formed message is deserialized and checked field by field.
@@ -67,6 +68,7 @@ from std_msgs.msg import Float64
 from space_robot_control.control import ControllerGains, WorkspaceFixationController
 from space_robot_control.controller_loop import COUNTERS, GAIN_NAMES, ControllerLoop, choose_backend
 from space_robot_control.controller_params import param_specs
+from space_robot_control.lateness import Lateness
 from space_robot_control.model import SpaceRobotModel
 from space_robot_control.ros.cdr import StampedCdr, effort_command_cdr, serialize_float64
 from space_robot_control.ros.clock import ClockFeed, timer_next_call_ns, warn_time_source
@@ -145,6 +147,8 @@ class ControllerNode(Node):
                        "deadline_misses", "abandoned_steps", "compute_errors", "time_resets"))
         for key in (*COUNTERS, "parameter_changes"):  # every counter is in the diagnostics from the start, at 0
             self.diag.count(key, 0)
+        if self.mode == "realtime":  # the loop's lateness: its step's stamp to its effort command out
+            self.diag.lateness = Lateness()
         self.compute_backend = choose_backend(p["compute_backend"], self.robot, self.ctl,
                                               say=self.get_logger().info)
         self.loop = ControllerLoop(self.robot, self.ctl, self, p.values, mode=self.mode,
@@ -304,6 +308,8 @@ class ControllerNode(Node):
     def effort(self, t_ns: int, tau: np.ndarray | None) -> None:
         """Publish the effort command stamped ``t_ns`` (``None``: zero)."""
         self.last_command_ns = t_ns
+        if self.diag.lateness is not None:  # (real time: ROS time is the system clock, as the stamps)
+            self.diag.lateness.add((time.time_ns() - t_ns) * 1e-9)
         sec, nsec = divmod(t_ns, NS)
         self._send_effort(self._effort_cdr.pack(sec, nsec, self._zero_effort) if tau is None else
                           self._effort_cdr.pack_array(sec, nsec, tau))

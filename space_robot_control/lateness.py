@@ -3,8 +3,8 @@
 A step scheduled at wall time ``deadline`` (s) that starts at ``now`` is ``now - deadline`` late. The samples go into
 a fixed histogram (10 us bins up to 100 ms, one overflow bin; the maximum kept exactly), so adding one costs a few
 operations whatever the run's length and the percentiles are over every step of the run, not a window. The
-real-time arm and satellite nodes report it in ``/diagnostics`` (``lateness_*_us``) and the runs in
-``summary.json`` (``node_health``).
+real-time arm and satellite nodes report it in ``/diagnostics`` (``lateness_*_us``), the real-time controller its
+commands' against their stamps, and the runs in ``summary.json`` (``node_health``).
 """
 
 from __future__ import annotations

@@ -115,8 +115,10 @@ def test_composed_real_time_publishes_every_step_and_follows_the_lockstep_loop(t
     assert len(answered & set(js)) >= len(js) // 2
     unanswered = [t for t in js[1:] if t <= end and t not in answered]
     assert health["arm_node"]["faults"].get("misses", 0) >= len(unanswered), (health["arm_node"], len(unanswered))
-    for name in ("arm_node", "satellite_node"):
-        assert 0.0 <= health[name]["lateness_us"]["median"] <= health[name]["lateness_us"]["p99"]
+    for name in ("arm_node", "satellite_node", "controller_node"):  # (the controller's: its commands' against stamps)
+        late = health[name]["lateness_us"]
+        assert 0.0 <= late["median"] <= late["p99"] <= late["max"], (name, late)
+    assert health["controller_node"]["lateness_us"]["median"] > 0.0  # an answer takes time after its state
     assert bag_info(rt)["custom_data"]["run.layout"] == "composed"
     reference = summarize_bag(ls, scenario)["base_force_impulse_total_Ns"]
     assert reference > 5.0  # the push is 10 N s
