@@ -1,10 +1,10 @@
 """Reading bags: messages raw or deserialised, and numeric tables, from finished bags and from killed writers' bags.
 
-Raw reads of a finished bag walk the chunk records themselves through the summary's chunk indexes, about 1 us per
-message instead of 10-20 us through ``mcap.reader`` (``bench/bag_reader.py``); decoded reads take the same walk
-and decode what it yields; compressed chunks (zstd, lz4) are decompressed first. A bag whose writer did not finish
-is read by scanning the file for complete chunks. ``test/test_bag_reader.py`` checks the fast walk against
-``mcap.reader``, message for message.
+Raw reads of a finished bag walk the chunk records themselves (:mod:`satellite_sim.bag.records`) through the
+summary's chunk indexes, about 1 us per message instead of 10-20 us through ``mcap.reader``
+(``bench/bag_reader.py``); decoded reads take the same walk and decode what it yields; compressed chunks (zstd,
+lz4) are decompressed first. A bag whose writer did not finish is read by scanning the file for complete chunks.
+``test/test_bag_reader.py`` checks the fast walk against ``mcap.reader``, message for message.
 """
 
 from __future__ import annotations
@@ -36,9 +36,21 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory
 
-from satellite_sim.bag.compression import decompress_chunk
-from satellite_sim.bag.metadata import _OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX, _mcap_files
-from satellite_sim.bag.writer import _INDEX_HEAD, _MESSAGE_FIXED
+from satellite_sim.bag.metadata import _mcap_files
+from satellite_sim.bag.records import (
+    CHUNK_FIXED,
+    DATA_AT,
+    INDEX_HEAD,
+    MESSAGE_FIXED,
+    OP_CHUNK,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    RECORD_HEAD,
+    chunk_header,
+    chunk_records,
+    message_heads,
+    wanted_messages,
+)
 
 
 @dataclass
@@ -170,45 +182,7 @@ def _read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None, r
                 yield ch.topic, mtype, message.log_time, decode(mtype, schema, message.data)
 
 
-# Fast raw reading of finished bags. A record inside a chunk: opcode u8, length u64 (of what follows), then for a
-# Message (0x05) channel_id u16, sequence u32, log_time u64, publish_time u64, data (the rest): so the opcode,
-# length and (for a message) channel id are the first 11 bytes, the log time is at +15 and the data at +31.
-_RECORD_HEAD = struct.Struct("<BQH")
-_U64 = struct.Struct("<Q")
-# Chunk record after its opcode and length: message_start_time u64, message_end_time u64, uncompressed_size u64,
-# uncompressed_crc u32, then the compression string (u32 length + UTF-8) and the records (u64 length + bytes)
-_CHUNK_START = struct.Struct("<QQQII")
-
-
 _log_time = operator.itemgetter(2)  # of a (topic, msg_type, log_time, data) item
-
-
-def _chunk_records(blob: Any, ci: ChunkIndex, path: Path) -> tuple[Any, int, int]:
-    """``(buffer, start, end)``: where the records of the chunk ``blob`` (its whole record) are, decompressed.
-
-    An uncompressed chunk's records are a span of ``blob`` itself; a compressed one's are decompressed
-    (:func:`satellite_sim.bag.compression.decompress_chunk`). ValueError for a chunk that is not where its index
-    says, whose lengths overrun it, or that does not decompress.
-    """
-    where = f"{path}: chunk at offset {ci.chunk_start_offset}"
-    if len(blob) < 9 + _CHUNK_START.size + 8 or blob[0] != _OP_CHUNK:
-        raise ValueError(f"{where}: no chunk record there (the chunk index is wrong)")
-    _, _, usize, _, clen = _CHUNK_START.unpack_from(blob, 9)
-    pos = 9 + _CHUNK_START.size + clen  # the records' u64 length
-    if pos + 8 > len(blob):
-        raise ValueError(f"{where}: its compression name overruns it")
-    (rlen,) = _U64.unpack_from(blob, pos)
-    pos += 8
-    if pos + rlen > len(blob):
-        raise ValueError(f"{where}: its records overrun it ({rlen} bytes, {len(blob) - pos} there)")
-    if clen == 0:
-        return blob, pos, pos + rlen
-    compression = bytes(blob[9 + _CHUNK_START.size:pos - 8]).decode("utf-8", "replace")
-    try:
-        records = decompress_chunk(compression, memoryview(blob)[pos:pos + rlen], usize)
-    except ValueError as exc:
-        raise ValueError(f"{where}: {exc}") from exc
-    return records, 0, len(records)
 
 
 def _chunk_items(fh: io.BufferedReader, ci: ChunkIndex, channels: Mapping[int, tuple[str, str] | None],
@@ -216,40 +190,21 @@ def _chunk_items(fh: io.BufferedReader, ci: ChunkIndex, channels: Mapping[int, t
     """``(topic, msg_type, log_time, data)`` of the wanted messages of one chunk, in record (file) order.
 
     ``channels`` maps every channel id of the summary to ``(topic, msg_type)``, or to None if not wanted. The
-    chunk's records (decompressed if need be) are walked here; a chunk whose records do not parse cleanly is
-    split by ``mcap.stream_reader.breakup_chunk`` (which raises on a corrupt chunk, as ``mcap.reader`` does).
+    chunk's records (decompressed if need be) are walked by :func:`satellite_sim.bag.records.wanted_messages`; a
+    chunk whose header or records do not parse cleanly is split by ``mcap.stream_reader.breakup_chunk`` (which
+    raises on a corrupt chunk, as ``mcap.reader`` does).
     """
     fh.seek(ci.chunk_start_offset)
     blob = fh.read(ci.chunk_length)
-    out: list[tuple[str, str, int, bytes]] = []
     try:
-        buf, pos, end = _chunk_records(blob, ci, path)
+        buf, start, stop = chunk_records(blob, chunk_header(blob, 0, len(blob)))
+        return wanted_messages(buf, start, stop, channels)
     except ValueError:
-        pos = end = -1  # let the library judge it
-    if pos >= 0:
-        append = out.append
-        head = _RECORD_HEAD.unpack_from
-        u64 = _U64.unpack_from
-        get = channels.get
-        try:
-            while pos < end:
-                op, length, cid = head(buf, pos)
-                nxt = pos + 9 + length
-                if op == _OP_MESSAGE:
-                    ch = get(cid)
-                    if ch is not None:
-                        if length < _MESSAGE_FIXED:
-                            raise struct.error("message record shorter than its fixed fields")
-                        append((ch[0], ch[1], u64(buf, pos + 15)[0], buf[pos + 31:nxt]))
-                pos = nxt
-        except struct.error:
-            pos = -1
-        if pos == end:
-            return out
-        out = []  # a record overruns the chunk (or a short record at its end): let the library judge it
-    if len(blob) < 9 or blob[0] != _OP_CHUNK:
+        pass  # let the library judge it
+    if len(blob) < 9 or blob[0] != OP_CHUNK:
         raise ValueError(f"{path}: no chunk record at offset {ci.chunk_start_offset} (chunk index is wrong)")
     chunk = Chunk.read(ReadDataStream(io.BytesIO(blob[9:])))
+    out: list[tuple[str, str, int, bytes]] = []
     for record in breakup_chunk(chunk, validate_crc=False):
         if isinstance(record, Message):
             ch = channels.get(record.channel_id)
@@ -458,10 +413,12 @@ def _file_tables(data: Any, chunk_indexes: Sequence[ChunkIndex], cids: Mapping[i
     batch_bytes = _BATCH_BYTES
     for ordinal, ci in enumerate(sorted(chunk_indexes, key=lambda c: c.chunk_start_offset)):
         start = ci.chunk_start_offset
-        if not ci.message_index_offsets or start + 9 + _CHUNK_START.size > n or data[start] != _OP_CHUNK:
+        if not ci.message_index_offsets or start + RECORD_HEAD.size + CHUNK_FIXED.size > n or data[start] != OP_CHUNK:
             bad.update(cids)  # (a chunk whose content is not indexed, or not where its index says)
             continue
-        _, _, usize, _, clen = _CHUNK_START.unpack_from(data, start + 9)
+        # a compressed chunk's header is read in full (chunk_header) when its rows are: its log times alone are
+        # taken from its message indexes, as mcap's seeking reader takes them
+        _, _, usize, _, clen = CHUNK_FIXED.unpack_from(data, start + RECORD_HEAD.size)
         if clen:  # compressed: its records will be at [base, base + usize) of a batch
             if batch_bytes + usize > _BATCH_BYTES:
                 batches.append([])
@@ -469,25 +426,26 @@ def _file_tables(data: Any, chunk_indexes: Sequence[ChunkIndex], cids: Mapping[i
             source, base, rlen = len(batches), batch_bytes, usize
             batches[-1].append((ci, base))
             batch_bytes += usize
-        else:
-            source, base = 0, start + 9 + _CHUNK_START.size + 8  # the chunk's first record, in the file
-            if base > n:
+        else:  # the chunk's first record, in the file
+            try:
+                header = chunk_header(data, start, n)
+            except ValueError:
                 bad.update(cids)
                 continue
-            (rlen,) = _U64.unpack_from(data, base - 8)
+            source, base, rlen = 0, header.records_at, header.records_len
         for cid, at in ci.message_index_offsets.items():
             if cid not in cids or cid in bad:
                 continue
-            if at + 15 > n or data[at] != _OP_MESSAGE_INDEX:
+            if at + INDEX_HEAD.size > n or data[at] != OP_MESSAGE_INDEX:
                 bad.add(cid)
                 continue
-            _, _, index_cid, nbytes = _INDEX_HEAD.unpack_from(data, at)
-            if index_cid != cid or nbytes % 16 or at + 15 + nbytes > n:
+            _, _, index_cid, nbytes = INDEX_HEAD.unpack_from(data, at)
+            if index_cid != cid or nbytes % 16 or at + INDEX_HEAD.size + nbytes > n:
                 bad.add(cid)
                 continue
-            pairs = np.frombuffer(data, dtype="<u8", count=nbytes // 8, offset=at + 15).reshape(-1, 2)
+            pairs = np.frombuffer(data, dtype="<u8", count=nbytes // 8, offset=at + INDEX_HEAD.size).reshape(-1, 2)
             rel = pairs[:, 1].astype(np.int64)
-            if rel.size and (rel.min() < 0 or rel.max() + 31 > rlen):
+            if rel.size and (rel.min() < 0 or rel.max() + DATA_AT > rlen):
                 bad.add(cid)
                 continue
             parts[cid].append((base + rel, pairs[:, 0], np.full(rel.size, source, np.int32), (ordinal << 40) + rel))
@@ -521,7 +479,7 @@ def _file_tables(data: Any, chunk_indexes: Sequence[ChunkIndex], cids: Mapping[i
             try:
                 for ci, base in members:
                     blob = data[ci.chunk_start_offset:ci.chunk_start_offset + ci.chunk_length]
-                    records, lo, hi = _chunk_records(blob, ci, Path())
+                    records, lo, hi = chunk_records(blob, chunk_header(blob, 0, len(blob)))
                     buf[base:base + hi - lo] = np.frombuffer(records, dtype=np.uint8)[lo:hi]
             except ValueError:
                 bad.update(live)  # a chunk that does not decompress: message by message (which says why)
@@ -532,15 +490,13 @@ def _file_tables(data: Any, chunk_indexes: Sequence[ChunkIndex], cids: Mapping[i
             if not m.size:
                 continue
             at = plan.at[m]
-            heads = window(buf, 31)[at]  # opcode, length, channel, sequence, log time, publish time
-            lengths = np.ascontiguousarray(heads[:, 1:9]).view("<u8")[:, 0]
-            channel = np.ascontiguousarray(heads[:, 9:11]).view("<u2")[:, 0]
-            log_t = np.ascontiguousarray(heads[:, 15:23]).view("<u8")[:, 0]
-            size = int(lengths[0]) - _MESSAGE_FIXED
+            ops, lengths, channel, log_t = message_heads(buf, at)
+            size = int(lengths[0]) - MESSAGE_FIXED
             if plan.size is None:
                 plan.size = size
-            if ((heads[:, 0] != _OP_MESSAGE).any() or (lengths != lengths[0]).any() or size != plan.size or size < 0
-                    or (channel != cid).any() or (log_t != plan.index_t[m]).any() or at.max() + 31 + size > buf.size):
+            if ((ops != OP_MESSAGE).any() or (lengths != lengths[0]).any() or size != plan.size or size < 0
+                    or (channel != cid).any() or (log_t != plan.index_t[m]).any()
+                    or at.max() + DATA_AT + size > buf.size):
                 bad.add(cid)
                 continue
             if plan.rows is None:
@@ -548,7 +504,7 @@ def _file_tables(data: Any, chunk_indexes: Sequence[ChunkIndex], cids: Mapping[i
             if rows and size:
                 dest = plan.dest[m]
                 kept = dest >= 0
-                plan.rows[dest[kept]] = window(buf, size)[at[kept] + 31]
+                plan.rows[dest[kept]] = window(buf, size)[at[kept] + DATA_AT]
     for cid, plan in plans.items():
         out[cids[cid]] = None if cid in bad else (plan.log_t, plan.rows if plan.rows is not None else
                                                   np.zeros((plan.log_t.size, 0), dtype=np.uint8))
