@@ -28,14 +28,26 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, ChunkIndex, Footer, Schema, Statistics, SummaryOffset
 
-from satellite_sim.bag.compression import decompress_chunk
 from satellite_sim.bag.metadata import MCAP_MAGIC, METADATA_FILE, NS, _load_metadata, _mcap_files
+from satellite_sim.bag.records import (
+    CHUNK_FIXED,
+    CHUNK_MIN,
+    DATA_AT,
+    INDEX_HEAD,
+    MESSAGE_CHANNEL,
+    MESSAGE_FIXED,
+    RECORD_HEAD,
+    U64,
+    ChunkHeader,
+    chunk_header,
+    chunk_records,
+    message_heads,
+    message_records,
+)
 
 REINDEX = "space-robot reindex --force BAG"
 """What rebuilds a damaged bag's summary and metadata.yaml from its whole chunks."""
 
-_HEAD = struct.Struct("<BQ")  # a record's opcode and length
-_CHUNK_FIXED = struct.Struct("<QQQII")  # start, end, uncompressed size, CRC, compression name length
 _KNOWN_OPCODES = {int(op) for op in Opcode}
 
 
@@ -85,18 +97,32 @@ class ChunkRecord:
     ordinal: int
     offset: int
     length: int
-    start_ns: int
-    end_ns: int
-    compression: str
-    uncompressed_size: int
-    crc: int
-    records_at: int  # offset of its (possibly compressed) records in the file
-    records_len: int
+    header: ChunkHeader  # (its records_at: an offset in the file)
     counts: dict[int, int] = field(default_factory=dict)
     indexes: dict[int, int] = field(default_factory=dict)  # channel -> offset of its message index record
     index_counts: dict[int, int] = field(default_factory=dict)  # channel -> messages its index lists
     log_times: dict[int, Any] | None = None  # channel -> its messages' log times, where the indexes checked
     error: str = ""
+
+    @property
+    def start_ns(self) -> int:
+        """The log time of its first message, as its header says."""
+        return self.header.start_ns
+
+    @property
+    def end_ns(self) -> int:
+        """The log time of its last message, as its header says."""
+        return self.header.end_ns
+
+    @property
+    def compression(self) -> str:
+        """``""`` (none), ``zstd`` or ``lz4``."""
+        return self.header.compression
+
+    @property
+    def uncompressed_size(self) -> int:
+        """The bytes of its records, uncompressed, as its header says."""
+        return self.header.uncompressed_size
 
 
 @dataclass
@@ -167,20 +193,9 @@ def _chunk_message_counts(records: Any, indexes: Mapping[int, Any]) -> dict[int,
         return {cid: len(p) for cid, p in parts}
     counts: dict[int, int] = {}
     positions: dict[int, set[int]] = {}
-    pos = 0
-    while pos < size:
-        if pos + 9 > size:
-            raise ValueError(f"a record header overruns the chunk's records at {pos}")
-        op, length = _HEAD.unpack_from(records, pos)
-        if pos + 9 + length > size or op not in _KNOWN_OPCODES:
-            raise ValueError(f"a record (opcode {op:#x}, {length} bytes) at {pos} does not fit the chunk's records")
-        if op == Opcode.MESSAGE:
-            if length < 22:
-                raise ValueError(f"a message record at {pos} is shorter than its fixed fields")
-            (cid,) = struct.unpack_from("<H", records, pos + 9)
-            counts[cid] = counts.get(cid, 0) + 1
-            positions.setdefault(cid, set()).add(pos)
-        pos += 9 + length
+    for pos, cid, *_ in message_records(records, 0, size, _KNOWN_OPCODES):
+        counts[cid] = counts.get(cid, 0) + 1
+        positions.setdefault(cid, set()).add(pos)
     for cid, pairs in indexes.items():
         if not positions.get(cid, set()).issuperset(pairs[:, 1].tolist()):
             raise ValueError(f"the message index of channel {cid} names records that are not its messages")
@@ -246,16 +261,15 @@ def _tiled(buf: Any, at: Any, times: Any, cids: Any, starts: Any) -> bool:
     size = buf.size
     order = np.argsort(at, kind="stable")
     at, times, cids = at[order], times[order], cids[order]
-    if not at.size or at[0] != 0 or at[-1] + 31 > size:
+    if not at.size or at[0] != 0 or at[-1] + DATA_AT > size:
         return False
-    heads = np.lib.stride_tricks.sliding_window_view(buf, 31)[at]
-    lengths = np.ascontiguousarray(heads[:, 1:9]).view("<u8")[:, 0].astype(np.int64)
-    ends = at + 9 + lengths
+    ops, lengths, channels, log_t = message_heads(buf, at)
+    lengths = lengths.astype(np.int64)
+    ends = at + RECORD_HEAD.size + lengths
     first = np.minimum(np.searchsorted(at, starts), at.size - 1)  # (at is sorted)
-    return bool((at[first] == starts).all() and (heads[:, 0] == Opcode.MESSAGE).all()
-                and (np.ascontiguousarray(heads[:, 9:11]).view("<u2")[:, 0] == cids).all()
-                and (np.ascontiguousarray(heads[:, 15:23]).view("<u8")[:, 0] == times).all()
-                and (lengths >= 22).all() and (ends[:-1] == at[1:]).all() and ends[-1] == size)
+    return bool((at[first] == starts).all() and (ops == Opcode.MESSAGE).all() and (channels == cids).all()
+                and (log_t == times).all() and (lengths >= MESSAGE_FIXED).all() and (ends[:-1] == at[1:]).all()
+                and ends[-1] == size)
 
 
 def _check_chunk(mm: Any, c: ChunkRecord, indexes: dict[int, Any], batch: _Batch) -> None:
@@ -263,13 +277,7 @@ def _check_chunk(mm: Any, c: ChunkRecord, indexes: dict[int, Any], batch: _Batch
     if c.error:
         return
     try:
-        raw = memoryview(mm)[c.records_at:c.records_at + c.records_len]
-        try:
-            records = decompress_chunk(c.compression, raw, c.uncompressed_size)
-        finally:
-            raw.release()
-        if c.crc and zlib.crc32(records) != c.crc:
-            raise ValueError(f"CRC-32 {zlib.crc32(records):#010x} of its records, the chunk says {c.crc:#010x}")
+        records, _, _ = chunk_records(mm, c.header, check=True)
     except ValueError as exc:
         c.error = str(exc)
         return
@@ -283,7 +291,7 @@ def _records(mm: Any, pos: int, end: int) -> Iterator[tuple[int, int, int]]:
     if a plausible chunk record follows, ``(offset, -2, skipped bytes)`` and the records from that chunk on.
     """
     while pos < end:
-        op, length = _HEAD.unpack_from(mm, pos) if pos + 9 <= end else (-1, 0)
+        op, length = RECORD_HEAD.unpack_from(mm, pos) if pos + RECORD_HEAD.size <= end else (-1, 0)
         if op < 0 or pos + 9 + length > end or op not in _KNOWN_OPCODES:
             yield pos, -1, length
             nxt = _next_chunk(mm, pos + 1, end)
@@ -300,15 +308,15 @@ def _next_chunk(mm: Any, pos: int, end: int) -> int:
     """The offset of the next byte from ``pos`` that starts a plausible chunk record (-1: none)."""
     while True:
         pos = mm.find(b"\x06", pos, end)
-        if pos < 0 or pos + 9 + _CHUNK_FIXED.size + 8 > end:
+        if pos < 0 or pos + CHUNK_MIN > end:
             return -1
-        _, length = _HEAD.unpack_from(mm, pos)
-        start, stop, usize, _, clen = _CHUNK_FIXED.unpack_from(mm, pos + 9)
-        name_at = pos + 9 + _CHUNK_FIXED.size
+        _, length = RECORD_HEAD.unpack_from(mm, pos)
+        start, stop, usize, _, clen = CHUNK_FIXED.unpack_from(mm, pos + RECORD_HEAD.size)
+        name_at = pos + RECORD_HEAD.size + CHUNK_FIXED.size
         if (pos + 9 + length <= end and clen <= 4 and start <= stop
                 and bytes(mm[name_at:name_at + clen]) in (b"", b"zstd", b"lz4")
                 and name_at + clen + 8 <= pos + 9 + length
-                and struct.unpack_from("<Q", mm, name_at + clen)[0] == pos + 9 + length - name_at - clen - 8
+                and U64.unpack_from(mm, name_at + clen)[0] == pos + 9 + length - name_at - clen - 8
                 and usize < 1 << 34):
             return pos
         pos += 1
@@ -378,25 +386,16 @@ def _walk(mm: Any, report: FileReport, cut_kind: str, cut_remedy: str) -> None:
                 skipped.append((pos - length, pos, len(report.chunks)))
                 continue
             if op == Opcode.CHUNK:
-                if length < _CHUNK_FIXED.size + 8:
-                    raise ValueError("a chunk record too short for its header")
-                start, end, usize, crc, clen = _CHUNK_FIXED.unpack_from(mm, pos + 9)
-                at = pos + 9 + _CHUNK_FIXED.size + clen
-                if at + 8 > pos + 9 + length:
-                    raise ValueError("a chunk whose compression name overruns it")
-                (rlen,) = struct.unpack_from("<Q", mm, at)
-                compression = bytes(mm[pos + 9 + _CHUNK_FIXED.size:at]).decode("utf-8", "replace")
-                pending = ChunkRecord(len(report.chunks), pos, 9 + length, start, end, compression, usize, crc,
-                                      at + 8, min(rlen, pos + 9 + length - at - 8))
-                if rlen != pos + 9 + length - at - 8:
-                    pending.error = f"its records' length {rlen} does not fit the chunk record"
+                header = chunk_header(mm, pos, pos + 9 + length)
+                pending = ChunkRecord(len(report.chunks), pos, 9 + length, header)
+                if header.records_len != header.room:
+                    pending.error = f"its records' length {header.records_len} does not fit the chunk record"
                 report.chunks.append(pending)
             elif op == Opcode.MESSAGE_INDEX:
-                (cid,) = struct.unpack_from("<H", mm, pos + 9)
-                (nbytes,) = struct.unpack_from("<I", mm, pos + 11)
+                _, _, cid, nbytes = INDEX_HEAD.unpack_from(mm, pos)
                 if pending is not None and nbytes % 16 == 0 and 6 + nbytes == length:
                     pending_idx[cid] = np.frombuffer(mm, dtype="<u8", count=nbytes // 8,
-                                                     offset=pos + 15).reshape(-1, 2)
+                                                     offset=pos + INDEX_HEAD.size).reshape(-1, 2)
                     pending.indexes[cid] = pos
                     pending.index_counts[cid] = nbytes // 16
             elif op == Opcode.SCHEMA:
@@ -406,7 +405,7 @@ def _walk(mm: Any, report: FileReport, cut_kind: str, cut_remedy: str) -> None:
                 ch = _parse(Channel, body)
                 report.channels.setdefault(ch.id, ch)
             elif op == Opcode.MESSAGE and report.data_end < 0:
-                (cid,) = struct.unpack_from("<H", mm, pos + 9)
+                _, _, cid = MESSAGE_CHANNEL.unpack_from(mm, pos)
                 report.loose_counts[cid] = report.loose_counts.get(cid, 0) + 1
             elif op == Opcode.DATA_END:
                 report.data_end = pos

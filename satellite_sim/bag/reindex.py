@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import struct
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,11 +19,9 @@ from mcap.records import Channel
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
-from satellite_sim.bag.compression import decompress_chunk
 from satellite_sim.bag.info import _custom_data_of
 from satellite_sim.bag.integrity import ChunkRecord, FileReport, verify_file
 from satellite_sim.bag.metadata import (
-    _OP_MESSAGE,
     METADATA_FILE,
     NS,
     ROS_DISTRO,
@@ -33,24 +30,19 @@ from satellite_sim.bag.metadata import (
     _metadata_dict,
     _write_metadata_file,
 )
+from satellite_sim.bag.records import DATA_AT, chunk_header, chunk_records, message_records
 from satellite_sim.bag.schemas import normalize_qos
 from satellite_sim.bag.writer import DEFAULT_CHUNK_SIZE
-
-_MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log time, publish time
 
 
 def _chunk_messages(path: Path, chunk: ChunkRecord) -> Iterator[tuple[int, int, int, int, bytes]]:
     """``(channel, sequence, log_time, publish_time, data)`` of the messages of a whole chunk, in file order."""
     with open(path, "rb") as f:
-        f.seek(chunk.records_at)
-        records = decompress_chunk(chunk.compression, f.read(chunk.records_len), chunk.uncompressed_size)
-    pos = 0
-    while pos < len(records):
-        op, length = struct.unpack_from("<BQ", records, pos)
-        if op == _OP_MESSAGE:
-            _, _, cid, seq, log_t, pub_t = _MESSAGE.unpack_from(records, pos)
-            yield cid, seq, log_t, pub_t, records[pos + _MESSAGE.size:pos + 9 + length]
-        pos += 9 + length
+        f.seek(chunk.offset)
+        blob = f.read(chunk.length)
+    records, start, stop = chunk_records(blob, chunk_header(blob, 0, len(blob)))
+    for at, cid, seq, log_t, pub_t, end in message_records(records, start, stop):
+        yield cid, seq, log_t, pub_t, records[at + DATA_AT:end]
 
 
 def _compression_of(report: FileReport) -> CompressionType:
