@@ -1,4 +1,4 @@
-"""A bag folder's ``metadata.yaml`` (rosbag2 Jazzy, version 9), its custom data, and its MCAP files (magic, opcodes)."""
+"""A bag folder's ``metadata.yaml`` (rosbag2 Jazzy, version 9), its custom data, and its MCAP files (magic)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,6 @@ WALL_CLOCK_NS = 10 * 365 * 86400 * NS
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
 
 
 def check_custom_data(custom_data: Mapping[str, str]) -> dict[str, str]:

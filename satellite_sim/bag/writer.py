@@ -48,14 +48,22 @@ from mcap.writer import Writer as McapWriter
 
 from satellite_sim.bag.compression import DEFAULT_COMPRESSION, DEFAULT_LEVEL, check_compression, chunk_compressor
 from satellite_sim.bag.metadata import (
-    _OP_CHUNK,
-    _OP_MESSAGE,
-    _OP_MESSAGE_INDEX,
     MCAP_MAGIC,
     ROS_DISTRO,
     _metadata_dict,
     _write_metadata_file,
     check_custom_data,
+)
+from satellite_sim.bag.records import (
+    CHUNK_HEAD,
+    CHUNK_MIN,
+    INDEX_HEAD,
+    MESSAGE_FIXED,
+    MESSAGE_HEAD,
+    OP_CHUNK,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    U64,
 )
 from satellite_sim.bag.schemas import (
     _qos_yaml_string,
@@ -88,17 +96,7 @@ class _Topic:
     index: list[int] = field(default_factory=list)
     """Message index of the open chunk, flat: ``[log_time, offset in the chunk's records, log_time, ...]``."""
 _LIBRARY = "satellite_sim.bag (rosbag2 Jazzy compatible)"
-# MCAP records written directly (little endian; "record length" excludes the 9-byte opcode + length prefix):
-# Message (0x05): channel_id u16, sequence u32, log_time u64, publish_time u64, data (the rest of the record)
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-_MESSAGE_FIXED = 2 + 4 + 8 + 8
-# Chunk (0x06): message_start_time u64, message_end_time u64, uncompressed_size u64, uncompressed_crc u32,
-# compression (u32-prefixed string, "" = none), records (u64-prefixed bytes, compressed as named)
-_CHUNK_HEAD = struct.Struct("<BQQQQII")  # up to the compression string
-_U64 = struct.Struct("<Q")
-_CHUNK_FIXED = 8 + 8 + 8 + 4 + 4 + 8
-# MessageIndex (0x07): channel_id u16, records (u32 byte length, then (log_time u64, offset u64) pairs)
-_INDEX_HEAD = struct.Struct("<BQHI")
+# The Message, Chunk and MessageIndex records are written directly, in the layouts of satellite_sim.bag.records.
 
 
 def _record_bytes(record: Any) -> bytes:
@@ -202,7 +200,7 @@ class BagWriter:
         name = compression.encode()
         stored = len(data)
         chunk_start = f.tell()
-        chunk_length = 9 + _CHUNK_FIXED + len(name) + stored
+        chunk_length = CHUNK_MIN + len(name) + stored
         index_start = chunk_start + chunk_length
         index_parts: list[bytes] = []
         index_offsets: dict[int, int] = {}
@@ -220,15 +218,15 @@ class BagWriter:
             if t_hi > hi:
                 hi = t_hi
             index_offsets[t.channel_id] = index_start + index_length
-            part = _INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 16 * n, t.channel_id, 16 * n) + \
+            part = INDEX_HEAD.pack(OP_MESSAGE_INDEX, 6 + 16 * n, t.channel_id, 16 * n) + \
                 struct.pack(f"<{2 * n}Q", *idx)
             index_parts.append(part)
             index_length += len(part)
             t.count += n
             t.index = []
-        f.write(_CHUNK_HEAD.pack(_OP_CHUNK, chunk_length - 9, lo, hi, size, zlib.crc32(records), len(name)))
+        f.write(CHUNK_HEAD.pack(OP_CHUNK, chunk_length - 9, lo, hi, size, zlib.crc32(records), len(name)))
         f.write(name)
-        f.write(_U64.pack(stored))
+        f.write(U64.pack(stored))
         f.write(data)
         f.write(b"".join(index_parts))
         f.flush()
@@ -357,8 +355,8 @@ class BagWriter:
         buf = self._buf
         offset = len(buf)
         try:
-            buf += _MESSAGE_HEAD.pack(_OP_MESSAGE, _MESSAGE_FIXED + len(data), cid, sequence & 0xFFFFFFFF, log_time_ns,
-                                      log_time_ns if publish_time_ns is None else publish_time_ns)
+            buf += MESSAGE_HEAD.pack(OP_MESSAGE, MESSAGE_FIXED + len(data), cid, sequence & 0xFFFFFFFF, log_time_ns,
+                                     log_time_ns if publish_time_ns is None else publish_time_ns)
             buf += data
         except (struct.error, TypeError) as exc:
             del buf[offset:]
@@ -385,7 +383,7 @@ class BagWriter:
         tops = [t for t, _, _ in checked]
         which, rows = order[0], order[1]
         m = which.size
-        rec_len = np.array([_MESSAGE_HEAD.size + p.shape[1] for _, p, _ in checked], dtype=np.int64)
+        rec_len = np.array([MESSAGE_HEAD.size + p.shape[1] for _, p, _ in checked], dtype=np.int64)
         sizes = rec_len[which]
         pos = 0
         while pos < m:
@@ -437,7 +435,7 @@ class BagWriter:
     def _append_records(self, checked: list[tuple[_Topic, Any, Any]], which: Any, rows: Any, starts: Any,
                         base: int) -> None:
         """Append the Message records of the messages ``(which, rows)`` at ``starts`` (offsets in the chunk)."""
-        seg = np.zeros(int(starts[-1] - base + _MESSAGE_HEAD.size + checked[which[-1]][1].shape[1]), dtype=np.uint8)
+        seg = np.zeros(int(starts[-1] - base + MESSAGE_HEAD.size + checked[which[-1]][1].shape[1]), dtype=np.uint8)
         for b in np.unique(which).tolist():
             t, payloads, log_times = checked[b]
             mine = which == b
@@ -446,12 +444,12 @@ class BagWriter:
             rec = np.zeros(r.size, dtype=np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"),
                                                    ("sequence", "<u4"), ("log", "<u8"), ("publish", "<u8"),
                                                    ("data", "u1", (size,))]))
-            rec["op"] = _OP_MESSAGE
-            rec["length"] = _MESSAGE_FIXED + size
+            rec["op"] = OP_MESSAGE
+            rec["length"] = MESSAGE_FIXED + size
             rec["channel"] = t.channel_id
             rec["log"] = rec["publish"] = log_times[r]
             rec["data"] = payloads[r]
-            width = _MESSAGE_HEAD.size + size
+            width = MESSAGE_HEAD.size + size
             seg[(at - base)[:, None] + np.arange(width)] = rec.view(np.uint8).reshape(r.size, width)
             pairs = np.empty((r.size, 2), dtype=np.uint64)
             pairs[:, 0] = log_times[r]
