@@ -10,8 +10,10 @@ bag (``loop_coverage``), their faults (misses, late steps) as a share of their s
 and the base force and torque impulses against lockstep's.
 The last lines give the medians and how many runs met each part of the criterion
 (>= 99.5 % of the steps published, faults <= 0.5 % of the steps, base impulse within 15 % of lockstep). Each run
-also prints the share of the machine's CPU time stolen by the hypervisor meanwhile (``/proc/stat``), which no
-scheduling policy inside this machine can win back.
+also prints the share of the machine's CPU time stolen by the hypervisor meanwhile (``/proc/stat``; a hypervisor
+may not report it), and what a bare 1 ms sleep loop at a SCHED_FIFO priority above the suite's overslept during
+the run (median / p99 / max, and how often by more than 1 ms): a loop nothing inside the machine can preempt, so its
+gaps are the host's. Neither can any scheduling policy inside this machine win back.
 """
 
 from __future__ import annotations
@@ -39,6 +41,27 @@ def run(out: Path, mode: str, args: argparse.Namespace) -> dict:
         sys.exit(f"{' '.join(cmd)} failed (exit {done.returncode}):\n{done.stderr[-2000:]}")
     summary = json.loads((out / "summary.json").read_text())
     return summary["strategies"][args.strategy]
+
+
+PROBE = r"""
+import os, signal, sys, time
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[2])))
+gaps = []
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+t = time.perf_counter()
+while not stop:
+    time.sleep(1e-3)
+    now = time.perf_counter()
+    gaps.append(now - t - 1e-3)
+    t = now
+gaps.sort()
+with open(sys.argv[1], "w") as f:
+    f.write(f"{len(gaps)} {gaps[len(gaps) // 2]} {gaps[int(len(gaps) * 0.99)]} {gaps[-1]} "
+            f"{sum(g > 1e-3 for g in gaps)}")
+"""
+"""A 1 ms sleep loop at a SCHED_FIFO priority above the suite's: how late the machine itself wakes a thread that
+nothing inside it can preempt (what it oversleeps; gaps of more than 1 ms are the host's)."""
 
 
 def cpu_times() -> list[int]:
@@ -84,8 +107,16 @@ def main() -> None:
     rows = []
     for i in range(args.runs):
         before = cpu_times()
-        r = row(run(base / f"realtime_{i}", "realtime", args), ref)
+        probe_out = base / f"probe_{i}.txt"
+        probe = subprocess.Popen([sys.executable, "-c", PROBE, str(probe_out), str(min(args.rt_priority + 10, 99))])
+        try:
+            r = row(run(base / f"realtime_{i}", "realtime", args), ref)
+        finally:
+            probe.terminate()
+            probe.wait()
         r["steal"] = steal_share(before, cpu_times())
+        n, med, p99, worst, over = probe_out.read_text().split() if probe_out.exists() else ("0",) * 5
+        r["probe"] = f"{float(med) * 1e6:.0f}/{float(p99) * 1e6:.0f}/{float(worst) * 1e6:.0f} us, {over} over 1 ms"
         rows.append(r)
         parts = []
         for node in STEPS:
@@ -96,7 +127,8 @@ def main() -> None:
                          f"{lat.get('median')}/{lat.get('p99')}/{lat.get('max')} us")
         print(f"run {i}: " + "; ".join(parts) + f"; others {r['others'] or 'none'}; controller's answers "
               f"{'/'.join(str(v) for v in r['controller_lateness_us'].values())} us after their states; "
-              f"impulse {r['force_ratio']:.4f} / {r['torque_ratio']:.4f} x lockstep; steal {100 * r['steal']:.1f} %",
+              f"impulse {r['force_ratio']:.4f} / {r['torque_ratio']:.4f} x lockstep; steal {100 * r['steal']:.1f} %; "
+              f"a 1 ms FIFO probe oversleeps {r['probe']}",
               flush=True)
     cov_ok = sum(all(r[n]["coverage"] >= 0.995 for n in STEPS) for r in rows)
     fault_ok = sum(all(r[n]["fault_share"] <= 0.005 for n in STEPS) and not r["others"] for r in rows)

@@ -102,7 +102,7 @@ class ArmNode(Node):
         self.composed = composed
         self.params = declare_parameters(self, arm_param_specs())
         p = self.params
-        self.lockstep = p["mode"] == "lockstep"
+        self.lockstep, self.realtime = p["mode"] == "lockstep", p["mode"] == "realtime"  # (realtime: run_node's gc)
         self.dt_ns = round(1e9 / p["rate"])
         self.clock_every = clock_steps(p["clock_period"], 1.0 / p["rate"])
         self.effects, effects_text = declare_effects(self, p["effects"], p["effects_seed"], ARM_FIELDS)

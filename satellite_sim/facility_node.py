@@ -167,6 +167,7 @@ class Facility:
         arm.progress = sat.progress = lambda: arm.received + sat.received  # what a wait of the executor took
         self.step_guard = arm.step_guard  # a stop comes between steps (run_node)
         self.context = arm.context
+        self.realtime = not arm.lockstep  # (run_node: no garbage collection in a real-time loop)
 
     def get_logger(self) -> Any:
         """The arm node's logger (the facility's messages)."""

@@ -99,6 +99,7 @@ class SatelliteNode(Node):
         p = self.params
         self.dt_ns = round(1e9 / p["rate"])
         self.lockstep = p["mode"] == "lockstep"
+        self.realtime = not self.lockstep  # (run_node: no garbage collection in a real-time loop)
         self.effects, effects_text = declare_effects(self, p["effects"], p["effects_seed"], SATELLITE_FIELDS)
         self.effects.delay_steps("wrench_delay", self.dt_ns * 1e-9)  # refuse a delay off the grid now
         self.robot = build_robot(p["mass"], p["inertia"])

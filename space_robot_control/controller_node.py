@@ -122,6 +122,7 @@ class ControllerNode(Node):
             self.robot, ControllerGains(**{k: p[k] for k in GAIN_NAMES}), strategy=p["strategy"])
         self._names = list(self.robot.joint_names)
         self.mode: str = p["mode"]
+        self.realtime = self.mode == "realtime"  # (run_node: no garbage collection in a real-time loop)
         self._logged: dict[tuple[str, str], float] = {}
         n = self.robot.n
 

@@ -10,6 +10,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
+from space_robot_control import collector
 from space_robot_control.lateness import Lateness
 from space_robot_control.ros.qos import QOS_DIAGNOSTICS
 
@@ -103,6 +104,11 @@ class Diagnostics:
 
     def publish(self, final: bool = False) -> None:
         """Publish one DiagnosticArray now (called by the 1 Hz timer; ``final``: the last one, at the stop)."""
+        took = collector.guard()  # (a real-time process with its collector paused: only if objects piled up)
+        if took is not None:
+            self.count("gc_collections")
+            self._node.get_logger().warning(f"the objects the garbage collector tracks grew past {collector.LIMIT}: "
+                                            f"collected, in {took * 1e3:.1f} ms (something makes reference cycles)")
         msg = DiagnosticArray()
         msg.header.stamp = self._node.get_clock().now().to_msg()
         st = self.status()

@@ -21,6 +21,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from space_robot_control import collector
 from space_robot_control.ros.diagnostics import Diagnostics
 from space_robot_control.ros.executor import LeanExecutor
 
@@ -184,7 +185,8 @@ def run_node(node_cls: Callable[..., Any], args: list[str] | None = None, name: 
     nodes in ``nodes`` and ``close()``): each of them reports and flushes as a node alone does. ``name``: the
     process's name in messages (default ``node_cls.__name__``).
 
-    The start-up objects are frozen out of the garbage collector (``gc.freeze``) before the node runs.
+    The start-up objects are frozen out of the garbage collector (``gc.freeze``) before the node runs; a node
+    whose ``realtime`` attribute is true runs with the automatic collection off (:mod:`space_robot_control.collector`).
     A node may define ``run()`` (its own loop, e.g. the lockstep loop; it must return when ``rclpy.ok()`` is
     false); otherwise it is spun with a :class:`LeanExecutor`. A ``ValueError`` from the constructor (refused
     parameters) is printed as ``<node>: refused: <reason>`` on stderr and gives exit code 2.
@@ -262,6 +264,8 @@ def run_node(node_cls: Callable[..., Any], args: list[str] | None = None, name: 
             # what start-up made (modules, models, message types: most of the heap) goes out of the collector's
             # reach: a full collection in a 1 kHz loop then scans the objects made since, not all of them
             gc.freeze()
+            if getattr(node, "realtime", False):  # a real-time loop: no collection in it (collector.py)
+                collector.pause()
             runner = getattr(node, "run", None)
             if callable(runner):
                 runner()
