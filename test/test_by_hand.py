@@ -74,7 +74,10 @@ def test_shipped_params_files_give_one_time_base(ros, tmp_path, layout):
                                                           ("contact_duration", CONTACT[1]),
                                                           ("contact_force_x", CONTACT[2]),
                                                           ("contact_force_y", 0.0), ("contact_force_z", 0.0))))
-        nodes = [NODES[0], NODES[2], ("facility", "satellite_sim.facility_node", (str(contacts),))]
+        # start_delay 2 s (the README's advice on a loaded machine): the recorder must match the writers the
+        # facility makes at its start before the contact at 0.3 s (with 0.5 s, a loaded CI host recorded none)
+        nodes = [NODES[0], NODES[2], ("facility", "satellite_sim.facility_node",
+                                      (str(contacts), "--ros-args", "-p", "start_delay:=2.0"))]
     newest = [-1]
     sub = node.create_subscription(Clock, "/clock", lambda m: newest.__setitem__(
         0, m.clock.sec * NS + m.clock.nanosec), QOS_CLOCK)

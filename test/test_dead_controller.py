@@ -96,9 +96,12 @@ def test_a_killed_controller_does_not_freeze_lockstep_and_a_restarted_one_resume
     ctl2 = None
     try:
         assert spin(ex, 30.0, until=lambda: all(s.get_publisher_count() > 0 for s in subs[:3])), "no controller"
+        spin(ex, 2.0)  # (this side has matched the controller's writers; they may match this reader a moment later)
         facility = _facility(layout, tmp_path)
         # killed soon after its first step: the base still drifts and spins (the CoM loop's time constant is 1.4 s)
-        assert spin(ex, 60.0, until=lambda: len(effort) > 20 and len(client.js) > 20), (len(client.js), len(effort))
+        # (lockstep: a joint state past the 20th is the controller's 20th answer; the observer's effort readers may
+        # lag on a loaded host, and the kill is to land while the base still drifts)
+        assert spin(ex, 60.0, until=lambda: len(client.js) > 20), (len(client.js), len(effort))
         # ------------------------------------------------------------------ the controller dies
         ctl.send_signal(signal.SIGKILL)
         ctl.wait()
