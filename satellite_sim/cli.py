@@ -6,7 +6,7 @@ Subcommands:
   (eq. 29) of the robot model at a pose (default: the home pose of the experiments).
 * ``space-robot experiment [--scenario PATH] [--strategy paper|all|S1,S2,...] [--out DIR]
   [--mode lockstep|realtime|offline] [--jobs N] [--controller-backend python|native|auto] [--rt-priority N]
-  [--layout composed|split] [--compression C] [--param NAME=VALUE ...] [--controller ours|external
+  [--layout composed|split|single] [--compression C] [--param NAME=VALUE ...] [--controller ours|external
   [--domain-id N] [--wait S]]``: the paper's experiments (satellite_sim.run): one bag per strategy under
   ``DIR/<strategy>/``, the figures ``DIR/*.png`` (``fuel.png``: the strategies per contact), ``DIR/summary.json``
   and a table (and a comparison of the strategies); ``--controller external``: a user's controller instead
@@ -540,9 +540,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="real time: the nodes' SCHED_FIFO priority, 1-99 (default 50 where the OS permits it, "
                         "else the default policy, with a warning); 0: the default policy")
-    p.add_argument("--layout", default=None, choices=["composed", "split"],
+    p.add_argument("--layout", default=None, choices=["composed", "split", "single"],
                    help="over ROS: the facility's satellite, arm and contact nodes in one process (composed, the "
-                        "default) or each in its own (split)")
+                        "default), each in its own (split), or with the controller in theirs (single)")
     _add_compression_options(p)
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
                    help="a controller parameter for every run (repeatable), over config/controller.yaml, typed as "

@@ -1,6 +1,7 @@
 """``facility_node``: the facility composed, its satellite, arm and contact nodes in one process on one executor.
 
-Run: ``facility_node [--satellite FILE ...] [--arm FILE ...] [--contact FILE ...] [--ros-args ...]``.
+Run: ``facility_node [--satellite FILE ...] [--arm FILE ...] [--contact FILE ...] [--controller [FILE ...]]
+[--ros-args ...]``.
 
 In the manner of ROS 2 composition, each node stays a ROS node with its own name, parameters, publishers and
 ``/diagnostics`` (``satellite_node``, ``arm_node``, ``contact_node``, as when each runs in its own process); each
@@ -36,22 +37,51 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from rclpy.node import Node
 
-from satellite_sim.arm_node import ArmNode
+from satellite_sim.arm_node import EFFORT_CMD_TOPIC, ArmNode
 from satellite_sim.contact_node import ContactNode
 from satellite_sim.node_common import RealTimeSchedule, wait_for_graph
 from satellite_sim.plant.messages import ArmToSatellite, SatelliteToArm
 from satellite_sim.run.config import CONFIG_FILES, config_dir
-from satellite_sim.satellite_node import SatelliteNode
+from satellite_sim.satellite_node import WRENCH_CMD_TOPIC, SatelliteNode
+from space_robot_control.controller_node import ControllerNode
 from space_robot_control.ros.executor import LeanExecutor, context_ok, drain
 from space_robot_control.ros.shutdown import run_node
 
 NODES = ("satellite_node", "arm_node", "contact_node")
 """The facility's nodes, in the order they are built."""
+CONTROLLER = "controller_node"
+"""The node ``--controller`` composes in too (the single-process layout)."""
+
+
+def _take_commands_in_process(node: Node, topic: str) -> None:
+    """No DDS reader of ``topic`` for ``node``: the composed controller hands its commands over in process."""
+    for sub in list(node.subscriptions):
+        if sub.topic_name == topic:
+            node.destroy_subscription(sub)
+
+
+def _handing_over(send: Callable[[bytes], None], node: Node, hook: str) -> Callable[[bytes], None]:
+    """``send`` (a publication's CDR), then the same bytes to ``node.<hook>`` if set (the composed controller)."""
+    setattr(node, hook, None)
+
+    def send_and_hand_over(data: bytes) -> None:
+        send(data)
+        to = getattr(node, hook)
+        if to is not None:
+            to(data)
+    return send_and_hand_over
+
+
+def _received_now() -> dict[str, int]:
+    """The message info of a command handed over in process: received now (system clock, ns, as DDS stamps it)."""
+    return {"received_timestamp": time.time_ns()}
 
 
 class ComposedSatellite(SatelliteNode):
@@ -60,6 +90,7 @@ class ComposedSatellite(SatelliteNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(composed=True, **kwargs)
         self._pending: SatelliteToArm | None = None
+        self._send_odom = _handing_over(self._send_odom, self, "to_controller")
 
     def lockstep_command(self) -> SatelliteToArm | None:
         """Lockstep: the tick's command applied and handed to the arm; its record held for :meth:`publish_pending`."""
@@ -110,12 +141,17 @@ class ComposedSatellite(SatelliteNode):
         """Real time: publish what :meth:`realtime_command` made (off the loop's critical path)."""
         self._record_command(m)
 
+    def take_wrench(self, data: bytes) -> None:
+        """A base wrench command (CDR) of the controller in this process, as if it had come over DDS."""
+        self._on_wrench(data, _received_now())
+
 
 class ComposedArm(ArmNode):
     """The arm node in the facility process, with the steps the facility's real-time loop takes apart."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(composed=True, **kwargs)
+        self._send_js = _handing_over(self._send_js, self, "to_controller")
 
     def realtime_hand_over(self, coupling: ArmToSatellite) -> None:
         """Real time: the step's coupling sample to the satellite now.
@@ -126,19 +162,26 @@ class ComposedArm(ArmNode):
         if self.to_satellite is not None:
             self.to_satellite([coupling])
 
+    def take_effort(self, data: bytes) -> None:
+        """An effort command (CDR) of the controller in this process, as if it had come over DDS."""
+        self._on_effort(data, _received_now())
+
 
 class Facility:
     """The satellite, arm and contact nodes on one :class:`LeanExecutor`, driven by one loop (module docstring)."""
 
-    def __init__(self, params_files: dict[str, list[Path]] | None = None, **kwargs: Any) -> None:
-        """The three nodes, wired together.
+    def __init__(self, params_files: dict[str, list[Path]] | None = None, controller: bool = False,
+                 **kwargs: Any) -> None:
+        """The three nodes, wired together (and the controller node, with ``controller``).
 
         ``params_files``: node name -> its params files (default: the packaged ``config/<node>.yaml``);
-        ``kwargs``: rclpy's Node options common to the three (e.g. ``context``). ``ValueError``: a refused
+        ``kwargs``: rclpy's Node options common to the nodes (e.g. ``context``). ``ValueError``: a refused
         parameter, or nodes that disagree on the mode.
         """
-        files = {name: [config_dir() / CONFIG_FILES[name]] for name in NODES}
+        files = {name: [config_dir() / CONFIG_FILES[name]] for name in (*NODES, CONTROLLER)}
         files.update({name: list(f) for name, f in (params_files or {}).items() if f})
+        self.controller: ControllerNode | None = None
+        self.flush: Callable[[], None] = lambda: None  # the composed controller's held publications
         self.executor = ex = LeanExecutor(context=kwargs.get("context"))
         self.nodes: list[Node] = []
 
@@ -154,6 +197,10 @@ class Facility:
             self.contact = ContactNode(composed=True, **options("contact_node"))
             self.nodes.append(self.contact)
             ex.add_node(self.contact)
+            if controller:
+                self.controller = ControllerNode(composed=True, **options(CONTROLLER))
+                self.nodes.append(self.controller)
+                ex.add_node(self.controller)
             if self.arm.lockstep != self.satellite.lockstep:
                 raise ValueError(f"arm_node mode {self.arm.params['mode']!r} and satellite_node mode "
                                  f"{self.satellite.params['mode']!r} differ: the facility runs in one mode")
@@ -165,6 +212,12 @@ class Facility:
         sat.to_arm = arm.receive_satellite
         arm.sat_config = sat.config  # (also latched on /sim/satellite_config, for the record and any other reader)
         arm.progress = sat.progress = lambda: arm.received + sat.received  # what a wait of the executor took
+        if self.controller is not None:  # its states and commands by function calls; their topics still published
+            ctl = self.controller
+            _take_commands_in_process(arm, EFFORT_CMD_TOPIC)
+            _take_commands_in_process(sat, WRENCH_CMD_TOPIC)
+            arm.to_controller, sat.to_controller = ctl.take_joint_state, ctl.take_odometry
+            self.flush = ctl.compose(arm.take_effort, sat.take_wrench)
         self.step_guard = arm.step_guard  # a stop comes between steps (run_node)
         self.context = arm.context
         self.realtime = not arm.lockstep  # (run_node: no garbage collection in a real-time loop)
@@ -178,6 +231,8 @@ class Facility:
         arm, sat, contact = self.arm, self.satellite, self.contact
         checks = {**arm.participant_checks(), **sat.participant_checks()}
         checks.pop("satellite", None)  # here already
+        if self.controller is not None:
+            checks.pop("controller", None)
         wait_for_graph(arm, self.executor, checks, arm.params["startup_timeout"], arm.params["start_delay"])
         if not context_ok(self.context):
             return
@@ -201,6 +256,7 @@ class Facility:
                 if tick:
                     sat.lockstep_advance()
                 arm.publish_records()
+                self.flush()  # (the composed controller's record of its answer, computed as the states went out)
                 if steps % clock_every == 0:
                     contact.advance_to(arm._t_ns())
             if tick:
@@ -241,6 +297,8 @@ class Facility:
             arm.realtime_hand_over(coupling)
             if after_tick:
                 sat.realtime_advance()
+            with arm.step_guard:
+                self.flush()  # (the composed controller's record of its answer: off the critical path, here)
             late = self.schedule.wait(ex, k + 1, arm.progress, take=False)  # the states of t + dt at their time
             with arm.step_guard:
                 if after_tick:
@@ -281,8 +339,13 @@ def _parse(argv: list[str]) -> tuple[dict[str, list[Path]], list[str]]:
         parser.add_argument(f"--{short}", nargs="+", type=Path, default=[], metavar="FILE",
                             help=f"params files of {name}, in order (default: the packaged "
                                  f"config/{CONFIG_FILES[name]})")
+    parser.add_argument("--controller", nargs="*", type=Path, default=None, metavar="FILE",
+                        help=f"compose the controller node in too (the single-process layout), with these params "
+                             f"files (default: the packaged config/{CONFIG_FILES[CONTROLLER]})")
     args = parser.parse_args(own)
     files = {name: getattr(args, name.removesuffix("_node")) for name in NODES}
+    if args.controller is not None:
+        files[CONTROLLER] = args.controller
     for name, paths in files.items():
         for f in paths:
             if not f.is_file():
@@ -294,7 +357,7 @@ def main(args: list[str] | None = None) -> int:
     """Console-script entry point (the module docstring gives the command line)."""
     argv = list(sys.argv if args is None else args)
     files, ros = _parse(argv[1:])
-    return run_node(lambda: Facility(files), [argv[0], *ros], name="facility_node")
+    return run_node(lambda: Facility(files, controller=CONTROLLER in files), [argv[0], *ros], name="facility_node")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 A thin adapter: parameters in, messages decoded, :class:`~space_robot_control.controller_loop.ControllerLoop` called
 (the step order, the lockstep and real-time policies, the watchdog, the targets and the parameter changes are
-its; see its module docstring), its outputs published.
+its; see its module docstring), its outputs published. Also composed in the facility's process (``facility_node
+--controller``): states and commands handed over by function calls (:meth:`ControllerNode.compose`), still published.
 
 Topics (DESIGN.md "Nodes, topics, types"; QoS from :mod:`space_robot_control.ros.qos`)
 -------------------------------------------------------------------------------------
@@ -54,6 +55,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -81,7 +83,6 @@ from space_robot_control.ros.shutdown import StepGuard, run_node
 
 NODE_NAME = "controller_node"
 _LOG_THROTTLE = 1.0  # s between two log lines of one kind
-
 
 
 class _ControllerDiagnostics(Diagnostics):
@@ -112,8 +113,11 @@ class _ControllerDiagnostics(Diagnostics):
 class ControllerNode(Node):
     """The controller node (see the module docstring for topics, modes and parameters)."""
 
-    def __init__(self, robot: SpaceRobotModel | None = None, **kwargs: Any) -> None:
-        """Declare the parameters (``ValueError`` if refused), build the loop, create the ROS interfaces."""
+    def __init__(self, robot: SpaceRobotModel | None = None, composed: bool = False, **kwargs: Any) -> None:
+        """Declare the parameters (``ValueError`` if refused), build the loop, create the ROS interfaces.
+
+        ``composed``: in the facility's process, which hands it the states (``take_joint_state``, ``take_odometry``).
+        """
         super().__init__(NODE_NAME, **kwargs)
         self.robot = robot if robot is not None else SpaceRobotModel.default()
         self.params = declare_parameters(self, param_specs(), on_change=self._on_change)
@@ -161,8 +165,10 @@ class ControllerNode(Node):
         # the odometry first: when a tick's odometry and joint state are both in, the executor (LeanExecutor: the
         # ready subscriptions in the order they were made) hands the odometry over before the joint state that
         # triggers a real-time step
-        self.create_subscription(Odometry, "/satellite/odom", self._on_odom, QOS_SUB, raw=True)
-        self.create_subscription(JointState, "/arm/joint_states", self._on_joint_state, QOS_SUB, raw=True)
+        if not composed:
+            self.create_subscription(Odometry, "/satellite/odom", self._on_odom, QOS_SUB, raw=True)
+            self.create_subscription(JointState, "/arm/joint_states", self._on_joint_state, QOS_SUB, raw=True)
+        self.take_joint_state, self.take_odometry = self._on_joint_state, self._on_odom  # (composed: called in process)
         self.create_subscription(PoseStamped, "/controller/target_pose", self._on_target_pose, QOS_COUPLING)
         # lockstep with use_sim_time: the ROS time is the newest state's stamp, not /clock (see sync_clock)
         self._clock_feed = ClockFeed.detach(self) if self.mode == "lockstep" else None
@@ -304,6 +310,27 @@ class ControllerNode(Node):
         self._change_pending = False
         self.diag.set("last_parameter_change_from_ns", t_ns)
         self.diag.publish()
+
+    def compose(self, to_arm: Callable[[bytes], None], to_satellite: Callable[[bytes], None]) -> Callable[[], None]:
+        """In the facility's process: the commands handed over as made, every publication held until ``flush()``.
+
+        ``to_arm`` and ``to_satellite`` take the effort and wrench commands (CDR); the facility calls the returned
+        ``flush`` once its own step is made, so the publications (the record) are off the step's critical path.
+        """
+        held: list[tuple[Callable[[bytes], None], bytes]] = []
+
+        def holding(send: Callable[[bytes], None], hand: Callable[[bytes], None] | None = None) -> Any:
+            return lambda data: (hand is not None and hand(data), held.append((send, data)))
+        self._send_effort, self._send_wrench = holding(self._send_effort, to_arm), holding(self._send_wrench,
+                                                                                           to_satellite)
+        for name in ("_send_com", "_send_vc", "_send_ht", "_send_hr", "_send_ee", "_send_manip"):
+            setattr(self, name, holding(getattr(self, name)))
+
+        def flush() -> None:
+            for send, data in held:
+                send(data)
+            held.clear()
+        return flush
 
     # ================================================================== the loop's outputs (LoopOutput)
     def effort(self, t_ns: int, tau: np.ndarray | None) -> None:

@@ -1,4 +1,5 @@
-"""The composed facility (``facility_node``): the same lockstep run as the one-process-per-node layout, byte for byte.
+"""The composed facility (``facility_node``): the same lockstep run as the one-process-per-node layout, byte for byte,
+and as the single-process layout (``facility_node --controller``: the controller node in the facility's process).
 
 The composed process hands the ``/sim/`` coupling over in process and drives both parts from one loop; the split
 layout exchanges the same messages over DDS between three processes. Both must make the same steps in the same
@@ -36,7 +37,7 @@ def _payloads(bag: Path) -> dict[str, list[bytes]]:
 
 
 @pytest.mark.system
-def test_composed_and_split_lockstep_bags_are_byte_identical(tmp_path):
+def test_composed_split_and_single_lockstep_bags_are_byte_identical(tmp_path):
     from satellite_sim.run.suite import run_suite
 
     scenario_file = tmp_path / "s.yaml"
@@ -44,26 +45,29 @@ def test_composed_and_split_lockstep_bags_are_byte_identical(tmp_path):
         "duration: 0.8\ncontacts:\n  - {start: 0.2, duration: 0.1, force: [-40.0, 10.0, 0.0]}\n"
         "effects: {base: facility, seed: 5}\n")
     scenario = load_scenario(scenario_file)
-    bags = {layout: run_suite(scenario, "com_control", tmp_path / layout / "bag", layout=layout)
-            for layout in ("composed", "split")}
+    layouts = ("composed", "split", "single")  # single: the controller in the facility's process too
+    bags = {layout: run_suite(scenario, "com_control", tmp_path / layout / "bag", layout=layout) for layout in layouts}
     for layout, bag in bags.items():
         assert bag_info(bag)["custom_data"]["run.layout"] == layout
-    assert (tmp_path / "composed" / "logs" / "com_control" / "facility_node.log").is_file()
-    assert not (tmp_path / "composed" / "logs" / "com_control" / "arm_node.log").exists()
-    a, b = (_payloads(bag) for bag in bags.values())
-    assert set(a) == set(b), set(a) ^ set(b)
-    compared = 0
-    for topic in sorted(a):
-        if topic == "/diagnostics":  # wall-clock rates and lateness
-            continue
-        n = min(len(a[topic]), len(b[topic]))  # each suite stops its clock master a varying few steps late
-        if topic in ("/arm/joint_states", "/arm/effort_cmd"):
-            assert n >= 800, (topic, n)
-        assert a[topic][:n] == b[topic][:n], topic
-        compared += n
-    assert compared > 7_000  # 0.8 s: 800 steps of ten 1 kHz topics, 200 of five 250 Hz ones
-    # the contact was applied and recorded in both (100 steps of the contact, and the zero after it)
-    assert len(a["/contact/wrench"]) == len(b["/contact/wrench"]) == 101
+    logs = {layout: {p.name for p in (tmp_path / layout / "logs" / "com_control").iterdir()} for layout in layouts}
+    assert "facility_node.log" in logs["composed"] and "arm_node.log" not in logs["composed"], logs
+    assert "controller_node.log" in logs["composed"] and "controller_node.log" not in logs["single"], logs
+    a = _payloads(bags["composed"])
+    for other in ("split", "single"):
+        b = _payloads(bags[other])
+        assert set(a) == set(b), (other, set(a) ^ set(b))
+        compared = 0
+        for topic in sorted(a):
+            if topic == "/diagnostics":  # wall-clock rates and lateness
+                continue
+            n = min(len(a[topic]), len(b[topic]))  # each suite stops its clock master a varying few steps late
+            if topic in ("/arm/joint_states", "/arm/effort_cmd"):
+                assert n >= 800, (other, topic, n)
+            assert a[topic][:n] == b[topic][:n], (other, topic)
+            compared += n
+        assert compared > 7_000  # 0.8 s: 800 steps of ten 1 kHz topics, 200 of five 250 Hz ones
+        # the contact was applied and recorded in both (100 steps of the contact, and the zero after it)
+        assert len(a["/contact/wrench"]) == len(b["/contact/wrench"]) == 101, other
 
 
 @pytest.mark.ros

@@ -5,7 +5,8 @@
 * ``recorder_node`` (writes the bag), ``controller_node`` (the strategy under test), and the facility emulator:
   ``contact_node`` (the scenario's contacts), ``satellite_node`` and ``arm_node`` (the arm node owns ``/clock``
   in lockstep), by default composed in one process (``facility_node``, :mod:`satellite_sim.facility_node`;
-  ``layout="split"`` or :data:`LAYOUT_ENV`: each node a process of its own, the same bags in lockstep),
+  ``layout="split"`` or :data:`LAYOUT_ENV`: each node a process of its own; ``"single"``: the controller node
+  composed in that process too; the same bags in lockstep),
 
 (``options.external``: all but the controller, which is the user's, in the user's domain: :func:`run_suite`),
 each as its own console script (``python -m`` when the scripts are not on the interpreter's ``bin``) with its
@@ -66,10 +67,11 @@ RT_PRIORITY_OFFSET = {"recorder_node": -10, "contact_node": -5}
 hold seconds of messages, so its turn can wait; a loop's cannot (docs/performance.md: the real-time rows)."""
 
 LAYOUT_ENV = "SPACE_ROBOT_LAYOUT"
-"""The facility's layout when none is given: ``composed`` (the default: one ``facility_node`` process) or
-``split`` (``satellite_node``, ``arm_node`` and ``contact_node`` each a process; ``space-robot experiment
---layout`` sets it)."""
-LAYOUTS = ("composed", "split")
+"""The facility's layout when none is given: ``composed`` (the default: one ``facility_node`` process),
+``split`` (``satellite_node``, ``arm_node`` and ``contact_node`` each a process) or ``single`` (the controller
+node in the ``facility_node`` process too: ``facility_node --controller``); ``space-robot experiment --layout``
+sets it."""
+LAYOUTS = ("composed", "split", "single")
 FACILITY_NODES = ("satellite_node", "arm_node", "contact_node")
 """The nodes the ``facility_node`` process holds (its ``--satellite``, ``--arm`` and ``--contact`` files)."""
 
@@ -115,12 +117,13 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
         # the run from its first message (seen without the satellite's wait, once in a loaded CI run: the
         # recorder matched the odometry writer after 33 samples had gone out)
         "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep,
-                           "min_state_subscribers": 2 if lockstep else 0},
-        # the joint states' readers: the controller and the recorder, and in real time the contact node of the
-        # split layout too (its schedule counts from the first joint state, the arm's t = 0)
+                           "min_state_subscribers": (1 if layout == "single" else 2) if lockstep else 0},
+        # the joint states' readers: the controller and the recorder (single: the recorder; the controller is in
+        # process), and in real time the contact node of the split layout too (its schedule counts from the first
+        # joint state, the arm's t = 0)
         "arm_node": {"mode": mode, "effects": scenario.effects_name, "initial_joint_positions": col(joints),
                      "use_sim_time": False, "start_delay": 1.0,
-                     "min_state_subscribers": 2 if lockstep or layout == "composed" else 3},
+                     "min_state_subscribers": {"single": 1, "composed": 2}.get(layout, 2 if lockstep else 3)},
         "contact_node": {"use_sim_time": lockstep},
     }
     # the effects: a preset by name; a scenario's own mapping as each effect's parameter on the node applying it
@@ -293,7 +296,7 @@ def _fifo(layout: str) -> tuple[tuple[int, int] | None, str]:
         return None, (f"other (SCHED_FIFO {priority} refused: {refused}; allow it with an rtprio limit, "
                       "ulimit -r, or CAP_SYS_NICE)")
     below = ", ".join(f"{n} {max(1, priority + d)}" for n, d in RT_PRIORITY_OFFSET.items()
-                      if layout == "split" or n not in FACILITY_NODES)  # (composed: in the facility's process)
+                      if layout == "split" or n not in FACILITY_NODES)  # (else in the facility's process)
     return (os.SCHED_FIFO, priority), f"fifo {priority} ({below})"
 
 
@@ -338,6 +341,9 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     layout = layout or os.environ.get(LAYOUT_ENV) or "composed"
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "single" and external is not None:
+        raise ValueError("layout 'single' composes our controller into the facility's process: a controller of "
+                         "your own runs with the 'composed' or 'split' layout")
     from space_robot_control.controller_loop import COMPUTE_BACKENDS
 
     if controller_backend not in COMPUTE_BACKENDS:
@@ -409,7 +415,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     def start(node: str) -> None:
         if node == "facility_node":  # each of its nodes with its files, as when it runs alone
             cmd = [*node_command(node)]
-            for name in FACILITY_NODES:
+            for name in FACILITY_NODES + (("controller_node",) if layout == "single" else ()):
                 cmd += [f"--{name.removesuffix('_node')}", str(cfg / CONFIG_FILES[name]), str(override(name))]
         else:
             cmd = [*node_command(node), "--ros-args", "-r", f"__node:={node}", "--params-file",
@@ -486,11 +492,11 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
                 raise failed("the recorder node did not subscribe within the start-up timeout")
         # the controller and the contact node first; the simulator only once their publishers are in the graph
         # and have had time to be matched by the recorder (its readers must hold t = 0 of every topic)
-        if external is None:
+        if external is None and layout != "single":  # (single: in the facility's process)
             start("controller_node")
         if layout == "split":
             start("contact_node")
-        while (external is None and node.count_publishers("/controller/com") == 0) or (
+        while (external is None and layout != "single" and node.count_publishers("/controller/com") == 0) or (
                 layout == "split" and node.count_publishers("/sim/contact_schedule") == 0):
             spin_for(0.1)
             for c in children.values():
