@@ -541,8 +541,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="real time: the nodes' SCHED_FIFO priority, 1-99 (default 50 where the OS permits it, "
                         "else the default policy, with a warning); 0: the default policy")
     p.add_argument("--layout", default=None, choices=["composed", "split", "single"],
-                   help="over ROS: the facility's satellite, arm and contact nodes in one process (composed, the "
-                        "default), each in its own (split), or with the controller in theirs (single)")
+                   help="over ROS: the facility's satellite, arm and contact nodes in one process (composed, real "
+                        "time's default), each in its own (split), or with the controller node in theirs (single, "
+                        "lockstep's default)")
     _add_compression_options(p)
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
                    help="a controller parameter for every run (repeatable), over config/controller.yaml, typed as "

@@ -1,12 +1,12 @@
-"""Run a scenario on the node suite over ROS 2: every node its own process, a bag recorded by the recorder node.
+"""Run a scenario on the node suite over ROS 2: the nodes as processes, a bag recorded by the recorder node.
 
 :func:`run_suite` starts, in a fresh ROS domain with discovery limited to this host:
 
 * ``recorder_node`` (writes the bag), ``controller_node`` (the strategy under test), and the facility emulator:
   ``contact_node`` (the scenario's contacts), ``satellite_node`` and ``arm_node`` (the arm node owns ``/clock``
-  in lockstep), by default composed in one process (``facility_node``, :mod:`satellite_sim.facility_node`;
-  ``layout="split"`` or :data:`LAYOUT_ENV`: each node a process of its own; ``"single"``: the controller node
-  composed in that process too; the same bags in lockstep),
+  in lockstep), composed in one process (``facility_node``, :mod:`satellite_sim.facility_node`;
+  ``layout="split"`` or :data:`LAYOUT_ENV`: each node a process of its own; ``"single"``, lockstep's default
+  (:func:`default_layout`): the controller node composed in that process too; the same bags in lockstep),
 
 (``options.external``: all but the controller, which is the user's, in the user's domain: :func:`run_suite`),
 each as its own console script (``python -m`` when the scripts are not on the interpreter's ``bin``) with its
@@ -67,11 +67,22 @@ RT_PRIORITY_OFFSET = {"recorder_node": -10, "contact_node": -5}
 hold seconds of messages, so its turn can wait; a loop's cannot (docs/performance.md: the real-time rows)."""
 
 LAYOUT_ENV = "SPACE_ROBOT_LAYOUT"
-"""The facility's layout when none is given: ``composed`` (the default: one ``facility_node`` process),
-``split`` (``satellite_node``, ``arm_node`` and ``contact_node`` each a process) or ``single`` (the controller
-node in the ``facility_node`` process too: ``facility_node --controller``); ``space-robot experiment --layout``
-sets it."""
+"""The facility's layout when none is given (else :func:`default_layout`): ``composed`` (one ``facility_node``
+process), ``split`` (``satellite_node``, ``arm_node`` and ``contact_node`` each a process) or ``single`` (the
+controller node in the ``facility_node`` process too: ``facility_node --controller``); ``space-robot experiment
+--layout`` sets it."""
 LAYOUTS = ("composed", "split", "single")
+
+
+def default_layout(mode: str, external: bool = False) -> str:
+    """The layout of a run for which none is given: ``single`` in lockstep with our controller, else ``composed``.
+
+    Lockstep's chain is one step after the other, so one process loses no overlap and saves the controller's
+    DDS deliveries and wake-ups: less CPU per simulated second (the main job's two suites on two cores run faster).
+    Real time keeps the controller in its own process: in one the facility's and the controller's work share one
+    core's period, and a slow host then misses more (docs/performance.md has both).
+    """
+    return "single" if mode == "lockstep" and not external else "composed"
 FACILITY_NODES = ("satellite_node", "arm_node", "contact_node")
 """The nodes the ``facility_node`` process holds (its ``--satellite``, ``--arm`` and ``--contact`` files)."""
 
@@ -322,7 +333,8 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     ``controller_backend``: the controller node's ``compute_backend``; with ``"auto"`` (or ``"native"``) the
     native core is built here first if it is not yet (once per machine, 2-3.5 minutes; the controller node does
     not compile it), and the bag's ``run.control`` and ``run.estimator`` say which ran. ``layout``: the
-    facility's, ``composed`` or ``split`` (default: :data:`LAYOUT_ENV`, else ``composed``); ``run.layout`` says.
+    facility's, ``composed``, ``split`` or ``single`` (default: :data:`LAYOUT_ENV`, else :func:`default_layout`);
+    ``run.layout`` says.
     ``side_by_side``: the suites running at once, this one included (the nodes' scheduling policy depends on it:
     :func:`node_scheduling`; ``run.scheduling`` says which). ``options``: the recorder's chunk compression and
     the controller's parameter overrides (:mod:`satellite_sim.run.options`; each recorded in the bag's
@@ -338,7 +350,7 @@ def run_suite(scenario: Scenario, strategy: str, bag_dir: str | os.PathLike[str]
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
     external = options.external
-    layout = layout or os.environ.get(LAYOUT_ENV) or "composed"
+    layout = layout or os.environ.get(LAYOUT_ENV) or default_layout(mode, external is not None)
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if layout == "single" and external is not None:
