@@ -44,7 +44,7 @@ from typing import Any
 
 from rclpy.node import Node
 
-from satellite_sim.arm_node import EFFORT_CMD_TOPIC, ArmNode
+from satellite_sim.arm_node import EFFORT_CMD_TOPIC, HOUSEKEEPING_STEPS, ArmNode
 from satellite_sim.contact_node import ContactNode
 from satellite_sim.node_common import RealTimeSchedule, wait_for_graph
 from satellite_sim.plant.messages import ArmToSatellite, SatelliteToArm
@@ -77,6 +77,16 @@ def _handing_over(send: Callable[[bytes], None], node: Node, hook: str) -> Calla
         if to is not None:
             to(data)
     return send_and_hand_over
+
+
+def serve(executor: LeanExecutor) -> None:
+    """Run every callback that is ready, without waiting.
+
+    Lockstep with the controller in process: nothing else waits there, and its target poses come up to
+    ``target_lead`` ahead, its parameter changes at any time.
+    """
+    while executor.spin_once(timeout_sec=0.0):
+        pass
 
 
 def _received_now() -> dict[str, int]:
@@ -259,6 +269,8 @@ class Facility:
                 self.flush()  # (the composed controller's record of its answer, computed as the states went out)
                 if steps % clock_every == 0:
                     contact.advance_to(arm._t_ns())
+                if self.controller is not None and steps % HOUSEKEEPING_STEPS == 0:
+                    serve(self.executor)  # what else comes for the controller (target poses, parameter changes)
             if tick:
                 sat.lockstep_command()
             elif arm.satellite_present:  # the tick's intervals while the controller computes (the same to the bit)

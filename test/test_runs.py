@@ -176,7 +176,7 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
             time.sleep(0.5)
         assert proc.poll() is None and mcap.exists(), proc.stderr.read() if proc.poll() is not None else "no bag"
         nodes = [pid for pid in _processes_mentioning(str(out)) if pid != proc.pid]
-        assert len(nodes) == 3, nodes  # recorder, controller, facility (their params files are under out)
+        assert len(nodes) == 2, nodes  # the recorder and the facility with the controller (lockstep's layout)
         # lockstep, one suite: every thread of every node (DDS's included, started after the policy was set) under
         # the policy this host permits (node_scheduling, tested below), the recorder below the others under FIFO
         from satellite_sim.run.suite import node_priority, node_scheduling
@@ -189,7 +189,7 @@ def test_a_runner_killed_outright_leaves_no_node_running(tmp_path):
                     policies[pid, int(tid.name)] = os.sched_getscheduler(int(tid.name))
                 except ProcessLookupError:  # a thread that ended meanwhile
                     pass
-        assert len(policies) > 3 * 5, policies
+        assert len(policies) > 2 * 5, policies
         want = sched[0] if sched is not None else os.SCHED_OTHER
         assert set(policies.values()) == {want}, policies
         if want == os.SCHED_FIFO:
