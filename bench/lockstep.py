@@ -23,8 +23,8 @@ Modes (each repeated ``--repeats`` times; the median and the spread are printed)
   1,4`` the controller node's telemetry rate (every step, or every 4th), ``--scheds fifo,batch,other`` the nodes'
   scheduling policy (``satellite_sim.run.suite.LOCKSTEP_SCHED_ENV``: ``auto``, the suite's default, is FIFO for
   one suite where permitted); every combination
-  is run in turn in each repeat; ``--layouts composed,split`` the facility in one process or three, with the
-  ratio of each repeat's pair), on ``config/scenarios/quick.yaml``
+  is run in turn in each repeat; ``--layouts composed,split,single`` the facility in one process or three (or
+  the controller in its process too), with the ratio of each repeat's pair), on ``config/scenarios/quick.yaml``
   cut to ``--suite-seconds``, strategy com_control. The rate is read from the bag afterwards: simulated time of
   the recorded ``/clock`` samples against their DDS source timestamps (MCAP publish time, system clock), from
   t = 0.5 s to the end; also the wall time of the whole run_suite() call (start-up and bag finalisation included),
@@ -448,7 +448,8 @@ def _main() -> None:
     ap.add_argument("--scheds", default="auto", help="suite mode: the nodes' scheduling policy, auto (the "
                     "suite's default), fifo, batch and/or other, in turn")
     ap.add_argument("--layouts", default="composed", help="suite mode: the facility's layout, composed (one "
-                    "facility_node process, the runner's default) and/or split (a process per node), in turn")
+                    "facility_node process), split (a process per node) and/or single (the controller node in the "
+                    "facility_node process too, lockstep's default), in turn")
     a = ap.parse_args()
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
