@@ -29,6 +29,11 @@ hop of the facility's own.
 - The contact node publishes its record of ``/contact/wrench`` on the arm's grid up to each ``/clock`` step, and
   the arm evaluates the same schedule at its plant time (``contact_source: auto``), in both modes.
 
+With ``--controller`` the controller node is composed in too (the single-process layout, the runner's in
+lockstep): the facility hands it the odometry and joint states as it publishes them, it hands its commands back as
+it makes them (:meth:`~space_robot_control.controller_node.ControllerNode.compose`), and its publications of a step
+go out once the facility's step is made; every topic is still published, and lockstep bags are the same.
+
 The one-process-per-node layout stays available (``satellite_node``, ``arm_node``, ``contact_node``: the facility's
 two computers coupled over the network) and gives the same lockstep bags (``test/test_facility_node.py``).
 """
@@ -79,7 +84,7 @@ def _handing_over(send: Callable[[bytes], None], node: Node, hook: str) -> Calla
     return send_and_hand_over
 
 
-def serve(executor: LeanExecutor) -> None:
+def _serve(executor: LeanExecutor) -> None:
     """Run every callback that is ready, without waiting.
 
     Lockstep with the controller in process: nothing else waits there, and its target poses come up to
@@ -214,6 +219,9 @@ class Facility:
             if self.arm.lockstep != self.satellite.lockstep:
                 raise ValueError(f"arm_node mode {self.arm.params['mode']!r} and satellite_node mode "
                                  f"{self.satellite.params['mode']!r} differ: the facility runs in one mode")
+            if self.controller is not None and (self.controller.mode == "lockstep") != self.arm.lockstep:
+                raise ValueError(f"controller_node mode {self.controller.mode!r} and arm_node mode "
+                                 f"{self.arm.params['mode']!r} differ: the process runs in one mode")
         except BaseException:
             self.close()
             raise
@@ -270,7 +278,7 @@ class Facility:
                 if steps % clock_every == 0:
                     contact.advance_to(arm._t_ns())
                 if self.controller is not None and steps % HOUSEKEEPING_STEPS == 0:
-                    serve(self.executor)  # what else comes for the controller (target poses, parameter changes)
+                    _serve(self.executor)  # what else comes for the controller (target poses, parameter changes)
             if tick:
                 sat.lockstep_command()
             elif arm.satellite_present:  # the tick's intervals while the controller computes (the same to the bit)

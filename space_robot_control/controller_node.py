@@ -314,8 +314,7 @@ class ControllerNode(Node):
     def compose(self, to_arm: Callable[[bytes], None], to_satellite: Callable[[bytes], None]) -> Callable[[], None]:
         """In the facility's process: the commands handed over as made, every publication held until ``flush()``.
 
-        ``to_arm`` and ``to_satellite`` take the effort and wrench commands (CDR); the facility calls the returned
-        ``flush`` once its own step is made, so the publications (the record) are off the step's critical path.
+        ``to_arm``, ``to_satellite``: take the commands' CDR. The facility flushes once its own step is made.
         """
         held: list[tuple[Callable[[bytes], None], bytes]] = []
 
@@ -330,6 +329,7 @@ class ControllerNode(Node):
             for send, data in held:
                 send(data)
             held.clear()
+        self.publish_pending = flush  # (run_node: what a node holds back, published at a stop signal)
         return flush
 
     # ================================================================== the loop's outputs (LoopOutput)

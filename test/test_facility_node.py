@@ -83,6 +83,10 @@ def test_facility_node_refuses_bad_arguments_and_mixed_modes(tmp_path, ros_domai
     proc = subprocess.run([*cmd, "--arm", str(REPO / "config" / "arm.yaml"), str(mixed)], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and "refused" in proc.stderr and "differ" in proc.stderr, proc.stderr
+    # the controller composed in (the single-process layout) in another mode than the facility's
+    proc = subprocess.run([*cmd, "--controller", str(REPO / "config" / "controller.yaml"), str(mixed)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "controller_node mode 'realtime'" in proc.stderr, proc.stderr
 
 
 @pytest.mark.system
