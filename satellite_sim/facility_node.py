@@ -249,8 +249,14 @@ class Facility:
         arm, sat, contact = self.arm, self.satellite, self.contact
         checks = {**arm.participant_checks(), **sat.participant_checks()}
         checks.pop("satellite", None)  # here already
-        if self.controller is not None:
+        if self.controller is not None:  # in process; its readers (the recorder) matched to its writers instead
             checks.pop("controller", None)
+            n = arm.params["min_state_subscribers"]
+            pubs = [p for p in self.controller.publishers
+                    if p.topic_name.startswith("/controller/") or p.topic_name in (EFFORT_CMD_TOPIC, WRENCH_CMD_TOPIC)]
+            if n > 0:  # (its first messages recorded: the latched target at t = 0 is replaced within steps)
+                checks[f"{n} readers of the controller's topics"] = lambda: all(
+                    p.get_subscription_count() >= n for p in pubs)
         wait_for_graph(arm, self.executor, checks, arm.params["startup_timeout"], arm.params["start_delay"])
         if not context_ok(self.context):
             return
