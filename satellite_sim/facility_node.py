@@ -72,26 +72,12 @@ def _take_commands_in_process(node: Node, topic: str) -> None:
             node.destroy_subscription(sub)
 
 
-def _handing_over(send: Callable[[bytes], None], node: Node, hook: str) -> Callable[[bytes], None]:
-    """``send`` (a publication's CDR), then the same bytes to ``node.<hook>`` if set (the composed controller)."""
-    setattr(node, hook, None)
-
+def _then(send: Callable[[bytes], None], to: Callable[[bytes], None]) -> Callable[[bytes], None]:
+    """``send`` (a publication's CDR), then the same bytes to ``to`` (the composed controller)."""
     def send_and_hand_over(data: bytes) -> None:
         send(data)
-        to = getattr(node, hook)
-        if to is not None:
-            to(data)
+        to(data)
     return send_and_hand_over
-
-
-def _serve(executor: LeanExecutor) -> None:
-    """Run every callback that is ready, without waiting.
-
-    Lockstep with the controller in process: nothing else waits there, and its target poses come up to
-    ``target_lead`` ahead, its parameter changes at any time.
-    """
-    while executor.spin_once(timeout_sec=0.0):
-        pass
 
 
 def _received_now() -> dict[str, int]:
@@ -105,7 +91,6 @@ class ComposedSatellite(SatelliteNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(composed=True, **kwargs)
         self._pending: SatelliteToArm | None = None
-        self._send_odom = _handing_over(self._send_odom, self, "to_controller")
 
     def lockstep_command(self) -> SatelliteToArm | None:
         """Lockstep: the tick's command applied and handed to the arm; its record held for :meth:`publish_pending`."""
@@ -166,7 +151,6 @@ class ComposedArm(ArmNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(composed=True, **kwargs)
-        self._send_js = _handing_over(self._send_js, self, "to_controller")
 
     def realtime_hand_over(self, coupling: ArmToSatellite) -> None:
         """Real time: the step's coupling sample to the satellite now.
@@ -234,7 +218,8 @@ class Facility:
             ctl = self.controller
             _take_commands_in_process(arm, EFFORT_CMD_TOPIC)
             _take_commands_in_process(sat, WRENCH_CMD_TOPIC)
-            arm.to_controller, sat.to_controller = ctl.take_joint_state, ctl.take_odometry
+            arm._send_js, sat._send_odom = _then(arm._send_js, ctl.take_joint_state), _then(sat._send_odom,
+                                                                                          ctl.take_odometry)
             self.flush = ctl.compose(arm.take_effort, sat.take_wrench)
         self.step_guard = arm.step_guard  # a stop comes between steps (run_node)
         self.context = arm.context
@@ -284,7 +269,9 @@ class Facility:
                 if steps % clock_every == 0:
                     contact.advance_to(arm._t_ns())
                 if self.controller is not None and steps % HOUSEKEEPING_STEPS == 0:
-                    _serve(self.executor)  # what else comes for the controller (target poses, parameter changes)
+                    # nothing else waits here: what else comes for the controller (its target poses, up to
+                    # target_lead ahead; parameter changes), every ready callback
+                    drain(self.executor)
             if tick:
                 sat.lockstep_command()
             elif arm.satellite_present:  # the tick's intervals while the controller computes (the same to the bit)

@@ -120,6 +120,10 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
     from satellite_sim.scenario import HOME_JOINTS
 
     joints = list(scenario.initial_joint_positions or HOME_JOINTS)
+    # the states' readers over DDS: the recorder, and the controller unless it is in the facility's process
+    # (single); the joint states' in real time also the split layout's contact node (its schedule counts from the
+    # first joint state, the arm's t = 0)
+    state_readers = 1 if layout == "single" else 2
     params: dict[str, dict[str, Any]] = {
         "recorder_node": {"output": str(bag_dir), "use_sim_time": lockstep},
         "controller_node": {"strategy": strategy, "mode": mode, "use_sim_time": lockstep},
@@ -128,13 +132,10 @@ def scenario_parameters(scenario: Scenario, strategy: str, mode: str, bag_dir: P
         # the run from its first message (seen without the satellite's wait, once in a loaded CI run: the
         # recorder matched the odometry writer after 33 samples had gone out)
         "satellite_node": {"mode": mode, "effects": scenario.effects_name, "use_sim_time": lockstep,
-                           "min_state_subscribers": (1 if layout == "single" else 2) if lockstep else 0},
-        # the joint states' readers: the controller and the recorder (single: the recorder; the controller is in
-        # process), and in real time the contact node of the split layout too (its schedule counts from the first
-        # joint state, the arm's t = 0)
+                           "min_state_subscribers": state_readers if lockstep else 0},
         "arm_node": {"mode": mode, "effects": scenario.effects_name, "initial_joint_positions": col(joints),
                      "use_sim_time": False, "start_delay": 1.0,
-                     "min_state_subscribers": {"single": 1, "composed": 2}.get(layout, 2 if lockstep else 3)},
+                     "min_state_subscribers": state_readers + int(layout == "split" and not lockstep)},
         "contact_node": {"use_sim_time": lockstep},
     }
     # the effects: a preset by name; a scenario's own mapping as each effect's parameter on the node applying it

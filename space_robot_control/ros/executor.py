@@ -348,13 +348,22 @@ class StampedInbox:
         self.latest_ns, self.latest_value, self.latest_wall = None, None, -math.inf
 
 
-def drain(executor: Any, progress: Callable[[], int], max_callbacks: int = 1000) -> int:
+def drain(executor: Any, progress: Callable[[], int] | None = None, max_callbacks: int = 1000) -> int:
     """Run the callbacks that are ready now, without blocking; return how many made ``progress``.
 
-    ``progress()`` is a counter the node's callbacks increment (e.g. messages received). rclpy's ``spin_once``
-    runs at most one callback, so this loops until a non-blocking ``spin_once`` ran nothing that counted. A loop
-    that is behind its schedule must still take its messages (a zero ``spin_until`` timeout would not).
+    ``progress()`` is a counter the node's callbacks increment (e.g. messages received); None: every callback
+    counts (a :class:`LeanExecutor`'s ``spin_once`` returns how many ran). rclpy's ``spin_once`` runs at most one
+    callback, so this loops until a non-blocking ``spin_once`` ran nothing that counted. A loop that is behind its
+    schedule must still take its messages (a zero ``spin_until`` timeout would not).
     """
+    if progress is None:
+        ran = 0
+        for _ in range(max_callbacks):
+            n = executor.spin_once(timeout_sec=0.0)
+            if not n:
+                break
+            ran += n
+        return ran
     start = progress()
     for _ in range(max_callbacks):
         before = progress()
